@@ -1,0 +1,60 @@
+# posegraph-lesson: `make lab` opens the course, `make test` runs the whole suite.
+# Both create .venv with the package and its dependencies when it is missing or older than pyproject.toml.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+# Real maps: read from the shared folder next to the checkout when it exists (no network in tests/CI).
+SHARED_DATA := $(abspath ../shared/datasets)
+ifneq ($(wildcard $(SHARED_DATA)/README.md),)
+export POSEGRAPH_LESSON_DATA ?= $(SHARED_DATA)
+endif
+export JUPYTER_PLATFORM_DIRS := 1
+export OMP_NUM_THREADS := 1
+export OPENBLAS_NUM_THREADS := 1
+export PYDEVD_DISABLE_FILE_VALIDATION := 1
+
+NBVAL := --nbval-current-env --nbval-sanitize-with tests/nbval_sanitize.cfg --nbval-cell-timeout=600 -p no:cacheprovider
+
+.PHONY: lab test pytest nbval notebooks exercises bench lint clean venv
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "posegraph-lesson needs Python 3.11 or newer"'
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m ipykernel install --sys-prefix --name python3 --display-name "Python 3 (posegraph-lesson)" >/dev/null
+	touch $(STAMP)
+
+lab: $(STAMP)
+	$(BIN)/jupyter lab --notebook-dir=. --LabApp.default_url='/lab/tree/notebooks/00_setup_and_notation.ipynb'
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q -n 2 --dist loadscope tests
+	$(BIN)/python -m pytest -q -n 2 --dist loadscope --nbval $(NBVAL) notebooks solutions
+	$(BIN)/python -m pytest -q -n 2 --dist loadscope --nbval-lax $(NBVAL) exercises
+
+pytest: $(STAMP)
+	$(BIN)/python -m pytest -q -n 2 --dist loadscope tests
+
+nbval: $(STAMP)
+	$(BIN)/python -m pytest -q -n 2 --dist loadscope --nbval $(NBVAL) notebooks solutions
+
+# Re-execute the committed notebooks top to bottom (they are stored with outputs for nbval).
+notebooks: $(STAMP)
+	$(BIN)/python tools/execute_notebooks.py notebooks/*.ipynb solutions/*.ipynb
+
+# Regenerate the student exercises from the solutions (the single source).
+exercises: $(STAMP)
+	$(BIN)/python -m posegraph_lesson.exercise_gen solutions exercises
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/run.py
+
+lint: $(STAMP)
+	$(BIN)/ruff check posegraph_lesson tests benchmarks tools notebooks solutions
+
+clean:
+	rm -rf $(VENV) .pytest_cache

@@ -1,0 +1,24 @@
+# Conda / Binder environment. Kept equal to pyproject.toml's dependency list by tests/test_project.py.
+name: posegraph-lesson
+channels:
+  - conda-forge
+dependencies:
+  - python>=3.11
+  - numpy>=1.26
+  - scipy>=1.11
+  - sympy>=1.12
+  - matplotlib>=3.8
+  - ipywidgets>=8.1
+  - jupyterlab>=4.0
+  - ipykernel>=6.29
+  - nbformat>=5.9
+  - nbclient>=0.10
+  - nbval>=0.11
+  - pytest>=8.0
+  - pytest-xdist>=3.5
+  - hypothesis>=6.100
+  - ruff>=0.6
+  - nbstripout>=0.7
+  - pip
+  - pip:
+      - -e .

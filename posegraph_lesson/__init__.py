@@ -1,0 +1,40 @@
+"""posegraph_lesson: the helper package of the course "Pose Graph Optimization (nonlinear least squares view)".
+
+The stable public API (used by the notebooks, the exercises and outside scripts)::
+
+    read_graph(path) -> PoseGraph              # g2o or TORO, detected from the content
+    write_g2o(graph, path, poses=None)
+    cost(graph, poses) -> float                # F(x) = sum e^T Omega e
+    gauss_newton(graph, **options) -> SolverResult
+    levenberg_marquardt(graph, **options) -> SolverResult   # .poses .cost .iterations .stop_reason .history
+
+Submodules hold the rest: se2, graph, io, datasets, synthetic, linearize, linalg, solvers, gauge,
+symbolic, plotting, widgets, checks, grading.
+"""
+
+from . import datasets, gauge, io, linearize, se2, solvers, synthetic
+from .graph import PoseGraph
+from .io import GraphFileError, read_graph, write_g2o
+from .linearize import cost
+from .solvers import IterationRecord, SolverResult, gauss_newton, levenberg_marquardt
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "GraphFileError",
+    "IterationRecord",
+    "PoseGraph",
+    "SolverResult",
+    "cost",
+    "datasets",
+    "gauge",
+    "gauss_newton",
+    "io",
+    "levenberg_marquardt",
+    "linearize",
+    "read_graph",
+    "se2",
+    "solvers",
+    "synthetic",
+    "write_g2o",
+]

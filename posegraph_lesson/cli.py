@@ -1,0 +1,92 @@
+"""Command line: ``python -m posegraph_lesson solve FILE ...`` (and ``grade`` for instructors)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+
+INIT_CHOICES = ("file", "odometry", "spanning_tree", "orientation_first")
+
+
+def _solve(args: argparse.Namespace) -> int:
+    from . import io, solvers
+
+    try:
+        graph = io.read_graph(args.file, skip_unknown=args.skip_unknown)
+    except (ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    fn = solvers.gauss_newton if args.method == "gn" else solvers.levenberg_marquardt
+    name = "Gauss-Newton" if args.method == "gn" else "Levenberg-Marquardt"
+    print(f"{args.file}: {graph.n_poses} poses, {graph.n_edges} edges; {name}, initial guess: {args.init}")
+    t0 = time.perf_counter()
+    try:
+        result = fn(
+            graph, init=args.init, max_iterations=args.max_iterations, error=args.error,
+            linear_solver=args.linear_solver, verbose=True,
+        )
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    elapsed = time.perf_counter() - t0
+    print(
+        f"summary: poses {graph.n_poses}, edges {graph.n_edges}, init {result.init}, "
+        f"initial F {result.initial_cost:.6f}, final F {result.cost:.6f}, iterations {result.iterations}, "
+        f"time {elapsed:.3f} s, stop reason {result.stop_reason}"
+    )
+    if args.out:
+        io.write_g2o(graph, args.out, poses=result.poses)
+        print(f"wrote {args.out}")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from . import plotting
+
+        fig = plotting.plot_before_after(graph, graph.poses if args.init == "file" else None, result)
+        fig.savefig(args.plot, dpi=120)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def _grade(args: argparse.Namespace) -> int:
+    from . import grading
+
+    return grading.main_grade(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m posegraph_lesson", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("solve", help="optimize a g2o/TORO pose graph file")
+    s.add_argument("file")
+    s.add_argument("--method", choices=("gn", "lm"), default="lm")
+    s.add_argument("--init", choices=INIT_CHOICES, default="file", help="initial guess (default: the file's poses)")
+    s.add_argument("--error", choices=("lesson", "logmap"), default="lesson")
+    s.add_argument("--linear-solver", default="auto")
+    s.add_argument("--max-iterations", type=int, default=None)
+    s.add_argument("--skip-unknown", action="store_true", help="skip unknown line tags with a warning")
+    s.add_argument("--out", help="write the optimized graph as g2o")
+    s.add_argument("--plot", help="save a PNG of the initial and optimized trajectories")
+    s.set_defaults(func=_solve)
+    g = sub.add_parser("grade", help="grade a folder of exercise submissions into a CSV")
+    g.add_argument("submissions")
+    g.add_argument("--out", default="grades.csv")
+    g.add_argument("--timeout", type=float, default=300.0, help="seconds per submission")
+    g.add_argument("--memory", type=float, default=2048.0, help="memory limit per submission, MiB")
+    g.add_argument("--jobs", type=int, default=1)
+    g.set_defaults(func=_grade)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if getattr(args, "max_iterations", 0) is None:
+        args.max_iterations = 50 if args.method == "gn" else 1000
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,144 @@
+"""Gauge freedom: what fixes the global frame, and how to see it in H.
+
+Relative measurements do not see a global rigid motion of all poses (Proposition 2 of the lesson),
+so without an anchor or a prior H has a null space: three directions (global x, y, yaw) for each
+connected piece of the graph.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+from scipy.sparse.csgraph import connected_components
+
+from .graph import PoseGraph
+from .linearize import Prior
+
+Array = NDArray[np.float64]
+
+
+def connected_pieces(graph: PoseGraph) -> tuple[int, NDArray[np.int64]]:
+    """Number of connected pieces of the graph and the piece label of each pose (N,)."""
+    n = graph.n_poses
+    adj = sp.coo_matrix((np.ones(graph.n_edges), (graph.i, graph.j)), shape=(n, n))
+    k, labels = connected_components(adj, directed=False)
+    return int(k), labels.astype(np.int64)
+
+
+def gauge_fix(
+    graph: PoseGraph,
+    poses: ArrayLike,
+    gauge: str = "anchor",
+    anchor: int | Sequence[int] | None = None,
+    prior_info: ArrayLike | None = None,
+    require: bool = True,
+) -> tuple[NDArray[np.int64], list[Prior]]:
+    """The anchored poses and priors that fix the global frame.
+
+    Parameters
+    ----------
+    graph : PoseGraph
+    poses : array_like, shape (N, 3)
+        The initial guess (a prior is centred on it).
+    gauge : {"anchor", "prior", "none"}
+        ``"anchor"`` holds poses fixed (left out of the state vector); ``"prior"`` adds a Gaussian
+        prior with information ``prior_info`` (default the identity) on each of those poses;
+        ``"none"`` fixes nothing (H is then singular; only LM's damping makes it solvable).
+    anchor : int or sequence of int, optional
+        Row indices to anchor. Default: the file's ``FIX`` poses, else pose 0.
+    require : bool
+        Raise when some connected piece of the graph is left without an anchor or prior.
+
+    Returns
+    -------
+    fixed : ndarray of int
+        Rows held fixed (empty unless ``gauge="anchor"``).
+    priors : list of Prior
+
+    Raises
+    ------
+    ValueError
+        With ``require``, when the system would be singular, saying why.
+    """
+    x = np.asarray(poses, dtype=float)
+    if anchor is None:
+        anchors = graph.fixed if len(graph.fixed) else np.array([0])
+    else:
+        anchors = np.atleast_1d(np.asarray(anchor, dtype=np.int64))
+    if anchors.size and (anchors.min() < 0 or anchors.max() >= graph.n_poses):
+        raise ValueError(f"anchor {anchors.tolist()} is outside the {graph.n_poses} poses")
+    if gauge == "none":
+        fixed, priors = np.zeros(0, np.int64), []
+        if require:
+            raise ValueError(
+                "no gauge fix: relative measurements leave a global x, y and yaw free, so H has a "
+                "3-dimensional null space (per connected piece) and H dx = -g has no unique solution; "
+                "anchor a pose (gauge='anchor') or add a prior (gauge='prior')"
+            )
+        return fixed, priors
+    if gauge == "anchor":
+        fixed, priors = np.unique(anchors), []
+    elif gauge == "prior":
+        info = np.eye(3) if prior_info is None else np.asarray(prior_info, dtype=float).reshape(3, 3)
+        fixed, priors = np.zeros(0, np.int64), [Prior(int(a), x[int(a)].copy(), info) for a in anchors]
+    else:
+        raise ValueError(f"unknown gauge {gauge!r}; use 'anchor', 'prior' or 'none'")
+    if require:
+        k, labels = connected_pieces(graph)
+        held = set(labels[anchors].tolist())
+        loose = [p for p in range(k) if p not in held]
+        if loose:
+            first = [int(np.flatnonzero(labels == p)[0]) for p in loose[:5]]
+            raise ValueError(
+                f"H is singular: the graph falls into {k} disconnected pieces and {len(loose)} of them "
+                f"have no anchor or prior (each leaves a 3-dimensional null space); pieces without one "
+                f"start at pose rows {first}{' ...' if len(loose) > 5 else ''}. Join them with edges or "
+                f"anchor one pose in each (anchor=[...])"
+            )
+    return fixed, priors
+
+
+def gauge_directions(poses: ArrayLike) -> Array:
+    """The three gauge directions of an unanchored graph at ``poses`` (N, 3), as columns (3N, 3).
+
+    Global x and y translations move every position by the same amount; a global yaw about the
+    origin rotates every position (dx = -y dtheta, dy = x dtheta) and adds dtheta to every heading.
+    These span the null space of H (they change no relative measurement to first order).
+    """
+    x = np.asarray(poses, dtype=float)
+    n = len(x)
+    D = np.zeros((n, 3, 3))
+    D[:, 0, 0] = 1.0
+    D[:, 1, 1] = 1.0
+    D[:, 0, 2] = -x[:, 1]
+    D[:, 1, 2] = x[:, 0]
+    D[:, 2, 2] = 1.0
+    return D.reshape(3 * n, 3)
+
+
+def null_space(H: sp.spmatrix | ArrayLike, tol: float = 1e-8) -> tuple[Array, Array]:
+    """Eigenvalues of H (ascending) and an orthonormal basis of its numerical null space.
+
+    Dense eigen-decomposition: for small graphs (a few hundred poses). An eigenvalue counts as zero
+    when it is below ``tol`` times the largest.
+
+    Returns
+    -------
+    eigenvalues : ndarray, shape (n,)
+    basis : ndarray, shape (n, k)
+    """
+    Hd = H.toarray() if sp.issparse(H) else np.asarray(H, dtype=float)
+    w, V = np.linalg.eigh(0.5 * (Hd + Hd.T))
+    zero = np.abs(w) <= tol * max(float(np.abs(w).max()), 1e-300)
+    return w, V[:, zero]
+
+
+def apply_global_transform(poses: ArrayLike, transform: ArrayLike) -> Array:
+    """Left-multiply every pose by one SE(2) transform ``[tx, ty, phi]``: ``T (+) x_k`` for all k."""
+    from .se2 import compose
+
+    x = np.asarray(poses, dtype=float)
+    return compose(np.broadcast_to(np.asarray(transform, dtype=float), x.shape), x)

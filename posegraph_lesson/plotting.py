@@ -1,0 +1,197 @@
+"""One plotting style for the course: trajectories, sparsity, convergence, covariance ellipses.
+
+Every function draws into a given Axes (or makes a new figure) and returns what it drew on, so a
+notebook cell stays short. Figures have a white face colour so they stay readable in dark themes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import matplotlib.pyplot as plt
+import numpy as np
+import scipy.sparse as sp
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+from numpy.typing import ArrayLike
+
+from .graph import PoseGraph
+
+#: Colours used across the course (colour-blind safe, Okabe-Ito).
+COLORS = {
+    "initial": "#E69F00",
+    "optimized": "#0072B2",
+    "truth": "#009E73",
+    "loop": "#D55E00",
+    "odometry": "#999999",
+    "gn": "#CC79A7",
+    "lm": "#0072B2",
+}
+
+
+def use_lesson_style() -> None:
+    """Matplotlib settings for the course: white figures, grid, readable fonts."""
+    plt.rcParams.update(
+        {
+            "figure.facecolor": "white",
+            "axes.facecolor": "white",
+            "savefig.facecolor": "white",
+            "figure.figsize": (6.4, 4.4),
+            "figure.dpi": 90,
+            "axes.grid": True,
+            "grid.alpha": 0.3,
+            "axes.spines.top": False,
+            "axes.spines.right": False,
+            "legend.frameon": False,
+            "font.size": 10,
+        }
+    )
+
+
+def _axes(ax: Axes | None, figsize: tuple[float, float] | None = None) -> Axes:
+    if ax is not None:
+        return ax
+    _, ax = plt.subplots(figsize=figsize)
+    return ax
+
+
+def is_loop_closure(graph: PoseGraph) -> np.ndarray:
+    """Boolean mask (M,) of edges that are not between consecutive rows (odometry is i -> i+1)."""
+    return np.abs(graph.j - graph.i) != 1
+
+
+def plot_trajectory(
+    poses: ArrayLike,
+    ax: Axes | None = None,
+    *,
+    label: str | None = None,
+    color: str | None = None,
+    headings: bool = False,
+    every: int = 1,
+    **kwargs,
+) -> Axes:
+    """Draw a trajectory (N, 3) as a line through the positions, optionally with heading arrows."""
+    x = np.asarray(poses, dtype=float)
+    ax = _axes(ax)
+    ax.plot(x[:, 0], x[:, 1], "-", lw=kwargs.pop("lw", 1.2), label=label, color=color, **kwargs)
+    if headings:
+        s = slice(None, None, max(1, every))
+        scale = 0.3 * float(np.median(np.linalg.norm(np.diff(x[:, :2], axis=0), axis=1))) if len(x) > 1 else 1.0
+        ax.quiver(
+            x[s, 0], x[s, 1], scale * np.cos(x[s, 2]), scale * np.sin(x[s, 2]), color=color,
+            angles="xy", scale_units="xy", scale=1.0, width=0.004,
+        )
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    return ax
+
+
+def plot_graph(
+    graph: PoseGraph,
+    poses: ArrayLike | None = None,
+    ax: Axes | None = None,
+    *,
+    label: str = "poses",
+    color: str | None = None,
+    show_loops: bool = True,
+    title: str | None = None,
+) -> Axes:
+    """Draw the pose chain and, in another colour, the loop-closure edges."""
+    x = graph.poses if poses is None else np.asarray(poses, dtype=float)
+    ax = plot_trajectory(x, ax, label=label, color=color or COLORS["optimized"])
+    if show_loops:
+        loops = is_loop_closure(graph)
+        if loops.any():
+            segs = np.stack([x[graph.i[loops], :2], x[graph.j[loops], :2]], axis=1)
+            from matplotlib.collections import LineCollection
+
+            ax.add_collection(LineCollection(segs, colors=COLORS["loop"], linewidths=0.5, alpha=0.5,
+                                             label=f"loop closures ({int(loops.sum())})"))
+    if title:
+        ax.set_title(title)
+    ax.legend(loc="best")
+    return ax
+
+
+def plot_before_after(graph: PoseGraph, initial: ArrayLike | None, result, *, title: str | None = None) -> Figure:
+    """Two panels: the initial guess and the optimized trajectory (a :class:`SolverResult`)."""
+    x0 = graph.poses if initial is None else np.asarray(initial, dtype=float)
+    fig, axs = plt.subplots(1, 2, figsize=(10, 4.4))
+    plot_graph(graph, x0, axs[0], label="initial guess", color=COLORS["initial"], show_loops=False,
+               title=f"initial, F = {result.initial_cost:.4g}")
+    plot_graph(graph, result.poses, axs[1], label="optimized", color=COLORS["optimized"], show_loops=False,
+               title=f"optimized, F = {result.cost:.4g}")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def plot_sparsity(H: sp.spmatrix | ArrayLike, ax: Axes | None = None, *, title: str | None = None,
+                  markersize: float = 1.0) -> Axes:
+    """Spy plot of a (sparse) matrix, with its size and number of nonzeros in the title."""
+    ax = _axes(ax, (4.4, 4.4))
+    M = sp.csr_matrix(H)
+    ax.spy(M, markersize=markersize, color="black")
+    n = M.shape[0]
+    ax.set_title(title or f"{n} x {n}, {M.nnz} nonzeros ({100.0 * M.nnz / max(n * n, 1):.2f}%)", fontsize=9)
+    ax.grid(False)
+    return ax
+
+
+def plot_convergence(results: Sequence, labels: Sequence[str] | None = None, ax: Axes | None = None,
+                     *, log: bool = True, title: str | None = None) -> Axes:
+    """Cost F per iteration (accepted iterates) for one or more :class:`SolverResult`."""
+    ax = _axes(ax)
+    for k, r in enumerate(results):
+        costs = r.costs()
+        lab = labels[k] if labels else r.method
+        ax.plot(np.arange(len(costs)), costs, "o-", ms=3, label=lab)
+    if log:
+        ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("cost F")
+    if title:
+        ax.set_title(title)
+    ax.legend()
+    return ax
+
+
+def covariance_ellipse(mean_xy: ArrayLike, cov_xy: ArrayLike, confidence: float = 0.95,
+                       n_points: int = 64) -> np.ndarray:
+    """Points (n_points, 2) of the confidence ellipse of a 2D Gaussian.
+
+    The ellipse is ``{p : (p - m)^T C^-1 (p - m) = r^2}`` with ``r^2`` the chi-square quantile with
+    2 degrees of freedom, ``r^2 = -2 ln(1 - confidence)``.
+    """
+    m = np.asarray(mean_xy, dtype=float).reshape(2)
+    C = np.asarray(cov_xy, dtype=float).reshape(2, 2)
+    r2 = -2.0 * np.log(1.0 - confidence)
+    w, V = np.linalg.eigh(0.5 * (C + C.T))
+    w = np.clip(w, 0.0, None)
+    t = np.linspace(0.0, 2.0 * np.pi, n_points)
+    circle = np.stack([np.cos(t), np.sin(t)], axis=1)
+    return m + (circle * np.sqrt(r2 * w)) @ V.T
+
+
+def plot_covariance_ellipses(poses: ArrayLike, covariances: ArrayLike, ax: Axes | None = None, *,
+                             confidence: float = 0.95, every: int = 1, color: str | None = None,
+                             label: str | None = None) -> Axes:
+    """Draw the position confidence ellipse of every ``every``-th pose.
+
+    Parameters
+    ----------
+    poses : array_like, shape (N, 3)
+    covariances : array_like, shape (N, 3, 3)
+        Pose covariances in the lesson's global ``[x, y, theta]``; the top-left 2x2 block is drawn.
+    """
+    x = np.asarray(poses, dtype=float)
+    C = np.asarray(covariances, dtype=float)
+    ax = _axes(ax)
+    color = color or COLORS["loop"]
+    for n, k in enumerate(range(0, len(x), max(1, every))):
+        pts = covariance_ellipse(x[k, :2], C[k, :2, :2], confidence)
+        ax.plot(pts[:, 0], pts[:, 1], "-", color=color, lw=0.8, label=label if n == 0 else None)
+    ax.set_aspect("equal", adjustable="datalim")
+    return ax

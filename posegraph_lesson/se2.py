@@ -1,0 +1,159 @@
+"""SE(2) maths in the lesson's conventions.
+
+A pose is ``x = [x, y, theta]``: position in the world frame and heading in radians.
+Every function accepts one pose, shape ``(3,)``, or a stack of ``M`` poses, shape
+``(M, 3)``, and returns arrays with the same leading shape. Angles are wrapped to
+the half-open interval ``(-pi, pi]``.
+
+The between-error is the lesson's (section 2)::
+
+    z_hat_ij = [ R(theta_i)^T (t_j - t_i) ;  wrap(theta_j - theta_i) ]
+    e_ij     = [ R(dtheta)^T (z_hat_t - [dx, dy]) ;  wrap(theta_j - theta_i - dtheta) ]
+
+with analytic Jacobians ``A = de/dx_i`` and ``B = de/dx_j``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+Array = NDArray[np.float64]
+
+#: The 2D "cross product" matrix S = R(pi/2); d R(theta)/d theta = R(theta) S.
+S = np.array([[0.0, -1.0], [1.0, 0.0]])
+
+
+def wrap(angle: ArrayLike) -> Array:
+    """Wrap angles to ``(-pi, pi]`` (so ``wrap(pi) == wrap(-pi) == pi``).
+
+    Parameters
+    ----------
+    angle : array_like, any shape
+        Angles in radians.
+
+    Returns
+    -------
+    ndarray, same shape
+    """
+    a = np.asarray(angle, dtype=float)
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+def rot(theta: ArrayLike) -> Array:
+    """Rotation matrices ``R(theta)``, shape ``theta.shape + (2, 2)``."""
+    t = np.asarray(theta, dtype=float)
+    c, s = np.cos(t), np.sin(t)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def _as_poses(x: ArrayLike) -> Array:
+    a = np.asarray(x, dtype=float)
+    if a.shape[-1:] != (3,):
+        raise ValueError(f"a pose has 3 entries [x, y, theta]; got an array of shape {a.shape}")
+    return a
+
+
+def to_matrix(x: ArrayLike) -> Array:
+    """Homogeneous 3x3 matrices ``[[R, t], [0, 1]]`` of poses ``(..., 3)``."""
+    p = _as_poses(x)
+    T = np.zeros(p.shape[:-1] + (3, 3))
+    T[..., :2, :2] = rot(p[..., 2])
+    T[..., :2, 2] = p[..., :2]
+    T[..., 2, 2] = 1.0
+    return T
+
+
+def from_matrix(T: ArrayLike) -> Array:
+    """Poses ``(..., 3)`` from homogeneous matrices ``(..., 3, 3)``."""
+    m = np.asarray(T, dtype=float)
+    theta = np.arctan2(m[..., 1, 0], m[..., 0, 0])
+    return np.concatenate([m[..., :2, 2], wrap(theta)[..., None]], axis=-1)
+
+
+def compose(a: ArrayLike, b: ArrayLike) -> Array:
+    """Pose composition ``a (+) b = [t_a + R(theta_a) t_b ; wrap(theta_a + theta_b)]``."""
+    pa, pb = _as_poses(a), _as_poses(b)
+    t = pa[..., :2] + np.einsum("...ij,...j->...i", rot(pa[..., 2]), pb[..., :2])
+    return np.concatenate([t, wrap(pa[..., 2] + pb[..., 2])[..., None]], axis=-1)
+
+
+def inverse(a: ArrayLike) -> Array:
+    """Pose inverse ``[-R(theta)^T t ; -theta]``, so ``compose(a, inverse(a)) == 0``."""
+    pa = _as_poses(a)
+    Rt = np.swapaxes(rot(pa[..., 2]), -1, -2)
+    t = -np.einsum("...ij,...j->...i", Rt, pa[..., :2])
+    return np.concatenate([t, wrap(-pa[..., 2])[..., None]], axis=-1)
+
+
+def relative_pose(xi: ArrayLike, xj: ArrayLike) -> Array:
+    """The lesson's predicted measurement ``z_hat_ij = inverse(x_i) (+) x_j``.
+
+    Parameters
+    ----------
+    xi, xj : array_like, shape (3,) or (M, 3)
+
+    Returns
+    -------
+    ndarray, shape (3,) or (M, 3)
+        ``[R(theta_i)^T (t_j - t_i) ; wrap(theta_j - theta_i)]``.
+    """
+    pi_, pj = _as_poses(xi), _as_poses(xj)
+    Rt = np.swapaxes(rot(pi_[..., 2]), -1, -2)
+    t = np.einsum("...ij,...j->...i", Rt, pj[..., :2] - pi_[..., :2])
+    return np.concatenate([t, wrap(pj[..., 2] - pi_[..., 2])[..., None]], axis=-1)
+
+
+def between_error(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> Array:
+    """The lesson's between-error ``e_ij`` (section 2).
+
+    Parameters
+    ----------
+    xi, xj : array_like, shape (3,) or (M, 3)
+        Poses of the edge's two ends.
+    z : array_like, shape (3,) or (M, 3)
+        Measured relative pose ``[dx, dy, dtheta]`` of j in the frame of i.
+
+    Returns
+    -------
+    ndarray, shape (3,) or (M, 3)
+        ``[R(dtheta)^T (R(theta_i)^T (t_j - t_i) - [dx, dy]) ; wrap(theta_j - theta_i - dtheta)]``.
+    """
+    pi_, pj, pz = _as_poses(xi), _as_poses(xj), _as_poses(z)
+    zhat = relative_pose(pi_, pj)
+    Rzt = np.swapaxes(rot(pz[..., 2]), -1, -2)
+    et = np.einsum("...ij,...j->...i", Rzt, zhat[..., :2] - pz[..., :2])
+    eth = wrap(pj[..., 2] - pi_[..., 2] - pz[..., 2])
+    return np.concatenate([et, eth[..., None]], axis=-1)
+
+
+def between_jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array, Array]:
+    """Analytic Jacobians ``A = de_ij/dx_i`` and ``B = de_ij/dx_j`` of :func:`between_error`.
+
+    With ``M = R(dtheta)^T R(theta_i)^T`` and ``dt = t_j - t_i``::
+
+        A = [[-M, -R(dtheta)^T S R(theta_i)^T dt], [0, 0, -1]]
+        B = [[ M,  0],                              [0, 0,  1]]
+
+    (``d R(theta)^T / d theta = -S R(theta)^T``; in 2D S commutes with rotations, so this
+    equals the lesson's ``-R_i^T S dt``.)
+
+    Returns
+    -------
+    A, B : ndarray, shape (3, 3) or (M, 3, 3)
+    """
+    pi_, pj, pz = _as_poses(xi), _as_poses(xj), _as_poses(z)
+    shape = np.broadcast_shapes(pi_.shape, pj.shape, pz.shape)[:-1]
+    Rzt = np.swapaxes(rot(pz[..., 2]), -1, -2)
+    Rit = np.swapaxes(rot(pi_[..., 2]), -1, -2)
+    M = Rzt @ Rit
+    dt = pj[..., :2] - pi_[..., :2]
+    col = -np.einsum("...ij,jk,...k->...i", Rzt, S, np.einsum("...ij,...j->...i", Rit, dt))
+    A = np.zeros(shape + (3, 3))
+    B = np.zeros(shape + (3, 3))
+    A[..., :2, :2] = -M
+    A[..., :2, 2] = col
+    A[..., 2, 2] = -1.0
+    B[..., :2, :2] = M
+    B[..., 2, 2] = 1.0
+    return A, B

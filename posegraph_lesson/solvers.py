@@ -1,0 +1,325 @@
+"""Gauss-Newton and Levenberg-Marquardt for SE(2) pose graphs (lesson sections 3 and 4).
+
+Both minimise the lesson's ``F(x) = sum e^T Omega e`` from an initial guess, anchored at the
+first pose (or the file's FIX poses) unless told otherwise, and stop on the lesson's criteria:
+a small step ``||dx|| < step_tol``, a small relative decrease ``|F_k - F_k+1| / F_k < cost_tol``,
+or the iteration cap. Each returns a :class:`SolverResult` with a per-iteration history.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from . import linalg
+from .gauge import gauge_fix
+from .graph import PoseGraph
+from .linearize import NormalEquations, apply_increment, cost
+
+Array = NDArray[np.float64]
+
+
+@dataclass
+class IterationRecord:
+    """One iteration: the cost where it started, the step it tried, and what became of it.
+
+    Attributes
+    ----------
+    iteration : int
+    cost : float
+        F at the start of the iteration (the lesson's printed ``chi2``), priors included.
+    step_norm : float
+        ``||dx||`` of the step solved for.
+    new_cost : float
+        F after the step (whether or not it was kept).
+    gain_ratio : float
+        Actual over predicted decrease, ``(F - F_new) / (F - L(dx))``.
+    lam : float
+        LM damping used for this step (0 for Gauss-Newton).
+    accepted : bool
+        Whether the step was kept (always True for Gauss-Newton).
+    """
+
+    iteration: int
+    cost: float
+    step_norm: float
+    new_cost: float
+    gain_ratio: float
+    lam: float
+    accepted: bool
+
+
+@dataclass
+class SolverResult:
+    """What a solver returns.
+
+    Attributes
+    ----------
+    poses : ndarray, shape (N, 3)
+        The final estimate.
+    cost : float
+        F at ``poses`` (edges only: the lesson's objective, comparable across gauges).
+    initial_cost : float
+        F at the initial guess.
+    iterations : int
+        Number of iterations run (linear solves).
+    stop_reason : str
+        ``"step"`` (||dx|| < step_tol), ``"cost"`` (relative decrease < cost_tol), ``"max_iterations"``,
+        ``"lambda"`` (LM damping grew past its cap without finding a better point) or ``"diverged"``
+        (the cost became non-finite).
+    history : list of IterationRecord
+    method : str
+        ``"gauss_newton"`` or ``"levenberg_marquardt"``.
+    init : str
+        Which initial guess was used.
+    time : float
+        Wall time in seconds (for display; never asserted).
+    """
+
+    poses: Array
+    cost: float
+    initial_cost: float
+    iterations: int
+    stop_reason: str
+    history: list[IterationRecord] = field(default_factory=list)
+    method: str = ""
+    init: str = "file"
+    time: float = 0.0
+
+    @property
+    def converged(self) -> bool:
+        """True when a tolerance (not the cap or a failure) ended the run."""
+        return self.stop_reason in ("step", "cost")
+
+    def costs(self) -> Array:
+        """F at the start of each iteration followed by the final F, shape (iterations + 1,)."""
+        return np.array([h.cost for h in self.history] + [self.cost_with_priors])
+
+    @property
+    def cost_with_priors(self) -> float:
+        return self.history[-1].new_cost if self.history and self.history[-1].accepted else (
+            self.history[-1].cost if self.history else self.initial_cost
+        )
+
+    def summary(self) -> str:
+        return (
+            f"{self.method}: F {self.initial_cost:.6f} -> {self.cost:.6f} in {self.iterations} "
+            f"iterations (stopped: {self.stop_reason})"
+        )
+
+
+def _initial_poses(graph: PoseGraph, poses: ArrayLike | None, init: str) -> Array:
+    if poses is not None:
+        x = np.array(poses, dtype=float)
+        if x.shape != graph.poses.shape:
+            raise ValueError(f"initial poses must have shape {graph.poses.shape}, got {x.shape}")
+        return x
+    if init == "file":
+        return graph.poses.copy()
+    from . import initial  # the initial-guess builders
+
+    return initial.initial_guess(graph, init)
+
+
+def _log(verbose: bool, k: int, F: float, step: float, lam: float | None) -> None:
+    if verbose:
+        extra = f" lambda={lam:.3e}" if lam is not None else ""
+        print(f"iter={k:02d} chi2={F:.6f} |dx|={step:.3e}{extra}")
+
+
+def _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, require_gauge):
+    x = _initial_poses(graph, poses, init)
+    if not np.all(np.isfinite(x)):
+        raise ValueError("the initial guess contains NaN or inf")
+    fixed, priors = gauge_fix(graph, x, gauge, anchor, prior_info, require=require_gauge)
+    ne = NormalEquations(graph, fixed, priors, error)
+    return x, fixed, ne, linalg.make_solver(linear_solver)
+
+
+def _solve(solver: linalg.LinearSolver, H, g: Array, what: str) -> Array:
+    try:
+        solver.factor(H)
+        dx = -solver.solve(g)
+    except linalg.SingularSystemError as exc:
+        raise ValueError(f"{what} is singular ({exc}); check the gauge fix and that every pose has an edge") from None
+    if not np.all(np.isfinite(dx)):
+        raise ValueError(f"{what} could not be solved: the step contains NaN or inf (singular or ill-posed system)")
+    return dx
+
+
+def gauss_newton(
+    graph: PoseGraph,
+    *,
+    poses: ArrayLike | None = None,
+    init: str = "file",
+    gauge: str = "anchor",
+    anchor: int | Sequence[int] | None = None,
+    prior_info: ArrayLike | None = None,
+    error: str = "lesson",
+    max_iterations: int = 50,
+    step_tol: float = 1e-8,
+    cost_tol: float = 1e-12,
+    linear_solver: str = "auto",
+    verbose: bool = False,
+) -> SolverResult:
+    """Gauss-Newton: solve ``H dx = -g`` and take the full step, until a stopping criterion holds.
+
+    Parameters
+    ----------
+    graph : PoseGraph
+    poses : array_like, shape (N, 3), optional
+        Initial guess; overrides ``init``.
+    init : {"file", "odometry", "spanning_tree", "orientation_first"}
+        Which initial guess to build (``"file"``: the poses as read).
+    gauge : {"anchor", "prior"}
+        How the global frame is fixed (see :func:`posegraph_lesson.gauge.gauge_fix`).
+    anchor : int or sequence of int, optional
+        Anchored (or prior) pose rows; default the file's FIX poses, else pose 0.
+    prior_info : array_like (3, 3), optional
+        Information of the prior when ``gauge="prior"`` (default identity).
+    error : {"lesson", "logmap"}
+        Residual definition.
+    max_iterations : int
+    step_tol : float
+        Stop when ``||dx|| < step_tol``.
+    cost_tol : float
+        Stop when ``|F_k - F_{k+1}| / F_k < cost_tol``.
+    linear_solver : str
+        ``"auto"`` or a name from :data:`posegraph_lesson.linalg.SOLVERS`.
+    verbose : bool
+        Print the lesson's ``iter=00 chi2=... |dx|=...`` line per iteration.
+
+    Returns
+    -------
+    SolverResult
+    """
+    t0 = time.perf_counter()
+    x, fixed, ne, solver = _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, True)
+    F0 = cost(graph, x, error=error)
+    H, g, F = ne.assemble(x)
+    history: list[IterationRecord] = []
+    reason = "max_iterations"
+    for k in range(max_iterations):
+        dx = _solve(solver, H, g, "H")
+        step = float(np.linalg.norm(dx))
+        _log(verbose, k, F, step, None)
+        x = apply_increment(x, dx, fixed)
+        H_new, g_new, F_new = ne.assemble(x)
+        predicted = -(2.0 * g @ dx + dx @ (H @ dx))
+        rho = (F - F_new) / predicted if predicted > 0 else np.nan
+        history.append(IterationRecord(k, F, step, F_new, float(rho), 0.0, True))
+        if not np.isfinite(F_new):
+            reason = "diverged"
+            break
+        F_old, (H, g, F) = F, (H_new, g_new, F_new)
+        if step < step_tol:
+            reason = "step"
+            break
+        if F_old <= 0.0 or abs(F_old - F_new) <= cost_tol * F_old:
+            reason = "cost"
+            break
+    return SolverResult(
+        x, cost(graph, x, error=error), F0, len(history), reason, history, "gauss_newton", init,
+        time.perf_counter() - t0,
+    )
+
+
+def levenberg_marquardt(
+    graph: PoseGraph,
+    *,
+    poses: ArrayLike | None = None,
+    init: str = "file",
+    gauge: str = "anchor",
+    anchor: int | Sequence[int] | None = None,
+    prior_info: ArrayLike | None = None,
+    error: str = "lesson",
+    damping: str = "diagonal",
+    lambda_init: float = 1e-5,
+    lambda_max: float = 1e16,
+    max_iterations: int = 1000,
+    step_tol: float = 1e-8,
+    cost_tol: float = 1e-12,
+    linear_solver: str = "auto",
+    verbose: bool = False,
+) -> SolverResult:
+    """Levenberg-Marquardt: solve ``(H + lambda D) dx = -g``, keep the step only if F decreases.
+
+    The damping follows the gain ratio ``rho = (F - F_new) / (F - L(dx))`` of the actual to the
+    predicted decrease, with ``L(dx) = F + 2 g^T dx + dx^T H dx`` (Nielsen's rule): on success
+    ``lambda *= max(1/3, 1 - (2 rho - 1)^3)``; on failure ``lambda *= nu`` and ``nu`` doubles.
+
+    Parameters
+    ----------
+    damping : {"diagonal", "identity"}
+        ``D = diag(H)`` (Marquardt's scale-invariant form, the default) or ``D = I`` (the lesson's
+        ``H + lambda I``). On intel.g2o, whose information matrices span twelve orders of magnitude,
+        ``D = I`` stalls in a local minimum near F = 6241 while ``D = diag(H)`` reaches F = 215.83.
+    lambda_init : float
+        Starting damping (GTSAM's default, 1e-5).
+    lambda_max : float
+        Give up (stop reason ``"lambda"``) when lambda exceeds this.
+    gauge : {"anchor", "prior", "none"}
+        ``"none"`` is allowed here: the damping makes the system solvable, but the gauge drifts.
+
+    Other parameters are as for :func:`gauss_newton`.
+
+    Returns
+    -------
+    SolverResult
+        Its history has one record per linear solve, rejected steps included.
+    """
+    import scipy.sparse as sp
+
+    t0 = time.perf_counter()
+    x, fixed, ne, solver = _setup(
+        graph, poses, init, gauge, anchor, prior_info, error, linear_solver, gauge != "none"
+    )
+    if damping not in ("identity", "diagonal"):
+        raise ValueError(f"unknown damping {damping!r}; use 'identity' or 'diagonal'")
+    F0 = cost(graph, x, error=error)
+    H, g, F = ne.assemble(x)
+    lam = float(lambda_init)
+    nu = 2.0
+    history: list[IterationRecord] = []
+    reason = "max_iterations"
+    eye = sp.identity(ne.n, format="csc")
+    for k in range(max_iterations):
+        D = eye if damping == "identity" else sp.diags(np.maximum(H.diagonal(), 1e-12), format="csc")
+        dx = _solve(solver, H + lam * D, g, "H + lambda D")
+        step = float(np.linalg.norm(dx))
+        _log(verbose, k, F, step, lam)
+        x_new = apply_increment(x, dx, fixed)
+        F_new = ne.cost(x_new)
+        predicted = -(2.0 * g @ dx + dx @ (H @ dx))
+        rho = (F - F_new) / predicted if predicted > 0 else -np.inf
+        accepted = bool(np.isfinite(F_new) and F_new < F)
+        history.append(IterationRecord(k, F, step, F_new, float(rho), lam, accepted))
+        if accepted:
+            F_old = F
+            x = x_new
+            H, g, F = ne.assemble(x)
+            lam *= max(1.0 / 3.0, 1.0 - (2.0 * min(rho, 1.0) - 1.0) ** 3)
+            nu = 2.0
+            if step < step_tol:
+                reason = "step"
+                break
+            if F_old <= 0.0 or abs(F_old - F) <= cost_tol * F_old:
+                reason = "cost"
+                break
+        else:
+            if step < step_tol:
+                reason = "step"
+                break
+            lam *= nu
+            nu *= 2.0
+            if lam > lambda_max:
+                reason = "lambda"
+                break
+    return SolverResult(
+        x, cost(graph, x, error=error), F0, len(history), reason, history, "levenberg_marquardt", init,
+        time.perf_counter() - t0,
+    )

@@ -1,0 +1,44 @@
+"""Execute notebooks top to bottom in place and drop volatile metadata (``make notebooks``).
+
+Each notebook runs in a fresh kernel with its own folder as the working directory, the same
+environment nbval uses in ``make test``. Outputs and execution counts are kept (nbval compares
+them); saved widget state and per-cell execution timestamps are removed so re-runs diff cleanly.
+
+Usage: python tools/execute_notebooks.py NOTEBOOK.ipynb [...]
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import nbformat
+from nbclient import NotebookClient
+
+
+def clean(nb: nbformat.NotebookNode) -> None:
+    """Remove metadata that changes on every run (widget state, timings, collapsed flags)."""
+    nb.metadata.pop("widgets", None)
+    for cell in nb.cells:
+        for key in ("execution", "collapsed", "scrolled", "ExecuteTime"):
+            cell.metadata.pop(key, None)
+
+
+def execute(path: Path, timeout: int = 900) -> None:
+    nb = nbformat.read(path, as_version=4)
+    client = NotebookClient(nb, timeout=timeout, kernel_name="python3",
+                            resources={"metadata": {"path": str(path.parent)}})
+    client.execute()
+    clean(nb)
+    nbformat.write(nb, path)
+
+
+def main(argv: list[str]) -> int:
+    for name in argv:
+        print(f"executing {name}", flush=True)
+        execute(Path(name))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
