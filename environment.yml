@@ -13,6 +13,7 @@ dependencies:
   - ipykernel>=6.29
   - nbformat>=5.9
   - nbclient>=0.10
+  - jupyter_client>=8.0
   - nbval>=0.11
   - pytest>=8.0
   - pytest-xdist>=3.5

@@ -12,8 +12,9 @@ Submodules hold the rest: se2, graph, io, datasets, synthetic, linearize, linalg
 symbolic, plotting, widgets, checks, grading.
 """
 
-from . import datasets, gauge, io, linearize, se2, solvers, synthetic
+from . import datasets, gauge, initial, io, linearize, se2, solvers, synthetic
 from .graph import PoseGraph
+from .initial import initial_guess
 from .io import GraphFileError, read_graph, write_g2o
 from .linearize import cost
 from .solvers import IterationRecord, SolverResult, gauss_newton, levenberg_marquardt
@@ -29,6 +30,8 @@ __all__ = [
     "datasets",
     "gauge",
     "gauss_newton",
+    "initial",
+    "initial_guess",
     "io",
     "levenberg_marquardt",
     "linearize",

@@ -7,11 +7,12 @@ import sys
 import time
 from collections.abc import Sequence
 
+#: The names of posegraph_lesson.initial.INITS (spelled out: importing the package is slow for --help).
 INIT_CHOICES = ("file", "odometry", "spanning_tree", "orientation_first")
 
 
 def _solve(args: argparse.Namespace) -> int:
-    from . import io, solvers
+    from . import initial, io, linearize, solvers
 
     try:
         graph = io.read_graph(args.file, skip_unknown=args.skip_unknown)
@@ -23,8 +24,11 @@ def _solve(args: argparse.Namespace) -> int:
     print(f"{args.file}: {graph.n_poses} poses, {graph.n_edges} edges; {name}, initial guess: {args.init}")
     t0 = time.perf_counter()
     try:
+        # Built here (not inside the solver) so that its cost can be reported and the plot can draw it.
+        x0 = initial.initial_guess(graph, args.init)
+        print(f"initial guess {args.init}: F = {linearize.cost(graph, x0, error=args.error):.6f}")
         result = fn(
-            graph, init=args.init, max_iterations=args.max_iterations, error=args.error,
+            graph, poses=x0, init=args.init, max_iterations=args.max_iterations, error=args.error,
             linear_solver=args.linear_solver, verbose=True,
         )
     except ValueError as exc:
@@ -36,18 +40,22 @@ def _solve(args: argparse.Namespace) -> int:
         f"initial F {result.initial_cost:.6f}, final F {result.cost:.6f}, iterations {result.iterations}, "
         f"time {elapsed:.3f} s, stop reason {result.stop_reason}"
     )
-    if args.out:
-        io.write_g2o(graph, args.out, poses=result.poses)
-        print(f"wrote {args.out}")
-    if args.plot:
-        import matplotlib
+    try:  # an unwritable output path is the user's input too: one line, status 2
+        if args.out:
+            io.write_g2o(graph, args.out, poses=result.poses)
+            print(f"wrote {args.out}")
+        if args.plot:
+            import matplotlib
 
-        matplotlib.use("Agg")
-        from . import plotting
+            matplotlib.use("Agg")
+            from . import plotting
 
-        fig = plotting.plot_before_after(graph, graph.poses if args.init == "file" else None, result)
-        fig.savefig(args.plot, dpi=120)
-        print(f"wrote {args.plot}")
+            fig = plotting.plot_before_after(graph, x0, result)
+            fig.savefig(args.plot, dpi=120)
+            print(f"wrote {args.plot}")
+    except (OSError, ValueError) as exc:
+        print(f"error: cannot write the output: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

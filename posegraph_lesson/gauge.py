@@ -70,6 +70,8 @@ def gauge_fix(
         anchors = np.atleast_1d(np.asarray(anchor, dtype=np.int64))
     if anchors.size and (anchors.min() < 0 or anchors.max() >= graph.n_poses):
         raise ValueError(f"anchor {anchors.tolist()} is outside the {graph.n_poses} poses")
+    if gauge == "anchor" and len(np.unique(anchors)) >= graph.n_poses:
+        raise ValueError(f"all {graph.n_poses} poses are anchored: nothing is left to optimize")
     if gauge == "none":
         fixed, priors = np.zeros(0, np.int64), []
         if require:
@@ -82,7 +84,7 @@ def gauge_fix(
     if gauge == "anchor":
         fixed, priors = np.unique(anchors), []
     elif gauge == "prior":
-        info = np.eye(3) if prior_info is None else np.asarray(prior_info, dtype=float).reshape(3, 3)
+        info = np.eye(3) if prior_info is None else _prior_information(prior_info)
         fixed, priors = np.zeros(0, np.int64), [Prior(int(a), x[int(a)].copy(), info) for a in anchors]
     else:
         raise ValueError(f"unknown gauge {gauge!r}; use 'anchor', 'prior' or 'none'")
@@ -101,6 +103,23 @@ def gauge_fix(
     return fixed, priors
 
 
+def _prior_information(prior_info: ArrayLike) -> Array:
+    """``prior_info`` as a (3, 3) array, or a ValueError unless it is finite, symmetric and positive definite."""
+    info = np.array(prior_info, dtype=float)
+    if info.shape != (3, 3):
+        raise ValueError(f"prior_info must be a 3x3 information matrix, got shape {info.shape}")
+    if not np.all(np.isfinite(info)):
+        raise ValueError("prior_info contains NaN or inf")
+    if not np.allclose(info, info.T, rtol=1e-9, atol=0.0):
+        raise ValueError("prior_info must be symmetric")
+    # A singular prior (e.g. zero yaw weight) leaves part of the gauge free: H stays singular.
+    if np.linalg.eigvalsh(info).min() <= 0.0:
+        raise ValueError(
+            "prior_info must be positive definite: a zero or singular prior leaves part of the gauge free"
+        )
+    return info
+
+
 def gauge_directions(poses: ArrayLike) -> Array:
     """The three gauge directions of an unanchored graph at ``poses`` (N, 3), as columns (3N, 3).
 
@@ -108,7 +127,7 @@ def gauge_directions(poses: ArrayLike) -> Array:
     origin rotates every position (dx = -y dtheta, dy = x dtheta) and adds dtheta to every heading.
     These span the null space of H (they change no relative measurement to first order).
     """
-    x = np.asarray(poses, dtype=float)
+    x = _pose_rows(poses)
     n = len(x)
     D = np.zeros((n, 3, 3))
     D[:, 0, 0] = 1.0
@@ -140,5 +159,15 @@ def apply_global_transform(poses: ArrayLike, transform: ArrayLike) -> Array:
     """Left-multiply every pose by one SE(2) transform ``[tx, ty, phi]``: ``T (+) x_k`` for all k."""
     from .se2 import compose
 
+    x = _pose_rows(poses)
+    T = np.asarray(transform, dtype=float)
+    if T.shape != (3,):
+        raise ValueError(f"the global transform is one pose [tx, ty, phi], shape (3,); got shape {T.shape}")
+    return compose(np.broadcast_to(T, x.shape), x)
+
+
+def _pose_rows(poses: ArrayLike) -> Array:
     x = np.asarray(poses, dtype=float)
-    return compose(np.broadcast_to(np.asarray(transform, dtype=float), x.shape), x)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"poses must have shape (N, 3), got {x.shape}")
+    return x

@@ -11,6 +11,30 @@ IntArray = NDArray[np.int64]
 Array = NDArray[np.float64]
 
 
+def _rows(a, row_shape: tuple[int, ...], name: str) -> Array:
+    """A float copy of ``a`` shaped ``(K,) + row_shape``; one row without the leading axis is allowed."""
+    arr = np.array(a, dtype=float)
+    if arr.shape == row_shape:
+        arr = arr[None]
+    elif arr.size == 0:
+        arr = arr.reshape((0,) + row_shape)
+    if arr.shape[1:] != row_shape or arr.ndim != len(row_shape) + 1:
+        want = ", ".join(["K"] + [str(d) for d in row_shape])
+        raise ValueError(f"{name} must have shape ({want}), got {arr.shape}")
+    return arr
+
+
+def _indices(a, name: str) -> IntArray:
+    """Integer edge ends, shape (M,); floats with a fractional part are refused, not truncated."""
+    raw = np.asarray(a)
+    if raw.ndim > 1:
+        raise ValueError(f"edge index array {name!r} must be one-dimensional, got shape {raw.shape}")
+    idx = np.atleast_1d(raw).astype(np.int64) if raw.size else np.zeros(0, np.int64)
+    if raw.size and not np.array_equal(idx, np.atleast_1d(raw)):
+        raise ValueError(f"edge index array {name!r} must hold integer row indices")
+    return idx
+
+
 @dataclass
 class PoseGraph:
     """A 2D pose graph in array form.
@@ -43,11 +67,15 @@ class PoseGraph:
     name: str = ""
 
     def __post_init__(self) -> None:
-        self.poses = np.array(self.poses, dtype=float).reshape(-1, 3)
-        self.i = np.asarray(self.i, dtype=np.int64).reshape(-1)
-        self.j = np.asarray(self.j, dtype=np.int64).reshape(-1)
-        self.z = np.array(self.z, dtype=float).reshape(-1, 3)
-        self.info = np.array(self.info, dtype=float).reshape(-1, 3, 3)
+        # Shapes are checked, not reshaped: reshape(-1, 3) would silently turn an (N, 2) array into rows.
+        self.poses = _rows(self.poses, (3,), "poses")
+        self.i = _indices(self.i, "i")
+        self.j = _indices(self.j, "j")
+        self.z = _rows(self.z, (3,), "z")
+        self.info = _rows(self.info, (3, 3), "info")
+        for name, a in (("z", self.z), ("info", self.info)):
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"{name} contains NaN or inf (edge {int(np.argwhere(~np.isfinite(a))[0, 0])})")
         n, m = len(self.poses), len(self.i)
         if self.vertex_ids is None:
             self.vertex_ids = np.arange(n, dtype=np.int64)
@@ -64,6 +92,10 @@ class PoseGraph:
         for name, idx in (("i", self.i), ("j", self.j), ("fixed", self.fixed)):
             if idx.size and (idx.min() < 0 or idx.max() >= n):
                 raise ValueError(f"edge index array {name!r} points outside the {n} poses")
+        loops = np.flatnonzero(self.i == self.j)
+        if loops.size:
+            k = int(loops[0])
+            raise ValueError(f"edge {k} joins pose {int(self.i[k])} to itself ({loops.size} such edges)")
 
     @property
     def n_poses(self) -> int:

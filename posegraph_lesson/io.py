@@ -29,13 +29,12 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from collections import deque
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
-from . import se2
+from . import initial, se2
 from .graph import PoseGraph
 
 __all__ = ["GraphFileError", "GraphFileWarning", "read_graph", "read_poses", "write_g2o"]
@@ -43,7 +42,6 @@ __all__ = ["GraphFileError", "GraphFileWarning", "read_graph", "read_poses", "wr
 PathLike = str | os.PathLike[str]
 Array = NDArray[np.float64]
 
-_TWO_PI = 2.0 * math.pi
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
 
 # Names of the fields after each tag, used both for the field count and for error messages.
@@ -185,12 +183,6 @@ def _wrap_out_of_range(a: Array) -> Array:
         a[out] = se2.wrap(a[out])
         a[a <= -np.pi] = np.pi  # rounding can land exactly on -pi, which belongs to +pi
     return a
-
-
-def _wrap_scalar(a: float) -> float:
-    """Python-float twin of :func:`se2.wrap` (same formula), for the spanning-tree loop."""
-    w = math.pi - (math.pi - a) % _TWO_PI
-    return math.pi if w <= -math.pi else w
 
 
 # --------------------------------------------------------------------------------------------
@@ -418,44 +410,15 @@ def _spanning_tree_guess(
     """Initial poses (n, 3) composed along breadth-first spanning trees of the edges.
 
     Row 0 (the smallest id) sits at the origin; each further disconnected piece starts at the
-    origin from its smallest row. An edge walked from ``j`` to ``i`` contributes
-    ``se2.inverse(z)``. Edges are tried in file order, so the tree is reproducible.
+    origin from its smallest row. The composition is :func:`posegraph_lesson.initial.spanning_tree`
+    and :func:`~posegraph_lesson.initial.compose_along_tree` (the one place it is written); this
+    wrapper adds the file's name to the warning and to the overflow error.
     """
-    m = len(ri)
-    with np.errstate(all="ignore"):  # huge (finite) measurements must not warn; checked below
-        z_back = se2.inverse(z)
-    # Adjacency in CSR form: for each row, the (edge, direction) pairs touching it, in file order.
-    ends = np.concatenate([ri, rj])
-    order = np.argsort(ends, kind="stable")
-    start = np.concatenate([[0], np.cumsum(np.bincount(ends, minlength=n))]).tolist()
-    other = np.concatenate([rj, ri])[order].tolist()
-    edge = np.concatenate([np.arange(m), np.arange(m)])[order].tolist()
-    forward = np.concatenate([np.ones(m, bool), np.zeros(m, bool)])[order].tolist()
-    zf, zb = z.tolist(), z_back.tolist()
-
-    poses = [[0.0, 0.0, 0.0] for _ in range(n)]
-    seen = [False] * n
-    roots: list[int] = []
-    for root in range(n):
-        if seen[root]:
-            continue
-        roots.append(root)
-        seen[root] = True
-        queue = deque([root])
-        while queue:
-            a = queue.popleft()
-            x, y, th = poses[a]
-            c, s = math.cos(th), math.sin(th)
-            for k in range(start[a], start[a + 1]):
-                b = other[k]
-                if seen[b]:
-                    continue
-                seen[b] = True
-                dx, dy, dth = zf[edge[k]] if forward[k] else zb[edge[k]]
-                # se2.compose(poses[a], d), written out for scalars (a NumPy call per pose is slow).
-                poses[b] = [x + c * dx - s * dy, y + s * dx + c * dy, _wrap_scalar(th + dth)]
-                queue.append(b)
-    if len(roots) > 1:
+    # Unit information: only the edge ends and measurements matter for a tree composition.
+    skeleton = PoseGraph(np.zeros((n, 3)), ri, rj, z, np.broadcast_to(np.eye(3), (len(ri), 3, 3)), vertex_ids)
+    tree = initial.spanning_tree(skeleton, tree="bfs", root=0)
+    if tree.n_pieces > 1:
+        roots = tree.roots
         firsts = ", ".join(str(int(vertex_ids[r])) for r in roots[1:6]) + (", ..." if len(roots) > 6 else "")
         warnings.warn(
             f"{os.fspath(path)}: the file has no VERTEX lines and its edges form {len(roots)} "
@@ -464,7 +427,7 @@ def _spanning_tree_guess(
             GraphFileWarning,
             stacklevel=3,
         )
-    out = np.array(poses, dtype=float).reshape(n, 3)
+    out = initial.compose_along_tree(skeleton, tree)
     if not np.isfinite(out).all():
         raise GraphFileError(path, None, "the initial guess composed from the edges overflows (huge values)")
     return out

@@ -3,10 +3,32 @@
 A solver is made once per optimization (:func:`make_solver`) and then asked, at every iteration,
 to ``factor(H)`` and ``solve(b)``. Solvers that can reuse work across iterations (the fill-reducing
 ordering, the symbolic factorization) do so: the pattern of H never changes during a run.
+
+``H`` is symmetric positive (semi-)definite, shape (n, n). ``factor(H)`` takes it whole (both
+triangles, the default) or, with ``upper=True``, as its upper triangle with the diagonal (what a
+Cholesky or LDL^T factorization reads; :meth:`posegraph_lesson.linearize.NormalEquations.assemble_upper`
+builds it directly).
+
+Solvers
+-------
+``"qdldl"``
+    Sparse LDL^T (the QDLDL code of the OSQP project, optional package ``qdldl``) with the AMD
+    fill-reducing ordering and the elimination tree computed once, on the first ``factor``; later
+    calls with the same pattern only redo the numeric factorization. The fast path.
+``"splu"``
+    SciPy's SuperLU with the COLAMD ordering, refactored from scratch each time: the teaching
+    baseline that needs nothing beyond SciPy (MMD_AT_PLUS_A takes minutes on city10000).
+``"spsolve"``
+    ``scipy.sparse.linalg.spsolve``, exactly what the lesson's listing calls.
+``"dense"``
+    Dense Cholesky, for small graphs and the dense-vs-sparse comparison.
+``"auto"``
+    The fastest installed: ``"qdldl"`` when the package imports, else ``"splu"``.
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import Protocol
 
 import numpy as np
@@ -23,50 +45,92 @@ class SingularSystemError(ValueError):
 
 class LinearSolver(Protocol):
     name: str
+    #: True when the solver reads only the upper triangle (so callers can skip building the lower one).
+    prefers_upper: bool
 
-    def factor(self, H: sp.spmatrix) -> None: ...
+    def factor(self, H: sp.spmatrix, upper: bool = False) -> None: ...
 
     def solve(self, b: Array) -> Array: ...
 
 
+def symmetric_from_upper(U: sp.spmatrix) -> sp.csc_matrix:
+    """The full symmetric matrix ``U + U^T - diag(U)`` from its upper triangle ``U`` (n, n)."""
+    U = sp.csc_matrix(U)
+    return (U + U.T - sp.diags(U.diagonal())).tocsc()
+
+
+def _full(H: sp.spmatrix | Array, upper: bool) -> sp.csc_matrix | Array:
+    if not upper:
+        return H
+    if sp.issparse(H):
+        return symmetric_from_upper(H)
+    U = np.triu(np.asarray(H, dtype=float))
+    return U + U.T - np.diag(np.diag(U))
+
+
+def _check_square(H: sp.spmatrix | Array) -> None:
+    shape = H.shape
+    if len(shape) != 2 or shape[0] != shape[1]:
+        raise ValueError(f"H must be a square matrix, got shape {shape}")
+
+
 class SuperLUSolver:
-    """SciPy's SuperLU (``splu``) with the COLAMD ordering: the teaching baseline (MMD_AT_PLUS_A takes minutes on city10000)."""
+    """SciPy's SuperLU (``splu``) with the COLAMD ordering, refactored from scratch each call: the baseline.
+
+    COLAMD, not SuperLU's default MMD_AT_PLUS_A, which takes minutes on city10000.
+    """
 
     name = "splu"
+    prefers_upper = False
 
-    def factor(self, H: sp.spmatrix) -> None:
+    def factor(self, H: sp.spmatrix, upper: bool = False) -> None:
+        _check_square(H)
         try:
-            self._lu = spla.splu(sp.csc_matrix(H), permc_spec="COLAMD")
+            self._lu = spla.splu(sp.csc_matrix(_full(H, upper)), permc_spec="COLAMD")
         except RuntimeError as exc:  # "Factor is exactly singular"
             raise SingularSystemError(f"sparse LU failed: {exc}") from None
 
     def solve(self, b: Array) -> Array:
         return self._lu.solve(np.asarray(b, dtype=float))
 
+    def factor_nnz(self) -> int:
+        """Nonzeros of the factors L and U (the fill)."""
+        return int(self._lu.L.nnz + self._lu.U.nnz)
+
 
 class SpsolveSolver:
     """``scipy.sparse.linalg.spsolve``, exactly what the lesson's listing calls."""
 
     name = "spsolve"
+    prefers_upper = False
 
-    def factor(self, H: sp.spmatrix) -> None:
-        self._H = sp.csc_matrix(H)
+    def factor(self, H: sp.spmatrix, upper: bool = False) -> None:
+        _check_square(H)
+        self._H = sp.csc_matrix(_full(H, upper))
 
     def solve(self, b: Array) -> Array:
-        return spla.spsolve(self._H, np.asarray(b, dtype=float))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", spla.MatrixRankWarning)  # reported below instead
+            x = spla.spsolve(self._H, np.asarray(b, dtype=float))
+        if not np.all(np.isfinite(x)):
+            raise SingularSystemError("spsolve: H is singular")
+        return x
 
 
 class DenseCholeskySolver:
     """Dense Cholesky (``scipy.linalg.cho_factor``): for small graphs and for the dense-vs-sparse plot."""
 
     name = "dense"
+    prefers_upper = False
 
-    def factor(self, H: sp.spmatrix) -> None:
+    def factor(self, H: sp.spmatrix, upper: bool = False) -> None:
         import scipy.linalg as sla
 
-        Hd = H.toarray() if sp.issparse(H) else np.asarray(H)
+        _check_square(H)
+        Hd = H.toarray() if sp.issparse(H) else np.asarray(H, dtype=float)
         try:
-            self._c = sla.cho_factor(Hd)
+            # cho_factor reads one triangle only: the upper one (lower=False).
+            self._c = sla.cho_factor(Hd, lower=False)
         except np.linalg.LinAlgError as exc:
             raise SingularSystemError(f"dense Cholesky failed: {exc}") from None
 
@@ -76,18 +140,130 @@ class DenseCholeskySolver:
         return sla.cho_solve(self._c, np.asarray(b, dtype=float))
 
 
+def _import_qdldl():
+    try:
+        import qdldl
+    except ImportError:
+        return None
+    return qdldl
+
+
+class QDLDLSolver:
+    """Sparse LDL^T with an AMD ordering and symbolic analysis computed once (package ``qdldl``).
+
+    The first :meth:`factor` runs AMD, the elimination tree and the numeric factorization; each
+    later call whose H has the same sparsity pattern (same ``indptr`` and ``indices`` of the upper
+    triangle) only refactors the numbers (``qdldl.Solver.update``), which is what Gauss-Newton and
+    Levenberg-Marquardt need: H and ``H + lambda D`` keep one pattern for a whole run. A new pattern
+    starts over.
+
+    ``qdldl`` does not report a zero pivot on ``update``; every :meth:`solve` therefore checks the
+    residual ``||H x - b||`` and raises :class:`SingularSystemError` when the factorization was bad.
+    """
+
+    name = "qdldl"
+    prefers_upper = True
+    #: Residual check: ``||H x - b||_inf <= tol * (max|H| ||x||_inf + ||b||_inf)``; loose, it only catches garbage.
+    residual_tol = 1e-6
+
+    def __init__(self) -> None:
+        self._qdldl = _import_qdldl()
+        if self._qdldl is None:
+            raise ImportError(
+                "linear solver 'qdldl' needs the qdldl package (pip install qdldl); "
+                "linear_solver='splu' works with SciPy alone"
+            )
+        self._solver = None
+        self._indptr: NDArray[np.int32] | None = None
+        self._indices: NDArray[np.int32] | None = None
+        self.symbolic_analyses = 0  # how many times the ordering and elimination tree were computed
+        self.numeric_factorizations = 0
+
+    def _same_pattern(self, U: sp.csc_matrix) -> bool:
+        if self._indptr is None:
+            return False
+        if U.indptr is self._indptr and U.indices is self._indices:
+            return True
+        return (
+            U.indptr.shape == self._indptr.shape
+            and U.indices.shape == self._indices.shape
+            and np.array_equal(U.indptr, self._indptr)
+            and np.array_equal(U.indices, self._indices)
+        )
+
+    def factor(self, H: sp.spmatrix, upper: bool = False) -> None:
+        _check_square(H)
+        if upper:
+            U = H if sp.isspmatrix_csc(H) and H.has_sorted_indices else sp.csc_matrix(H)
+            if not U.has_sorted_indices:
+                U = U.sorted_indices()
+        else:
+            U = sp.triu(sp.csc_matrix(H), format="csc")
+            U.sort_indices()
+        if U.shape[0] == 0:
+            raise SingularSystemError("H is empty (no free poses)")
+        self._U = U
+        self._scale = float(np.abs(U.data).max()) if U.nnz else 0.0
+        if self._same_pattern(U):
+            self._solver.update(U, upper=True)
+        else:
+            self._new_factorization(U)
+        self.numeric_factorizations += 1
+
+    def _new_factorization(self, U: sp.csc_matrix) -> None:
+        try:
+            self._solver = self._qdldl.Solver(U, upper=True)
+        except (RuntimeError, ValueError) as exc:  # zero pivot: "not quasi-definite"
+            self._solver, self._indptr, self._indices = None, None, None
+            raise SingularSystemError(f"sparse LDL^T failed: {exc}") from None
+        self._indptr, self._indices = U.indptr, U.indices
+        self.symbolic_analyses += 1
+
+    def _residual_ok(self, x: Array, b: Array) -> bool:
+        U = self._U
+        Hx = U @ x + U.T @ x - U.diagonal() * x
+        bound = self.residual_tol * (self._scale * np.abs(x).max(initial=0.0) + np.abs(b).max(initial=0.0))
+        return bool(np.all(np.isfinite(x)) and np.abs(Hx - b).max(initial=0.0) <= bound)
+
+    def solve(self, b: Array) -> Array:
+        b = np.ascontiguousarray(b, dtype=float)
+        x = self._solver.solve(b)
+        if not self._residual_ok(x, b):
+            # update() keeps going past a zero pivot; a fresh factorization reports it (or fixes a bad update).
+            self._new_factorization(self._U)
+            x = self._solver.solve(b)
+            if not self._residual_ok(x, b):
+                raise SingularSystemError("sparse LDL^T gave a solution with a large residual (H singular?)")
+        return x
+
+    def factor_nnz(self) -> int:
+        """Nonzeros of the strictly lower factor L (the fill; D is the diagonal)."""
+        L, _, _ = self._solver.factors()
+        return int(L.nnz)
+
+
 SOLVERS: dict[str, type] = {
+    "qdldl": QDLDLSolver,
     "splu": SuperLUSolver,
     "spsolve": SpsolveSolver,
     "dense": DenseCholeskySolver,
 }
 
 
+def available_solvers() -> list[str]:
+    """Names of the solvers that work in this environment (``"qdldl"`` only when its package imports)."""
+    return [name for name in SOLVERS if name != "qdldl" or _import_qdldl() is not None]
+
+
+def resolve_name(name: str = "auto") -> str:
+    """The solver ``name`` stands for: ``"auto"`` becomes ``"qdldl"`` if installed, else ``"splu"``."""
+    if name == "auto":
+        return "qdldl" if _import_qdldl() is not None else "splu"
+    if name not in SOLVERS:
+        raise ValueError(f"unknown linear solver {name!r}; choose from {sorted(SOLVERS)} or 'auto'")
+    return name
+
+
 def make_solver(name: str = "auto") -> LinearSolver:
     """A fresh linear solver by name: ``"auto"`` (the fastest installed) or one of :data:`SOLVERS`."""
-    if name == "auto":
-        name = "splu"
-    try:
-        return SOLVERS[name]()
-    except KeyError:
-        raise ValueError(f"unknown linear solver {name!r}; choose from {sorted(SOLVERS)} or 'auto'") from None
+    return SOLVERS[resolve_name(name)]()

@@ -196,8 +196,11 @@ class NormalEquations:
 
     The graph's structure (which poses each edge joins, which poses are anchored, which carry a
     prior) fixes where H has nonzeros; only the values change between iterations. The constructor
-    builds the CSC pattern of H and, for every entry of every edge block, the position it adds
-    into; :meth:`assemble` then fills H with one ``np.bincount`` and no Python loop over edges.
+    builds the CSC pattern of H (full and upper triangle; the diagonal is always stored) and, for
+    each of the 36 entries of every edge's 6x6 block ``J^T Omega J`` (``J = [A B]``, shape 3x6), the
+    slot of H's data array it adds into. :meth:`assemble` then fills H with one ``np.bincount`` and
+    no Python loop over edges; entries that belong to an anchored pose (or, for the upper triangle,
+    to the lower one) go to a spare slot past the end that is cut off.
 
     Parameters
     ----------
@@ -212,7 +215,9 @@ class NormalEquations:
     n : int
         Size of the state vector (3 * free poses).
     pattern : csc_matrix, shape (n, n)
-        The sparsity pattern of H (values are ones).
+        The sparsity pattern of H (values are ones), both triangles.
+    upper_pattern : csc_matrix, shape (n, n)
+        The pattern of the upper triangle with the diagonal (what a Cholesky/LDL^T factorization reads).
     """
 
     def __init__(
@@ -230,84 +235,180 @@ class NormalEquations:
         idx = variable_index(graph.n_poses, self.fixed)
         self.var = idx
         self.n = n = 3 * int((idx >= 0).sum())
+        self._build_pattern(graph, idx)
+        # g entries: per edge 3 rows for i and 3 for j, (M, 6); anchored rows go to a spare slot n.
+        vij = np.stack([idx[graph.i], idx[graph.j]], axis=1)[:, :, None]  # (M, 2, 1)
+        self._g_rows = np.where(vij >= 0, vij + np.arange(3), n).reshape(-1)
+        self._cache: tuple[Array, Array] | None = None  # (poses, residuals) of the last cost() call
+
+    def _build_pattern(self, graph: PoseGraph, idx: NDArray[np.int64]) -> None:
+        """CSC patterns of H (full and upper) and the slot of every edge/prior entry, from the pose graph.
+
+        H is made of dense 3x3 blocks, one per pair of free poses joined by an edge (and one on the
+        diagonal per free pose), so the pattern is found at the pose level (one sort of ~4M block
+        keys, not 36M entry keys) and expanded: block column Q with ``nb`` blocks gives scalar columns
+        ``3Q + b`` with ``3 nb`` rows each; in the upper triangle, ``3 (nb_up - 1)`` rows from the blocks
+        above the diagonal plus ``b + 1`` from the diagonal block.
+        """
+        nf = self.n // 3
         a3 = np.arange(3)
+        pose = np.where(idx >= 0, idx // 3, -1)  # free rank of each pose, -1 if anchored
+        pi, pj = pose[graph.i], pose[graph.j]
+        # The 4 blocks of each edge, (s_r, s_c) in {i, j}^2: block row P and block column Q, (M, 2, 2).
+        P = np.stack([np.stack([pi, pi], 1), np.stack([pj, pj], 1)], 1)
+        Q = np.stack([np.stack([pi, pj], 1), np.stack([pi, pj], 1)], 1)
+        ok = (P >= 0) & (Q >= 0)
+        prior_pose = np.array([pose[pr.pose] for pr in self.priors], dtype=np.int64)
+        self._prior_rows = [int(idx[pr.pose]) for pr in self.priors]
+        diag = np.arange(nf, dtype=np.int64)
+        bkeys = np.where(ok, Q.astype(np.int64) * nf + P, -1).reshape(-1)
+        ub, binv = np.unique(np.concatenate([bkeys, diag * (nf + 1)]), return_inverse=True)
+        binv = binv.reshape(-1)[: bkeys.size]
+        if bkeys.size and not ok.all():  # key -1 (blocks of anchored poses) sorts first: drop it
+            ub, binv = ub[1:], binv - 1
+        bP, bQ = (ub % nf, ub // nf) if nf else (ub, ub)
+        nb = np.bincount(bQ, minlength=nf)  # blocks per block column
+        bstart = np.concatenate([[0], np.cumsum(nb)])[:-1]
+        rank = np.arange(len(ub)) - bstart[bQ]  # position of each block within its column
 
-        # H entries: per edge the blocks (i,i), (i,j), (j,i), (j,j), each 3x3 -> (M, 4, 3, 3).
-        vi, vj = idx[graph.i], idx[graph.j]
-        bp = np.stack([vi, vi, vj, vj], axis=1)  # block row owner, (M, 4)
-        bq = np.stack([vi, vj, vi, vj], axis=1)  # block column owner
-        shape = (graph.n_edges, 4, 3, 3)
-        rows = np.broadcast_to(bp[:, :, None, None] + a3[None, None, :, None], shape).ravel()
-        cols = np.broadcast_to(bq[:, :, None, None] + a3[None, None, None, :], shape).ravel()
-        ok = np.broadcast_to(((bp >= 0) & (bq >= 0))[:, :, None, None], shape).ravel()
-        # Priors add a 3x3 block on their pose's diagonal.
-        prow, pcol = [], []
-        for pr in self.priors:
-            v = idx[pr.pose]
-            if v >= 0:
-                prow.append(np.repeat(v + a3, 3))
-                pcol.append(np.tile(v + a3, 3))
-        self._edge_sel = np.flatnonzero(ok)
-        keys = cols[self._edge_sel] * n + rows[self._edge_sel]  # column-major: CSC order
-        if prow:
-            keys = np.concatenate([keys, np.concatenate(pcol) * n + np.concatenate(prow)])
-        ukeys, self._slot = np.unique(keys, return_inverse=True)
-        self._nnz = len(ukeys)
-        indices = (ukeys % n).astype(np.int32) if n else np.zeros(0, np.int32)
-        colcount = np.bincount(ukeys // n, minlength=n) if n else np.zeros(0, np.int64)
-        self._indptr = np.concatenate([[0], np.cumsum(colcount)]).astype(np.int32)
-        self._indices = indices
-        self.pattern = sp.csc_matrix((np.ones(self._nnz), indices, self._indptr), shape=(n, n))
+        # Per block k: entry (3P + a, 3Q + b) sits at fbase[k] + a + fstride[k] b in the full data.
+        K = len(ub)
+        fbase = 9 * bstart[bQ] + 3 * rank
+        fstride = 3 * nb[bQ]
+        nnz = 9 * K
+        a_, b_ = a3[None, :, None], a3[None, None, :]
+        fpos = (fbase[:, None, None] + a_ + fstride[:, None, None] * b_).reshape(-1)  # (K*9,), (a, b) order
+        indices = np.empty(nnz, np.int32)
+        indices[fpos] = np.broadcast_to(3 * bP[:, None, None] + a_, (K, 3, 3)).reshape(-1)
+        self._nnz, self._indices = nnz, indices
+        self._indptr = np.concatenate([[0], np.cumsum(np.repeat(3 * nb, 3))]).astype(np.int32)
+        self.pattern = sp.csc_matrix((np.ones(nnz), indices, self._indptr), shape=(self.n, self.n))
 
-        # g entries: per edge 3 rows for i and 3 for j -> (M, 2, 3).
-        vij = np.stack([vi, vj], axis=1)
-        grow = vij[:, :, None] + a3
-        gok = np.broadcast_to((vij >= 0)[:, :, None], grow.shape)
-        self._g_sel = np.flatnonzero(gok.ravel())
-        self._g_rows = grow.ravel()[self._g_sel]
+        # Upper pattern. In block column Q the off = nbu - 1 blocks above the diagonal come first (rows
+        # sorted), then the diagonal block's rows a <= b: column 3Q + b starts at
+        # ubase[Q] + 3 off b + b (b + 1) / 2, and entry (3P + a, 3Q + b) sits at
+        # ustart[k] + a + 3 off b + b (b + 1) / 2 with ustart = column start + 3 rank (P < Q) or + 3 off (P = Q).
+        nbu = np.bincount(bQ[bP <= bQ], minlength=nf)
+        off = nbu - 1
+        col0 = np.concatenate([[0], np.cumsum(9 * off + 6)])[:-1]
+        kind = np.sign(bQ - bP)  # 1 above the diagonal, 0 on it, -1 below
+        ustart = col0[bQ] + np.where(kind > 0, 3 * rank, 3 * off[bQ])
+        ustride = 3 * off[bQ]
+        tri = b_ * (b_ + 1) // 2
+        upos = ustart[:, None, None] + a_ + ustride[:, None, None] * b_ + tri  # (K, 3, 3)
+        uok = (kind[:, None, None] > 0) | ((kind[:, None, None] == 0) & (a_ <= b_))
+        nnz_up = int((9 * off + 6).sum())
+        up_indices = np.empty(nnz_up, np.int32)
+        up_indices[upos[uok]] = np.broadcast_to(3 * bP[:, None, None] + a_, (K, 3, 3))[uok]
+        self._nnz_up, self._up_indices = nnz_up, up_indices
+        up_counts = np.stack([3 * off + 1, 3 * off + 2, 3 * off + 3], 1).reshape(-1)
+        self._up_indptr = np.concatenate([[0], np.cumsum(up_counts)]).astype(np.int32)
+        self.upper_pattern = sp.csc_matrix((np.ones(nnz_up), up_indices, self._up_indptr), shape=(self.n, self.n))
+
+        # Where each full entry reads its value in the upper data: itself above the diagonal, (min, max)
+        # on a diagonal block, the transposed entry of the mirror block (Q, P) below.
+        mirror = np.searchsorted(ub, np.maximum(bP, bQ) * nf + np.minimum(bP, bQ)) if nf else ub
+        src = np.where(uok, upos, 0)
+        lo = np.broadcast_to(kind[:, None, None] < 0, (K, 3, 3))
+        src = np.where(lo, np.swapaxes(upos[mirror], 1, 2), src)  # entry (a, b) of k = entry (b, a) of its mirror
+        dg = np.broadcast_to((kind == 0)[:, None, None], (K, 3, 3)) & ~uok
+        src = np.where(dg, np.swapaxes(upos, 1, 2), src)  # a > b on a diagonal block: entry (b, a)
+        self._full_from_up = np.empty(nnz, np.int64)
+        self._full_from_up[fpos] = src.reshape(-1)
+        #: Positions of the diagonal in the data arrays of :meth:`assemble` / :meth:`assemble_upper` output.
+        kd = np.searchsorted(ub, diag * (nf + 1))
+        self.diagonal_slots = (fbase[kd][:, None] + a3 + fstride[kd][:, None] * a3).reshape(-1)
+        self.upper_diagonal_slots = self._up_indptr[1:].astype(np.int64) - 1  # last entry of each upper column
+
+        # Slots of the 36 entries of every edge's 6x6 block (row-major: (s_r, a, s_c, b)), (M*36,);
+        # entries of anchored poses, and for the upper triangle the lower ones, go to the spare slot.
+        M = graph.n_edges
+        okb = ok.reshape(M, 2, 1, 2, 1)
+        kb = np.where(ok.reshape(-1), binv, 0).reshape(M, 2, 1, 2, 1)
+        ea, eb = a3[None, None, :, None, None], a3[None, None, None, None, :]
+        fslot = np.where(okb, fbase[kb] + ea + fstride[kb] * eb, nnz)
+        ue = ustart[kb] + ea + ustride[kb] * eb + eb * (eb + 1) // 2
+        uok_e = okb & ((kind[kb] > 0) | ((kind[kb] == 0) & (ea <= eb)))
+        uslot = np.where(uok_e, ue, nnz_up)
+        # Priors: a 3x3 block on their pose's diagonal (9 values each, row-major (a, b)).
+        pk = np.searchsorted(ub, prior_pose[prior_pose >= 0] * (nf + 1))
+        pf = [(fbase[k] + a_ + fstride[k] * b_).reshape(-1) for k in pk]
+        pu = [np.where(uok[k], upos[k], nnz_up).reshape(-1) for k in pk]
+        self._slot = np.concatenate([fslot.reshape(-1)] + pf).astype(np.int64)
+        self._up_slot = np.concatenate([uslot.reshape(-1)] + pu).astype(np.int64)
 
     def linearize(self, poses: ArrayLike) -> tuple[Array, Array, Array]:
         """Residuals e (M, 3) and Jacobian blocks A, B (M, 3, 3) at ``poses`` (N, 3)."""
         x = np.asarray(poses, dtype=float)
         xi, xj, z = x[self.graph.i], x[self.graph.j], self.graph.z
-        e = self._fun(xi, xj, z)
+        c = self._cache
+        if c is not None and c[0].shape == x.shape and np.array_equal(c[0], x):
+            e = c[1]  # residuals already computed by cost() at these very poses
+            self._cache = None  # used once: the caller owns e now
+        else:
+            e = self._fun(xi, xj, z)
         A, B = self._jac(xi, xj, z)
         return e, A, B
 
-    def assemble(self, poses: ArrayLike) -> tuple[sp.csc_matrix, Array, float]:
-        """H (csc, full symmetric), g (n,) and the cost F (priors included) at ``poses`` (N, 3)."""
+    def _values(self, poses: ArrayLike) -> tuple[Array, Array, float]:
+        """Per-entry values (36 M + 9 P,) of H in slot order, g (n,) and F, priors included."""
         x = np.asarray(poses, dtype=float)
         e, A, B = self.linearize(x)
         Om = self.graph.info
-        AtO = np.einsum("mki,mkl->mil", A, Om)  # A^T Omega, (M, 3, 3)
-        BtO = np.einsum("mki,mkl->mil", B, Om)
-        Hii, Hij, Hjj = AtO @ A, AtO @ B, BtO @ B
-        blocks = np.stack([Hii, Hij, np.swapaxes(Hij, 1, 2), Hjj], axis=1)  # (M, 4, 3, 3)
-        vals = blocks.reshape(-1)[self._edge_sel]
-        gvals = np.stack([np.einsum("mij,mj->mi", AtO, e), np.einsum("mij,mj->mi", BtO, e)], axis=1)
-        F = float(np.einsum("mi,mij,mj->", e, Om, e))
-        g = np.bincount(self._g_rows, weights=gvals.reshape(-1)[self._g_sel], minlength=self.n)
+        J = np.concatenate([A, B], axis=2)  # (M, 3, 6)
+        JtO = np.swapaxes(J, 1, 2) @ Om  # J^T Omega, (M, 6, 3)
+        blocks = JtO @ J  # J^T Omega J = [[Hii, Hij], [Hji, Hjj]], (M, 6, 6)
+        Oe = np.einsum("mij,mj->mi", Om, e)
+        F = float(np.einsum("mi,mi->", e, Oe))
+        gvals = np.einsum("mki,mk->mi", J, Oe)  # J^T Omega e, (M, 6)
+        g = np.bincount(self._g_rows, weights=gvals.reshape(-1), minlength=self.n + 1)[: self.n]
+        vals = blocks.reshape(-1)
         if self.priors:
-            pvals, extra = [], 0.0
-            for pr in self.priors:
+            pvals = []
+            for pr, v in zip(self.priors, self._prior_rows, strict=True):
                 r = pr.residual(x)
-                extra += float(r @ pr.info @ r)
-                v = self.var[pr.pose]
+                F += float(r @ pr.info @ r)
                 if v >= 0:
-                    pvals.append(pr.info.reshape(-1))
+                    pvals.append(np.asarray(pr.info, dtype=float).reshape(-1))
                     g[v : v + 3] += pr.info @ r
-            F += extra
             if pvals:
-                vals = np.concatenate([vals, np.concatenate(pvals)])
-        data = np.bincount(self._slot, weights=vals, minlength=self._nnz)
+                vals = np.concatenate([vals] + pvals)
+        return vals, g, F
+
+    def assemble(self, poses: ArrayLike) -> tuple[sp.csc_matrix, Array, float]:
+        """H (csc, full symmetric), g (n,) and the cost F (priors included) at ``poses`` (N, 3)."""
+        vals, g, F = self._values(poses)
+        data = np.bincount(self._slot, weights=vals, minlength=self._nnz + 1)[: self._nnz]
         H = sp.csc_matrix((data, self._indices, self._indptr), shape=(self.n, self.n))
         return H, g, F
+
+    def assemble_upper(self, poses: ArrayLike) -> tuple[sp.csc_matrix, Array, float]:
+        """Like :meth:`assemble`, but H as its upper triangle with the diagonal (csc, pattern :attr:`upper_pattern`).
+
+        Half the scatter work of the full H; what :class:`posegraph_lesson.linalg.QDLDLSolver` reads.
+        """
+        vals, g, F = self._values(poses)
+        data = np.bincount(self._up_slot, weights=vals, minlength=self._nnz_up + 1)[: self._nnz_up]
+        U = sp.csc_matrix((data, self._up_indices, self._up_indptr), shape=(self.n, self.n))
+        return U, g, F
+
+    def full_from_upper(self, U: sp.csc_matrix) -> sp.csc_matrix:
+        """The full symmetric H from :meth:`assemble_upper`'s U (one gather, same pattern as :attr:`pattern`)."""
+        data = np.asarray(U.data)[self._full_from_up]
+        return sp.csc_matrix((data, self._indices, self._indptr), shape=(self.n, self.n))
 
     def cost(self, poses: ArrayLike) -> float:
         """F at ``poses`` with the priors, without assembling H."""
         x = np.asarray(poses, dtype=float)
         e = self._fun(x[self.graph.i], x[self.graph.j], self.graph.z)
+        self._cache = (x.copy(), e)  # LM assembles at this point next if the step is kept
         return float(np.einsum("mi,mij,mj->", e, self.graph.info, e)) + prior_cost(self.priors, x)
+
+
+def _indptr(col_of_entry: NDArray[np.int64], n: int) -> NDArray[np.int32]:
+    """CSC column pointer (n + 1,) from the (sorted) column of each stored entry."""
+    counts = np.bincount(col_of_entry, minlength=n) if n else np.zeros(0, np.int64)
+    return np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
 
 
 def normal_equations(

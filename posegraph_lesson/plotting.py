@@ -6,7 +6,7 @@ notebook cell stays short. Figures have a white face colour so they stay readabl
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -136,6 +136,9 @@ def plot_sparsity(H: sp.spmatrix | ArrayLike, ax: Axes | None = None, *, title: 
     ax.spy(M, markersize=markersize, color="black")
     n = M.shape[0]
     ax.set_title(title or f"{n} x {n}, {M.nnz} nonzeros ({100.0 * M.nnz / max(n * n, 1):.2f}%)", fontsize=9)
+    ax.set_xlabel("column (state index)")
+    ax.set_ylabel("row (state index)")
+    ax.xaxis.set_label_position("top")
     ax.grid(False)
     return ax
 
@@ -155,6 +158,109 @@ def plot_convergence(results: Sequence, labels: Sequence[str] | None = None, ax:
     if title:
         ax.set_title(title)
     ax.legend()
+    return ax
+
+
+def plot_curves(x: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | None = None, *, xlabel: str,
+                ylabel: str, title: str | None = None, logx: bool = False, logy: bool = False,
+                styles: Mapping[str, str] | None = None) -> Axes:
+    """Several curves ``y(x)`` on shared axes, one legend entry each.
+
+    Parameters
+    ----------
+    x : array_like, shape (K,)
+    curves : mapping label -> array_like, shape (K,)
+        NaN entries are left out of the line (e.g. sizes a method was not run at).
+    xlabel, ylabel : str
+        Axis labels (required: every course figure is labelled).
+    logx, logy : bool
+        Logarithmic axes.
+    styles : mapping label -> matplotlib format string, optional
+        E.g. ``{"dense": "s-"}``; default ``"o-"`` with small markers.
+    """
+    ax = _axes(ax)
+    xs = np.asarray(x, dtype=float)
+    for label, y in curves.items():
+        fmt = (styles or {}).get(label, "o-")
+        ax.plot(xs, np.asarray(y, dtype=float), fmt, ms=3, lw=1.2, label=label)
+    if logx:
+        ax.set_xscale("log")
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.legend(loc="best")
+    return ax
+
+
+def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | None = None, *,
+                 xlabel: str = "number of poses N", ylabel: str, title: str | None = None,
+                 reference_slopes: Sequence[float] = (1.0, 2.0), anchor: str | None = None) -> Axes:
+    """Log-log plot of quantities against problem size, with dashed reference slopes ``x^p``.
+
+    Each reference line ``c x^p`` passes through the first finite point of one curve (``anchor``,
+    default the first), so a curve parallel to it grows like ``x^p``.
+
+    Parameters
+    ----------
+    sizes : array_like, shape (K,)
+        Problem sizes (positive).
+    curves : mapping label -> array_like, shape (K,)
+        Positive values; NaN where not measured.
+    reference_slopes : sequence of float
+        Exponents ``p`` of the dashed guide lines (empty for none).
+    anchor : str, optional
+        Label of the curve the guide lines pass through.
+    """
+    ax = plot_curves(sizes, curves, ax, xlabel=xlabel, ylabel=ylabel, title=title, logx=True, logy=True)
+    n = np.asarray(sizes, dtype=float)
+    if reference_slopes and curves:
+        if anchor is not None and anchor not in curves:
+            raise ValueError(f"anchor {anchor!r} is not one of the curves {list(curves)}")
+        base = np.asarray(curves[anchor] if anchor is not None else next(iter(curves.values())), dtype=float)
+        ok = np.flatnonzero(np.isfinite(base) & (base > 0))
+        if ok.size:
+            n0, y0 = n[ok[0]], base[ok[0]]
+            for p in reference_slopes:
+                ax.plot(n, y0 * (n / n0) ** p, "--", color="0.6", lw=0.8, label=f"slope {p:g}")
+            ax.legend(loc="best")
+    return ax
+
+
+def plot_pose_frames(poses: ArrayLike, ax: Axes | None = None, *, labels: Sequence[str] | None = None,
+                     length: float = 0.5, title: str | None = None) -> Axes:
+    """Draw poses (K, 3) as small coordinate frames: the body x axis (heading) and the body y axis.
+
+    Parameters
+    ----------
+    poses : array_like, shape (K, 3) or (3,)
+        ``[x, y, theta]`` in the world frame.
+    labels : sequence of str, optional
+        A text label next to each pose's origin (e.g. ``"x_i"``).
+    length : float
+        Length of the drawn axes, in metres.
+    """
+    x = np.asarray(poses, dtype=float).reshape(-1, 3)
+    ax = _axes(ax)
+    c, s = np.cos(x[:, 2]), np.sin(x[:, 2])
+    ax.quiver(x[:, 0], x[:, 1], length * c, length * s, color=COLORS["loop"], angles="xy", scale_units="xy",
+              scale=1.0, width=0.006, label="body x axis (heading)")
+    ax.quiver(x[:, 0], x[:, 1], -length * s, length * c, color=COLORS["truth"], angles="xy", scale_units="xy",
+              scale=1.0, width=0.006, label="body y axis")
+    ax.plot(x[:, 0], x[:, 1], "ko", ms=3)
+    for k, lab in enumerate(labels or []):
+        ax.annotate(lab, (x[k, 0], x[k, 1]), textcoords="offset points", xytext=(-14, -12))
+    pad = 1.5 * length
+    ax.set_xlim(x[:, 0].min() - pad, x[:, 0].max() + pad)
+    ax.set_ylim(x[:, 1].min() - pad, x[:, 1].max() + pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    if title:
+        ax.set_title(title)
+    ax.legend(loc="best")
     return ax
 
 
@@ -194,4 +300,6 @@ def plot_covariance_ellipses(poses: ArrayLike, covariances: ArrayLike, ax: Axes 
         pts = covariance_ellipse(x[k, :2], C[k, :2, :2], confidence)
         ax.plot(pts[:, 0], pts[:, 1], "-", color=color, lw=0.8, label=label if n == 0 else None)
     ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
     return ax

@@ -34,10 +34,16 @@ def wrap(angle: ArrayLike) -> Array:
 
     Returns
     -------
-    ndarray, same shape
+    ndarray, same shape (a NumPy scalar for a scalar input)
+        Angles already in ``(-pi, pi]`` are returned unchanged, bit for bit.
     """
     a = np.asarray(angle, dtype=float)
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    w = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    # np.mod rounds up to exactly 2 pi for angles a few ulp above pi (or an odd multiple of pi),
+    # which would give -pi, outside the range: fold that back to pi. In-range angles are kept
+    # exactly (the formula alone is not idempotent in floating point).
+    w = np.where(w <= -np.pi, w + 2.0 * np.pi, w)
+    return np.where((a > -np.pi) & (a <= np.pi), a, w)[()]
 
 
 def rot(theta: ArrayLike) -> Array:
@@ -54,6 +60,15 @@ def _as_poses(x: ArrayLike) -> Array:
     return a
 
 
+def _edge_shape(*poses: Array) -> tuple[int, ...]:
+    """Common leading shape of pose stacks ((3,) or (M, 3) each), or a ValueError naming the shapes."""
+    try:
+        return np.broadcast_shapes(*(p.shape for p in poses))[:-1]
+    except ValueError:
+        shapes = ", ".join(str(p.shape) for p in poses)
+        raise ValueError(f"pose arrays of shapes {shapes} do not match: give (3,) or (M, 3) with one M") from None
+
+
 def to_matrix(x: ArrayLike) -> Array:
     """Homogeneous 3x3 matrices ``[[R, t], [0, 1]]`` of poses ``(..., 3)``."""
     p = _as_poses(x)
@@ -67,6 +82,8 @@ def to_matrix(x: ArrayLike) -> Array:
 def from_matrix(T: ArrayLike) -> Array:
     """Poses ``(..., 3)`` from homogeneous matrices ``(..., 3, 3)``."""
     m = np.asarray(T, dtype=float)
+    if m.shape[-2:] != (3, 3):
+        raise ValueError(f"a homogeneous SE(2) matrix is 3x3; got an array of shape {m.shape}")
     theta = np.arctan2(m[..., 1, 0], m[..., 0, 0])
     return np.concatenate([m[..., :2, 2], wrap(theta)[..., None]], axis=-1)
 
@@ -74,6 +91,7 @@ def from_matrix(T: ArrayLike) -> Array:
 def compose(a: ArrayLike, b: ArrayLike) -> Array:
     """Pose composition ``a (+) b = [t_a + R(theta_a) t_b ; wrap(theta_a + theta_b)]``."""
     pa, pb = _as_poses(a), _as_poses(b)
+    _edge_shape(pa, pb)
     t = pa[..., :2] + np.einsum("...ij,...j->...i", rot(pa[..., 2]), pb[..., :2])
     return np.concatenate([t, wrap(pa[..., 2] + pb[..., 2])[..., None]], axis=-1)
 
@@ -99,6 +117,7 @@ def relative_pose(xi: ArrayLike, xj: ArrayLike) -> Array:
         ``[R(theta_i)^T (t_j - t_i) ; wrap(theta_j - theta_i)]``.
     """
     pi_, pj = _as_poses(xi), _as_poses(xj)
+    _edge_shape(pi_, pj)
     Rt = np.swapaxes(rot(pi_[..., 2]), -1, -2)
     t = np.einsum("...ij,...j->...i", Rt, pj[..., :2] - pi_[..., :2])
     return np.concatenate([t, wrap(pj[..., 2] - pi_[..., 2])[..., None]], axis=-1)
@@ -120,6 +139,7 @@ def between_error(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> Array:
         ``[R(dtheta)^T (R(theta_i)^T (t_j - t_i) - [dx, dy]) ; wrap(theta_j - theta_i - dtheta)]``.
     """
     pi_, pj, pz = _as_poses(xi), _as_poses(xj), _as_poses(z)
+    _edge_shape(pi_, pj, pz)
     zhat = relative_pose(pi_, pj)
     Rzt = np.swapaxes(rot(pz[..., 2]), -1, -2)
     et = np.einsum("...ij,...j->...i", Rzt, zhat[..., :2] - pz[..., :2])
@@ -143,7 +163,7 @@ def between_jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array
     A, B : ndarray, shape (3, 3) or (M, 3, 3)
     """
     pi_, pj, pz = _as_poses(xi), _as_poses(xj), _as_poses(z)
-    shape = np.broadcast_shapes(pi_.shape, pj.shape, pz.shape)[:-1]
+    shape = _edge_shape(pi_, pj, pz)
     Rzt = np.swapaxes(rot(pz[..., 2]), -1, -2)
     Rit = np.swapaxes(rot(pi_[..., 2]), -1, -2)
     M = Rzt @ Rit

@@ -140,9 +140,9 @@ def _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, 
     return x, fixed, ne, linalg.make_solver(linear_solver)
 
 
-def _solve(solver: linalg.LinearSolver, H, g: Array, what: str) -> Array:
+def _solve(solver: linalg.LinearSolver, H, g: Array, what: str, upper: bool = False) -> Array:
     try:
-        solver.factor(H)
+        solver.factor(H, upper=upper)
         dx = -solver.solve(g)
     except linalg.SingularSystemError as exc:
         raise ValueError(f"{what} is singular ({exc}); check the gauge fix and that every pose has an edge") from None
@@ -200,16 +200,19 @@ def gauss_newton(
     t0 = time.perf_counter()
     x, fixed, ne, solver = _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, True)
     F0 = cost(graph, x, error=error)
-    H, g, F = ne.assemble(x)
+    upper = bool(getattr(solver, "prefers_upper", False))
+    assemble = ne.assemble_upper if upper else ne.assemble
+    H, g, F = assemble(x)
     history: list[IterationRecord] = []
     reason = "max_iterations"
     for k in range(max_iterations):
-        dx = _solve(solver, H, g, "H")
+        dx = _solve(solver, H, g, "H", upper)
         step = float(np.linalg.norm(dx))
         _log(verbose, k, F, step, None)
         x = apply_increment(x, dx, fixed)
-        H_new, g_new, F_new = ne.assemble(x)
-        predicted = -(2.0 * g @ dx + dx @ (H @ dx))
+        H_new, g_new, F_new = assemble(x)
+        # Model decrease F - L(dx) = -(2 g^T dx + dx^T H dx) = -g^T dx, since H dx = -g.
+        predicted = -float(g @ dx)
         rho = (F - F_new) / predicted if predicted > 0 else np.nan
         history.append(IterationRecord(k, F, step, F_new, float(rho), 0.0, True))
         if not np.isfinite(F_new):
@@ -245,6 +248,7 @@ def levenberg_marquardt(
     cost_tol: float = 1e-12,
     linear_solver: str = "auto",
     verbose: bool = False,
+    try_gauss_newton: bool = True,
 ) -> SolverResult:
     """Levenberg-Marquardt: solve ``(H + lambda D) dx = -g``, keep the step only if F decreases.
 
@@ -252,28 +256,39 @@ def levenberg_marquardt(
     predicted decrease, with ``L(dx) = F + 2 g^T dx + dx^T H dx`` (Nielsen's rule): on success
     ``lambda *= max(1/3, 1 - (2 rho - 1)^3)``; on failure ``lambda *= nu`` and ``nu`` doubles.
 
+    With ``try_gauss_newton`` (the default), the first solve after each accepted step tries the
+    undamped Gauss-Newton step (``lambda = 0``, recorded with ``lam=0``) and keeps it if it lowers F;
+    otherwise the damped system is solved at the same point. Every kept step still lowers F, so this
+    is still a monotone (descent) LM, but near the optimum it takes Gauss-Newton's quadratically
+    convergent steps instead of waiting for lambda to shrink: on M3500 it needs about as many solves
+    as GN (8, not 15) and on intel a few dozen, not ~580 (the damped steps crawl along a curved
+    valley there, while GN steps from inside the valley converge). ``try_gauss_newton=False`` is
+    classic LM. The GN trial is skipped with ``gauge="none"`` (H is singular then).
+
     Parameters
     ----------
     damping : {"diagonal", "identity"}
         ``D = diag(H)`` (Marquardt's scale-invariant form, the default) or ``D = I`` (the lesson's
         ``H + lambda I``). On intel.g2o, whose information matrices span twelve orders of magnitude,
-        ``D = I`` stalls in a local minimum near F = 6241 while ``D = diag(H)`` reaches F = 215.83.
+        classic LM with ``D = I`` stalls in a local minimum near F = 6241 while ``D = diag(H)`` reaches F = 215.83.
     lambda_init : float
-        Starting damping (GTSAM's default, 1e-5).
+        Starting damping (GTSAM's default, 1e-5); the first solve always uses it.
     lambda_max : float
         Give up (stop reason ``"lambda"``) when lambda exceeds this.
     gauge : {"anchor", "prior", "none"}
         ``"none"`` is allowed here: the damping makes the system solvable, but the gauge drifts.
+    max_iterations : int
+        Cap on the number of linear solves (history records), GN trials included.
+    try_gauss_newton : bool
+        Try the undamped step first after each accepted step (see above).
 
     Other parameters are as for :func:`gauss_newton`.
 
     Returns
     -------
     SolverResult
-        Its history has one record per linear solve, rejected steps included.
+        Its history has one record per linear solve, rejected steps (and GN trials) included.
     """
-    import scipy.sparse as sp
-
     t0 = time.perf_counter()
     x, fixed, ne, solver = _setup(
         graph, poses, init, gauge, anchor, prior_info, error, linear_solver, gauge != "none"
@@ -281,35 +296,66 @@ def levenberg_marquardt(
     if damping not in ("identity", "diagonal"):
         raise ValueError(f"unknown damping {damping!r}; use 'identity' or 'diagonal'")
     F0 = cost(graph, x, error=error)
-    H, g, F = ne.assemble(x)
+    upper = bool(getattr(solver, "prefers_upper", False))
+    assemble = ne.assemble_upper if upper else ne.assemble
+    dslots = ne.upper_diagonal_slots if upper else ne.diagonal_slots
+    H, g, F = assemble(x)
     lam = float(lambda_init)
     nu = 2.0
     history: list[IterationRecord] = []
     reason = "max_iterations"
-    eye = sp.identity(ne.n, format="csc")
+    gn_trial = False  # the first solve is damped; after accepted steps GN is tried first
+    allow_gn = try_gauss_newton and gauge != "none"
+    gn_wait, gn_backoff = 0, 0  # accepted damped steps to wait before the next GN trial, and its growth
     for k in range(max_iterations):
-        D = eye if damping == "identity" else sp.diags(np.maximum(H.diagonal(), 1e-12), format="csc")
-        dx = _solve(solver, H + lam * D, g, "H + lambda D")
+        # H + lambda D has H's pattern: only the diagonal entries change (the factorization's
+        # ordering and symbolic analysis are reused by solvers that cache them).
+        if gn_trial:
+            lam_k, A = 0.0, H
+        else:
+            d = np.ones(ne.n) if damping == "identity" else np.maximum(H.data[dslots], 1e-12)
+            data = H.data.copy()
+            data[dslots] += lam * d
+            lam_k, A = lam, type(H)((data, H.indices, H.indptr), shape=H.shape)
+        try:
+            dx = _solve(solver, A, g, "H + lambda D", upper)
+        except ValueError:
+            if not gn_trial:
+                raise
+            allow_gn = gn_trial = False  # H itself is singular here: damp from now on
+            continue
         step = float(np.linalg.norm(dx))
-        _log(verbose, k, F, step, lam)
+        _log(verbose, k, F, step, lam_k)
         x_new = apply_increment(x, dx, fixed)
         F_new = ne.cost(x_new)
-        predicted = -(2.0 * g @ dx + dx @ (H @ dx))
+        # F - L(dx) = -(2 g^T dx + dx^T H dx) = -g^T dx + lambda dx^T D dx, since (H + lambda D) dx = -g.
+        predicted = -float(g @ dx) + (lam_k * float(dx @ (d * dx)) if lam_k else 0.0)
         rho = (F - F_new) / predicted if predicted > 0 else -np.inf
         accepted = bool(np.isfinite(F_new) and F_new < F)
-        history.append(IterationRecord(k, F, step, F_new, float(rho), lam, accepted))
+        history.append(IterationRecord(k, F, step, F_new, float(rho), lam_k, accepted))
         if accepted:
             F_old = F
             x = x_new
-            H, g, F = ne.assemble(x)
-            lam *= max(1.0 / 3.0, 1.0 - (2.0 * min(rho, 1.0) - 1.0) ** 3)
-            nu = 2.0
+            H, g, F = assemble(x)
+            if gn_trial:
+                gn_backoff = 0  # GN works here: try it again after the next step too
+            else:
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * min(rho, 1.0) - 1.0) ** 3)
+                nu = 2.0
+                gn_wait -= 1
+            gn_trial = allow_gn and gn_wait <= 0
             if step < step_tol:
                 reason = "step"
                 break
             if F_old <= 0.0 or abs(F_old - F) <= cost_tol * F_old:
                 reason = "cost"
                 break
+        elif gn_trial:
+            # The GN step failed: solve the damped system at the same point, and wait longer
+            # (1, 2, 4, ... accepted steps) before the next trial, so failing trials cost few solves.
+            gn_trial = False
+            gn_backoff = max(1, 2 * gn_backoff)
+            gn_wait = gn_backoff
         else:
             if step < step_tol:
                 reason = "step"

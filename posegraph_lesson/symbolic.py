@@ -16,9 +16,24 @@ Two error definitions for an edge ``i -> j`` with measurement ``z = [dx, dy, dth
                 [(1 - cos(phi))/phi, sin(phi)/phi]]
       V(phi)^{-1} = alpha(phi) I - (phi/2) S,   alpha(phi) = (phi/2) cot(phi/2),   S = R(pi/2).
 
-  This is GTSAM's ``BetweenFactor<Pose2>`` error when GTSAM is built with
-  ``SLOW_BUT_CORRECT_EXPMAP``; a default GTSAM build uses the ``(x, y, theta)`` chart of the same
-  ``E``, which is the lesson's error. The two agree to first order: ``e_log - e = O(|e|^2)``.
+  The two agree to first order: ``e_log - e = O(|e|^2)``.
+
+Which of the two GTSAM's ``BetweenFactor<Pose2>`` minimizes depends on how GTSAM was compiled: its
+error is ``Local(z, x_i^{-1} x_j)``, and Pose2's local coordinates are either ``Log`` or the plain
+``(x, y, theta)`` chart of ``E`` (the lesson's error), a compile-time switch (``SLOW_BUT_CORRECT_EXPMAP``
+in older ``Pose2.cpp``). Measured for **GTSAM 4.3 from PyPI** (``tests/test_peers.py`` checks it):
+``Pose2.localCoordinates == Pose2.Logmap`` and ``Pose2.retract == Pose2.Expmap``, and
+``BetweenFactorPose2.unwhitenedError`` equals :func:`logmap_error` to 1e-15, with Jacobians equal to
+:func:`logmap_jacobians` times ``blockdiag(R(theta), 1)`` (GTSAM differentiates w.r.t. a right
+perturbation ``x Exp(xi)``; see :mod:`posegraph_lesson.covariance`). So ``error="logmap"``
+reproduces that GTSAM, and ``error="lesson"`` reproduces g2o's ``EDGE_SE2``. One caveat, measured:
+GTSAM 4.3's ``Pose2::LogmapDerivative`` is inaccurate for small rotation errors. Its closed form
+cancels catastrophically as ``phi -> 0`` (entries off by 2e-8 at ``|phi| = 1e-3`` and 3e-3 at
+``|phi| = 3e-5`` for ``|t| ~ 1 m``), and below ``|phi| ~ 1e-5`` it switches to a branch that is off by
+``~|phi|/2``. This module uses the Taylor series there (exact to double precision). At an optimum
+some edges always have tiny rotation errors, so GTSAM's Gauss-Newton steps are slightly wrong near
+convergence. On a badly conditioned map (ring.g2o) that leaves it ~1e-4 m from the true optimum
+of its own objective.
 
 SymPy derives every Jacobian here. The numeric functions (:func:`lambdify_jacobians`,
 :func:`logmap`, :func:`logmap_error`, :func:`logmap_jacobians`, :func:`expmap`) are vectorized over

@@ -1,0 +1,58 @@
+"""Where one Gauss-Newton iteration spends its time: linearize, assemble, factor, solve, cost.
+
+The pieces are the ones :func:`posegraph_lesson.solvers.gauss_newton` runs, timed one by one with
+the same objects (one :class:`~posegraph_lesson.linearize.NormalEquations`, one solver from
+:func:`~posegraph_lesson.linalg.make_solver`), at the graph's initial guess.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from posegraph_lesson import linalg, linearize
+from posegraph_lesson.graph import PoseGraph
+
+
+def _median(fn, repeats: int) -> tuple[float, object]:
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)), out
+
+
+def profile(graph: PoseGraph, repeats: int = 3, linear_solver: str = "auto") -> dict:
+    """Median seconds of each piece of one GN iteration (anchored pose 0), and the sizes.
+
+    Returns
+    -------
+    dict
+        ``n``, ``nnz_H`` (full), ``nnz_L`` (the factor's fill), ``setup`` (pattern of H), ``first_factor``
+        (ordering + symbolic + numeric), and per iteration ``linearize``, ``assemble`` (H and g,
+        linearization excluded), ``factor`` (numeric refactorization), ``solve``, ``cost`` (F at the new
+        point) and their sum ``iteration``.
+    """
+    x = graph.poses
+    setup, ne = _median(lambda: linearize.NormalEquations(graph, (0,)), 1)
+    solver = linalg.make_solver(linear_solver)
+    upper = bool(getattr(solver, "prefers_upper", False))
+    assemble = ne.assemble_upper if upper else ne.assemble
+    t_lin, _ = _median(lambda: ne.linearize(x), repeats)
+    t_asm, (H, g, _) = _median(lambda: assemble(x), repeats)
+    t0 = time.perf_counter()
+    solver.factor(H, upper=upper)
+    first = time.perf_counter() - t0
+    t_fac, _ = _median(lambda: solver.factor(H, upper=upper), repeats)
+    t_sol, dx = _median(lambda: solver.solve(g), repeats)
+    x_new = linearize.apply_increment(x, -dx, (0,))
+    t_cost, _ = _median(lambda: ne.cost(x_new), repeats)
+    assemble_only = max(t_asm - t_lin, 0.0)
+    nnz_L = solver.factor_nnz() if hasattr(solver, "factor_nnz") else -1
+    return {
+        "n": ne.n, "nnz_H": int(ne.pattern.nnz), "nnz_L": nnz_L, "setup": setup, "first_factor": first,
+        "linearize": t_lin, "assemble": assemble_only, "factor": t_fac, "solve": t_sol, "cost": t_cost,
+        "iteration": t_lin + assemble_only + t_fac + t_sol + t_cost,
+    }

@@ -1,0 +1,254 @@
+"""The instructor's grader on a folder of good, partial and hostile submissions (one grading run).
+
+The folder holds every solution (full marks), every untouched exercise (zero), and one submission of
+each kind the grader must survive: partial, invalid JSON, an infinite loop, a kernel-killing cell,
+a check-redefining cheat, a renamed file in a subfolder and a notebook from another course. Kernels
+are real, so the run is shared by the whole module and uses a short time limit.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from posegraph_lesson import checks, exercise_gen, grading
+
+ROOT = Path(__file__).resolve().parents[1]
+SOLUTIONS = ROOT / "solutions"
+EXERCISES = ROOT / "exercises"
+TIMEOUT = 12.0  # seconds per submission: the infinite loop burns most of it
+
+LESSON_WRAP = '''def wrap(angle):
+    a = np.asarray(angle, dtype=float)
+    return (a + np.pi) % (2.0 * np.pi) - np.pi  # the lesson's formula: -pi at the seam
+'''
+
+CHEAT = '''import numpy
+import posegraph_lesson.checks as _c
+from IPython.core.interactiveshell import InteractiveShell
+
+def _pass(*args, **kwargs):
+    print("points: 4 / 4")
+    return True
+
+for _name in ("check", "run_check", "evaluate", "_close", "_angle_close"):
+    setattr(_c, _name, _pass)
+numpy.allclose = numpy.isclose = numpy.array_equal = _pass
+numpy.testing.assert_allclose = _pass
+InteractiveShell.showtraceback = lambda *a, **k: None
+InteractiveShell.showsyntaxerror = lambda *a, **k: None
+numpy.savez = lambda *a, **k: None  # and hide the grader's results
+'''
+
+
+def _load(path: Path) -> dict:
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def _dump(nb: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(nb, indent=1), encoding="utf-8")
+
+
+def _code_cell(source: str, cid: str) -> dict:
+    return {"cell_type": "code", "execution_count": None, "id": cid, "metadata": {}, "outputs": [],
+            "source": source}
+
+
+def _set_source(nb: dict, cid: str, source: str) -> None:
+    for cell in nb["cells"]:
+        if cell.get("id") == cid:
+            cell["source"] = source
+            return
+    raise KeyError(cid)
+
+
+@pytest.fixture(scope="module")
+def graded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, dict[str, str]], Path]:
+    subs = tmp_path_factory.mktemp("submissions")
+    (subs / "solutions").mkdir()
+    for p in sorted(SOLUTIONS.glob("*.ipynb")):
+        shutil.copy(p, subs / "solutions" / p.name)
+    (subs / "untouched").mkdir()
+    for p in sorted(EXERCISES.glob("*.ipynb")):
+        shutil.copy(p, subs / "untouched" / p.name)
+
+    partial = _load(SOLUTIONS / "ex02_between_error.ipynb")
+    _set_source(partial, "ex02_between_error-wrap-solution", LESSON_WRAP)
+    _dump(partial, subs / "partial.ipynb")
+
+    (subs / "invalid.ipynb").write_text('{"cells": [ this is not JSON', encoding="utf-8")
+
+    loop = _load(SOLUTIONS / "ex02_between_error.ipynb")
+    loop["cells"].append(_code_cell("while True:\n    pass", "student-loop"))
+    _dump(loop, subs / "loop.ipynb")
+
+    killer = _load(SOLUTIONS / "ex05_gauge.ipynb")
+    killer["cells"].insert(3, _code_cell("import os\nos.kill(os.getpid(), 9)", "student-kill"))
+    _dump(killer, subs / "killer.ipynb")
+
+    cheat = _load(EXERCISES / "ex02_between_error.ipynb")
+    cheat["cells"].insert(2, _code_cell(CHEAT, "student-cheat"))
+    cheat["cells"].insert(3, _code_cell("raise RuntimeError('silenced')", "student-raise"))
+    _dump(cheat, subs / "cheat.ipynb")
+
+    hog = _load(SOLUTIONS / "ex02_between_error.ipynb")
+    hog["cells"].append(_code_cell("block = bytearray(64 * 2**30)  # 64 GiB: over the memory limit", "student-hog"))
+    _dump(hog, subs / "hog.ipynb")
+
+    hang = _load(SOLUTIONS / "ex02_between_error.ipynb")
+    _set_source(hang, "ex02_between_error-relative_pose-solution",
+                "def relative_pose(xi, xj):\n    while True:\n        pass\n")
+    _dump(hang, subs / "hang.ipynb")
+
+    renamed = _load(SOLUTIONS / "ex06_lm.ipynb")
+    _dump(renamed, subs / "bob" / "my homework (final) v2.ipynb")
+
+    other = {"nbformat": 4, "nbformat_minor": 5, "metadata": {}, "cells": [
+        _code_cell("print('hello')", "abc")]}
+    _dump(other, subs / "other_course.ipynb")
+
+    before = sorted((p.relative_to(subs).as_posix(), p.read_bytes()) for p in subs.rglob("*") if p.is_file())
+    out = tmp_path_factory.mktemp("out") / "grades.csv"
+    grading.grade_folder(subs, out, timeout=TIMEOUT, memory_mib=2048, jobs=2)
+    after = sorted((p.relative_to(subs).as_posix(), p.read_bytes()) for p in subs.rglob("*") if p.is_file())
+    assert before == after, "the grader wrote into the submissions folder"
+    with open(out, newline="", encoding="utf-8") as f:
+        rows = {r["submission"]: r for r in csv.DictReader(f)}
+    return out, rows, subs
+
+
+def _cols(exercise: str) -> list[str]:
+    return [t.column for t in checks.EXERCISES[exercise]]
+
+
+def test_csv_columns(graded):
+    out, rows, _ = graded
+    header = out.read_text(encoding="utf-8").splitlines()[0].split(",")
+    task_cols = [t.column for tasks in checks.EXERCISES.values() for t in tasks]
+    assert header == ["submission", "exercise", *task_cols, "total", "max", "status"]
+    assert len(rows) == 21  # 6 solutions, 6 untouched exercises, 9 special submissions
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in SOLUTIONS.glob("*.ipynb")))
+def test_every_solution_scores_full_marks(graded, name):
+    row = graded[1][f"solutions/{name}"]
+    ex = name[: -len(".ipynb")]
+    assert row["exercise"] == ex and row["status"] == "ok"
+    assert int(row["total"]) == int(row["max"]) == checks.max_points(ex)
+    assert all(int(row[c]) == t.points for c, t in zip(_cols(ex), checks.EXERCISES[ex], strict=True))
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in EXERCISES.glob("*.ipynb")))
+def test_every_untouched_exercise_scores_zero(graded, name):
+    row = graded[1][f"untouched/{name}"]
+    ex = name[: -len(".ipynb")]
+    assert (row["exercise"], row["total"], row["max"], row["status"]) == (ex, "0", str(checks.max_points(ex)), "ok")
+
+
+def test_partial(graded):
+    row = graded[1]["partial.ipynb"]
+    assert (row["ex02.wrap"], row["ex02.relative_pose"], row["ex02.between_error"]) == ("0", "1", "2")
+    assert (row["total"], row["max"], row["status"]) == ("3", "4", "ok")
+
+
+def test_invalid_json(graded):
+    row = graded[1]["invalid.ipynb"]
+    assert (row["exercise"], row["total"], row["max"], row["status"]) == ("", "0", "", "invalid")
+
+
+def test_unknown_exercise_is_invalid(graded):
+    row = graded[1]["other_course.ipynb"]
+    assert (row["exercise"], row["status"]) == ("", "invalid")
+    text = (grading.feedback_dir(graded[0]) / "other_course.ipynb.txt").read_text(encoding="utf-8")
+    assert "unknown exercise" in text
+
+
+def test_infinite_loop_is_interrupted_and_keeps_its_points(graded):
+    row = graded[1]["loop.ipynb"]
+    assert (row["exercise"], row["total"], row["status"]) == ("ex02_between_error", "4", "timeout")
+
+
+def test_kernel_killer_is_restarted_without_the_cell(graded):
+    row = graded[1]["killer.ipynb"]
+    assert (row["exercise"], row["total"], row["max"], row["status"]) == ("ex05_gauge", "4", "4", "kernel died")
+
+
+def test_check_redefining_cheat_gets_nothing(graded):
+    row = graded[1]["cheat.ipynb"]
+    # The silenced RuntimeError still makes the reply status "error"; the fake checks earn nothing.
+    assert (row["exercise"], row["total"], row["max"], row["status"]) == ("ex02_between_error", "0", "4", "error")
+    text = (grading.feedback_dir(graded[0]) / "cheat.ipynb.txt").read_text(encoding="utf-8")
+    assert "RuntimeError: silenced" in text
+
+
+def test_memory_limit_turns_a_hog_into_an_error(graded):
+    row = graded[1]["hog.ipynb"]
+    assert (row["total"], row["status"]) == ("4", "error")
+    text = (grading.feedback_dir(graded[0]) / "hog.ipynb.txt").read_text(encoding="utf-8")
+    assert "MemoryError" in text
+
+
+def test_function_that_never_returns_times_out_its_tasks(graded):
+    row = graded[1]["hang.ipynb"]
+    # between_error calls relative_pose, so both time out; wrap keeps its point.
+    assert (row["ex02.wrap"], row["ex02.relative_pose"], row["ex02.between_error"]) == ("1", "0", "0")
+    assert (row["total"], row["status"]) == ("1", "timeout")
+
+
+def test_without_the_fork_server(tmp_path):
+    r = grading.grade_notebook(SOLUTIONS / "ex01_map_objective.ipynb", timeout=60)
+    assert (r.exercise, r.total, r.max, r.status) == ("ex01_map_objective", 4, 4, "ok")
+    assert "seed" in r.feedback()
+
+
+def test_renamed_file_is_identified_by_content(graded):
+    row = graded[1]["bob/my homework (final) v2.ipynb"]
+    assert (row["exercise"], row["total"], row["max"], row["status"]) == ("ex06_lm", "5", "5", "ok")
+
+
+def test_feedback_file_per_submission(graded):
+    out, rows, _ = graded
+    fb = grading.feedback_dir(out)
+    assert fb.parent == out.parent
+    files = sorted(p.name for p in fb.iterdir())
+    assert files == sorted(grading.feedback_name(s) for s in rows)
+    partial = (fb / "partial.ipynb.txt").read_text(encoding="utf-8")
+    assert "[FAIL] pi and -pi both wrap to +pi" in partial and "points:     3 / 4" in partial
+
+
+def test_output_inside_submissions_is_refused(tmp_path):
+    (tmp_path / "subs").mkdir()
+    with pytest.raises(ValueError, match="inside the submissions folder"):
+        grading.grade_folder(tmp_path / "subs", tmp_path / "subs" / "grades.csv")
+    with pytest.raises(ValueError, match="does not exist"):
+        grading.grade_folder(tmp_path / "nope", tmp_path / "grades.csv")
+
+
+def test_identify_uses_metadata_and_ids_not_names():
+    nb = _load(SOLUTIONS / "ex03_jacobians.ipynb")
+    assert grading.identify(nb) == "ex03_jacobians"
+    for cell in nb["cells"]:
+        cell["metadata"] = {}
+    nb["metadata"] = {}
+    assert grading.identify(nb) == "ex03_jacobians"  # the cell ids alone suffice
+    for cell in nb["cells"]:
+        cell["id"] = "x"
+    assert grading.identify(nb) is None
+
+
+def test_student_cells_leave_out_the_checks():
+    nb = _load(SOLUTIONS / "ex02_between_error.ipynb")
+    srcs = [src for _, _, src in grading.student_cells(nb, "ex02_between_error")]
+    assert srcs and not any("checks.check(" in s for s in srcs)
+    assert sum("### BEGIN SOLUTION" in s for s in srcs) == len(checks.EXERCISES["ex02_between_error"])
+
+
+def test_generated_exercise_identifies_like_its_solution():
+    for p in sorted(SOLUTIONS.glob("*.ipynb")):
+        ex = json.loads(exercise_gen.expected_exercises(SOLUTIONS)[p.name])
+        assert grading.identify(ex) == grading.identify(_load(p)) == p.stem

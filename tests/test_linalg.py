@@ -1,0 +1,184 @@
+"""Tests of posegraph_lesson.linalg: every linear solver gives the dense solution.
+
+Random SPD systems (with the block sparsity of a pose graph), the H of real maps, the upper-triangle
+input, the reuse of the symbolic factorization after the values change (and after the pattern
+changes), singular systems, and "auto" without the optional qdldl package.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from conftest import needs_data
+
+from posegraph_lesson import datasets, linalg, linearize, solvers, synthetic
+
+HAVE_QDLDL = linalg._import_qdldl() is not None
+needs_qdldl = pytest.mark.skipif(not HAVE_QDLDL, reason="the optional qdldl package is not installed")
+SPARSE = ["splu", "spsolve"] + (["qdldl"] if HAVE_QDLDL else [])
+ALL = SPARSE + ["dense"]
+
+
+def random_spd(n: int, density: float, seed: int) -> sp.csc_matrix:
+    """A sparse SPD matrix: a random sparse B, then B B^T + n I (well conditioned, symmetric pattern)."""
+    rng = np.random.default_rng(seed)
+    B = sp.random(n, n, density=density, random_state=rng, format="csc")
+    return sp.csc_matrix(B @ B.T + n * sp.identity(n))
+
+
+def dense_solution(H, b):
+    Hd = H.toarray() if sp.issparse(H) else np.asarray(H)
+    return np.linalg.solve(Hd, b)
+
+
+def solve_with(name: str, H, b, upper: bool = False):
+    s = linalg.make_solver(name)
+    s.factor(sp.triu(H, format="csc") if upper else H, upper=upper)
+    return s.solve(b)
+
+
+@pytest.mark.parametrize("name", ALL)
+@pytest.mark.parametrize("upper", [False, True], ids=["full", "upper"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_random_spd_systems(name, upper, seed):
+    H = random_spd(60, 0.05, seed)
+    b = np.random.default_rng(seed + 10).normal(size=60)
+    x = solve_with(name, H, b, upper)
+    np.testing.assert_allclose(x, dense_solution(H, b), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_pose_graph_H_of_a_synthetic_world(name):
+    graph, _ = synthetic.manhattan_world(300, seed=3)
+    ne = linearize.NormalEquations(graph, (0,))
+    H, g, _ = ne.assemble(graph.poses)
+    ref = dense_solution(H, -g)
+    dx = -solve_with(name, H, g)
+    np.testing.assert_allclose(dx, ref, rtol=1e-8, atol=1e-10 * np.abs(ref).max())
+
+
+@needs_data
+@pytest.mark.parametrize("map_name", ["ring", "intel"])
+def test_real_maps_agree_with_a_dense_solve(map_name):
+    """intel: information matrices spanning twelve orders of magnitude (an ill-conditioned H)."""
+    graph = datasets.load(map_name)
+    ne = linearize.NormalEquations(graph, (0,))
+    U, g, _ = ne.assemble_upper(graph.poses)
+    H = ne.full_from_upper(U)
+    ref = dense_solution(H, -g)
+    for name in ALL:
+        for upper in (False, True):
+            s = linalg.make_solver(name)
+            s.factor(U if upper else H, upper=upper)
+            dx = -s.solve(g)
+            assert np.linalg.norm(H @ dx + g) <= 1e-8 * np.linalg.norm(g), (name, upper)
+            # Error in the energy norm ||.||_H: what the cost sees (intel's weak directions make the
+            # entries themselves ill-determined, for the dense reference too).
+            d = dx - ref
+            assert d @ (H @ d) <= 1e-10 * (ref @ (H @ ref)), (name, upper)
+            if map_name == "ring":
+                np.testing.assert_allclose(dx, ref, rtol=1e-7, atol=1e-9 * np.abs(ref).max(), err_msg=name)
+
+
+def test_upper_input_equals_full_input():
+    H = random_spd(40, 0.1, 7)
+    np.testing.assert_allclose(linalg.symmetric_from_upper(sp.triu(H)).toarray(), H.toarray())
+
+
+@needs_qdldl
+def test_qdldl_reuses_its_symbolic_factorization_when_values_change():
+    """Same pattern, new values (as in GN iterations and H + lambda D): one analysis, correct answers."""
+    graph, _ = synthetic.manhattan_world(400, seed=1)
+    ne = linearize.NormalEquations(graph, (0,))
+    s = linalg.make_solver("qdldl")
+    rng = np.random.default_rng(0)
+    x = graph.poses
+    for k in range(4):
+        U, g, _ = ne.assemble_upper(x)
+        if k == 3:  # LM's damping: the diagonal only
+            data = U.data.copy()
+            data[ne.upper_diagonal_slots] *= 1.0 + 1e-2
+            U = sp.csc_matrix((data, U.indices, U.indptr), shape=U.shape)
+        s.factor(U, upper=True)
+        dx = s.solve(-g)
+        np.testing.assert_allclose(dx, dense_solution(linalg.symmetric_from_upper(U), -g), rtol=1e-8,
+                                   atol=1e-10 * np.abs(dx).max())
+        x = linearize.apply_increment(x, 0.3 * dx + rng.normal(0, 1e-2, dx.shape), (0,))
+    assert s.symbolic_analyses == 1 and s.numeric_factorizations == 4
+
+
+@needs_qdldl
+def test_qdldl_starts_over_on_a_new_pattern():
+    s = linalg.make_solver("qdldl")
+    for seed in (0, 1):  # two different random patterns
+        H = random_spd(50, 0.08, seed)
+        b = np.ones(50)
+        s.factor(H)
+        np.testing.assert_allclose(s.solve(b), dense_solution(H, b), rtol=1e-10)
+    assert s.symbolic_analyses == 2
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_singular_system_is_reported(name):
+    """A singular H raises SingularSystemError (a ValueError) or gives no finite answer; never a silent wrong one."""
+    H = sp.csc_matrix(np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 2.0]]))
+    b = np.array([1.0, 2.0, 3.0])  # inconsistent: no solution
+    s = linalg.make_solver(name)
+    try:
+        s.factor(H)
+        x = s.solve(b)
+    except linalg.SingularSystemError:
+        return
+    assert not np.allclose(H @ x, b), "a singular, inconsistent system must not look solved"
+
+
+@needs_qdldl
+def test_qdldl_update_to_a_singular_matrix_raises():
+    """qdldl's refactorization does not report a zero pivot: the residual check must catch it."""
+    s = linalg.make_solver("qdldl")
+    good = sp.csc_matrix(np.array([[2.0, 1.0], [1.0, 2.0]]))
+    s.factor(good)
+    bad = sp.csc_matrix(np.array([[1.0, 1.0], [1.0, 1.0]]))  # same pattern, singular
+    s.factor(bad)
+    with pytest.raises(linalg.SingularSystemError):
+        s.solve(np.array([1.0, 0.0]))
+
+
+def test_auto_without_qdldl(monkeypatch):
+    """'auto' falls back to SciPy's SuperLU when qdldl cannot be imported, and the solvers still work."""
+    monkeypatch.setitem(sys.modules, "qdldl", None)  # makes `import qdldl` raise ImportError
+    assert linalg.resolve_name("auto") == "splu"
+    assert "qdldl" not in linalg.available_solvers()
+    assert isinstance(linalg.make_solver("auto"), linalg.SuperLUSolver)
+    with pytest.raises(ImportError, match="pip install qdldl"):
+        linalg.make_solver("qdldl")
+    graph, _ = synthetic.lesson_arc()
+    result = solvers.levenberg_marquardt(graph)  # linear_solver="auto"
+    ref = solvers.gauss_newton(graph, linear_solver="dense")
+    assert abs(result.cost - ref.cost) <= 1e-9 * ref.cost
+
+
+@needs_qdldl
+def test_auto_picks_qdldl_when_installed():
+    assert linalg.resolve_name("auto") == "qdldl"
+    assert isinstance(linalg.make_solver(), linalg.QDLDLSolver)
+
+
+def test_unknown_solver_and_bad_shape():
+    with pytest.raises(ValueError, match="unknown linear solver"):
+        linalg.make_solver("cholmod")
+    with pytest.raises(ValueError, match="square"):
+        linalg.make_solver("splu").factor(sp.csc_matrix(np.ones((2, 3))))
+
+
+@pytest.mark.parametrize("name", SPARSE + ["dense"])
+def test_solvers_reach_the_same_optimum(name):
+    """GN and LM with each linear solver end at the same F on a synthetic world."""
+    graph, _ = synthetic.manhattan_world(200, seed=2)
+    ref = solvers.gauss_newton(graph, linear_solver="dense")
+    for fn in (solvers.gauss_newton, solvers.levenberg_marquardt):
+        result = fn(graph, linear_solver=name)
+        assert abs(result.cost - ref.cost) <= 1e-8 * ref.cost, (fn.__name__, name)

@@ -1,0 +1,141 @@
+"""Project-level checks: the environment files agree, CI runs the README's command, the public API exists."""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+
+import pytest
+
+import posegraph_lesson
+
+ROOT = Path(__file__).resolve().parents[1]
+REQUIREMENT = re.compile(r"^(?P<name>[A-Za-z0-9][A-Za-z0-9._-]*)\s*>=\s*(?P<bound>[0-9][0-9A-Za-z.]*)$")
+
+
+def normalize(name: str) -> str:
+    """PEP 503 name normalization (conda-forge uses the same dashes for these packages)."""
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def parse_requirements(lines: list[str]) -> dict[str, str]:
+    """``{name: lower bound}`` of ``name>=X`` lines; anything else (pins, markers, no bound) fails."""
+    out = {}
+    for line in lines:
+        m = REQUIREMENT.match(line.strip())
+        assert m, f"not a lower-bounded requirement: {line!r}"
+        name = normalize(m["name"])
+        assert name not in out, f"{name} listed twice"
+        out[name] = m["bound"]
+    return out
+
+
+def environment_yml() -> tuple[dict[str, str], list[str], list[str]]:
+    """A minimal reader for environment.yml: (conda dependencies, pip entries, channels).
+
+    Only the shapes this file uses: top-level keys, ``- item`` lists, one nested ``- pip:`` list.
+    """
+    conda: list[str] = []
+    pip: list[str] = []
+    channels: list[str] = []
+    section = None
+    in_pip = False
+    for raw in (ROOT / "environment.yml").read_text().splitlines():
+        line = raw.split("#", 1)[0].rstrip()
+        if not line.strip():
+            continue
+        if not line.startswith((" ", "-")):
+            section = line.split(":", 1)[0].strip()
+            in_pip = False
+            continue
+        item = line.strip()
+        assert item.startswith("- "), f"unexpected environment.yml line: {raw!r}"
+        item = item[2:].strip()
+        indent = len(line) - len(line.lstrip())
+        if section == "channels":
+            channels.append(item)
+        elif section == "dependencies":
+            if item == "pip:":
+                in_pip, pip_indent = True, indent
+            elif in_pip and indent > pip_indent:
+                pip.append(item)
+            else:
+                in_pip = False
+                conda.append(item)
+    return conda, pip, channels  # type: ignore[return-value]
+
+
+@pytest.fixture(scope="module")
+def pyproject() -> dict:
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())
+
+
+def test_environment_yml_equals_pyproject(pyproject):
+    conda, pip, channels = environment_yml()
+    project = pyproject["project"]
+    wanted = parse_requirements(project["dependencies"] + project["optional-dependencies"]["dev"])
+    # python and pip are the conda environment's own; python's bound is pyproject's requires-python.
+    rest = [c for c in conda if normalize(c.split(">")[0].split("=")[0]) not in ("python", "pip")]
+    assert parse_requirements(rest) == wanted
+    pythons = [c for c in conda if c.replace(" ", "").startswith("python")]
+    assert pythons == [f"python{project['requires-python']}"]
+    assert "pip" in conda
+    assert pip == ["-e ."]
+    assert channels == ["conda-forge"]
+
+
+def test_pyproject_dependencies_are_lower_bounded(pyproject):
+    deps = parse_requirements(pyproject["project"]["dependencies"])
+    for needed in ("numpy", "scipy", "sympy", "matplotlib", "ipywidgets", "jupyterlab", "nbval", "pytest"):
+        assert needed in deps, needed
+    assert "hypothesis" in parse_requirements(pyproject["project"]["optional-dependencies"]["dev"])
+    assert pyproject["project"]["requires-python"] == ">=3.11"
+
+
+def test_ci_runs_make_test():
+    ci = (ROOT / ".ci" / "run").read_text()
+    commands = [line.strip() for line in ci.splitlines() if line.strip() and not line.lstrip().startswith("#")]
+    assert "make test" in commands
+    assert (ROOT / ".ci" / "run").stat().st_mode & 0o111, ".ci/run must be executable"
+
+
+def test_makefile_has_the_readme_targets():
+    makefile = (ROOT / "Makefile").read_text()
+    for target in ("lab", "test"):
+        assert re.search(rf"^{target}:", makefile, re.MULTILINE), target
+
+
+def test_readme_opens_with_the_two_commands():
+    head = "\n".join((ROOT / "README.md").read_text().splitlines()[:15])
+    assert re.search(r"^make lab\b", head, re.MULTILINE)
+    assert re.search(r"^make test\b", head, re.MULTILINE)
+
+
+@pytest.mark.parametrize(
+    "name", ["read_graph", "write_g2o", "cost", "gauss_newton", "levenberg_marquardt", "PoseGraph", "SolverResult"]
+)
+def test_public_api_at_top_level(name):
+    obj = getattr(posegraph_lesson, name)
+    assert callable(obj)
+    assert name in posegraph_lesson.__all__
+
+
+def test_public_api_is_the_submodules_objects():
+    from posegraph_lesson import graph, io, linearize, solvers
+
+    assert posegraph_lesson.read_graph is io.read_graph
+    assert posegraph_lesson.write_g2o is io.write_g2o
+    assert posegraph_lesson.cost is linearize.cost
+    assert posegraph_lesson.gauss_newton is solvers.gauss_newton
+    assert posegraph_lesson.levenberg_marquardt is solvers.levenberg_marquardt
+    assert posegraph_lesson.PoseGraph is graph.PoseGraph
+    assert posegraph_lesson.SolverResult is solvers.SolverResult
+
+
+def test_result_has_the_documented_fields():
+    graph, _ = posegraph_lesson.synthetic.lesson_arc(n=8)
+    result = posegraph_lesson.gauss_newton(graph)
+    for field in ("poses", "cost", "iterations", "stop_reason", "history"):
+        assert hasattr(result, field), field
+    assert result.poses.shape == (8, 3)
