@@ -31,8 +31,11 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m ipykernel install --sys-prefix --name python3 --display-name "Python 3 (posegraph-lesson)" >/dev/null
 	touch $(STAMP)
 
+# JupyterLab refuses to run as root (containers, CI machines) unless told to.
+ROOT_FLAG := $(shell [ "$$(id -u 2>/dev/null)" = 0 ] && echo --allow-root)
+
 lab: $(STAMP)
-	$(BIN)/jupyter lab --notebook-dir=. --LabApp.default_url='/lab/tree/notebooks/00_setup_and_notation.ipynb'
+	$(BIN)/jupyter lab --notebook-dir=. --LabApp.default_url='/lab/tree/notebooks/00_setup_and_notation.ipynb' $(ROOT_FLAG)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope tests
@@ -55,6 +58,7 @@ exercises: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py
+	$(BIN)/python benchmarks/grade_bench.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check posegraph_lesson tests benchmarks tools notebooks solutions

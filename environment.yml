@@ -16,10 +16,12 @@ dependencies:
   - jupyter_client>=8.0
   - nbval>=0.11
   - pytest>=8.0
+  - qdldl-python>=0.1.9
   - pytest-xdist>=3.5
   - hypothesis>=6.100
   - ruff>=0.6
   - nbstripout>=0.7
+  - playwright>=1.45
   - pip
   - pip:
       - -e .

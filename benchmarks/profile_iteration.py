@@ -31,9 +31,9 @@ def profile(graph: PoseGraph, repeats: int = 3, linear_solver: str = "auto") -> 
     -------
     dict
         ``n``, ``nnz_H`` (full), ``nnz_L`` (the factor's fill), ``setup`` (pattern of H), ``first_factor``
-        (ordering + symbolic + numeric), and per iteration ``linearize``, ``assemble`` (H and g,
-        linearization excluded), ``factor`` (numeric refactorization), ``solve``, ``cost`` (F at the new
-        point) and their sum ``iteration``.
+        (ordering + symbolic + numeric), and per iteration ``linearize`` (e, A, B alone), ``assemble`` (H
+        and g, linearization included), ``factor`` (numeric refactorization), ``solve``, ``cost`` (F at
+        the new point) and ``iteration`` = assemble + factor + solve + cost.
     """
     x = graph.poses
     setup, ne = _median(lambda: linearize.NormalEquations(graph, (0,)), 1)
@@ -49,10 +49,9 @@ def profile(graph: PoseGraph, repeats: int = 3, linear_solver: str = "auto") -> 
     t_sol, dx = _median(lambda: solver.solve(g), repeats)
     x_new = linearize.apply_increment(x, -dx, (0,))
     t_cost, _ = _median(lambda: ne.cost(x_new), repeats)
-    assemble_only = max(t_asm - t_lin, 0.0)
     nnz_L = solver.factor_nnz() if hasattr(solver, "factor_nnz") else -1
     return {
         "n": ne.n, "nnz_H": int(ne.pattern.nnz), "nnz_L": nnz_L, "setup": setup, "first_factor": first,
-        "linearize": t_lin, "assemble": assemble_only, "factor": t_fac, "solve": t_sol, "cost": t_cost,
-        "iteration": t_lin + assemble_only + t_fac + t_sol + t_cost,
+        "linearize": t_lin, "assemble": t_asm, "factor": t_fac, "solve": t_sol, "cost": t_cost,
+        "iteration": t_asm + t_fac + t_sol + t_cost,
     }

@@ -51,6 +51,7 @@ WORLD = 100_000
 WORLD_POSES = [WORLD]  # --world-poses overrides (for a quick check of the script)
 MEMORY_ITERATIONS = 3
 LM5 = "posegraph_lesson LM, cost_tol=1e-5 (GTSAM's rule)"
+GTSAM = "GTSAM LM (defaults)"
 
 
 def machine() -> dict[str, str]:
@@ -74,8 +75,12 @@ def machine() -> dict[str, str]:
         except Exception:  # noqa: BLE001 - not installed
             versions[mod] = "not installed"
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    try:
+        uname = subprocess.run(["uname", "-a"], capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        uname = " ".join(platform.uname())
     return {
-        "uname": " ".join(platform.uname()),
+        "uname": uname,
         "cpu": f"{cpu} ({os.cpu_count()} logical CPUs)",
         "versions": ", ".join(f"{k} {v}" for k, v in versions.items()),
         "threads": f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}",
@@ -114,27 +119,44 @@ def bench_map(name: str, args, out: list[str]) -> dict:
     huge = name == "world100k"  # one run per solver (each takes minutes), LM with GTSAM's rule only
     repeats = args.big_repeats if huge else args.repeats
 
-    # GTSAM first: its time is the reference of the ratio column.
-    gt = None
-    if peers.import_gtsam() is not None and not args.no_gtsam:
+    # The solvers take turns (GTSAM, GN, LM, LM with GTSAM's rule, then again): a change of the
+    # machine's load during the run hits all of them alike, so the ratios stay fair.
+    solvers_to_run = []
+    have_gtsam = peers.import_gtsam() is not None and not args.no_gtsam
+    if have_gtsam:
         built = peers.build(graph)
-        t, run = median_time(lambda: peers.levenberg_marquardt(graph, built), repeats)
-        F = linearize.cost(graph, run.poses) if run.poses is not None else float("nan")
-        moved = run.poses is not None and F < linearize.cost(graph) * (1 - 1e-9)
-        note = run.error or ("" if moved else "no decrease: stopped at the initial guess")
-        gt = t if moved else None
-        rows.append(("GTSAM LM (defaults)", F, run.iterations, t, note))
-
-    ours = {}
+        solvers_to_run.append((GTSAM, lambda: peers.levenberg_marquardt(graph, built)))
     runs = [
         ("posegraph_lesson GN", solvers.gauss_newton, {}),
         ("posegraph_lesson LM", solvers.levenberg_marquardt, {}),
         (LM5, solvers.levenberg_marquardt, {"cost_tol": 1e-5}),
     ]
     for label, fn, kw in runs[2:] if huge else runs:
-        t, res = median_time(lambda fn=fn, kw=kw: fn(graph, **kw), repeats)
-        ours[label] = (t, res)
-        rows.append((label, res.cost, res.iterations, t, f"stop: {res.stop_reason}"))
+        solvers_to_run.append((label, lambda fn=fn, kw=kw: fn(graph, **kw)))
+    times: dict[str, list[float]] = {label: [] for label, _ in solvers_to_run}
+    last: dict[str, object] = {}
+    for _ in range(repeats):
+        for label, fn in solvers_to_run:
+            t0 = time.perf_counter()
+            last[label] = fn()
+            times[label].append(time.perf_counter() - t0)
+    med = {label: float(np.median(v)) for label, v in times.items()}
+
+    gt = None
+    if have_gtsam:
+        run = last[GTSAM]
+        F = linearize.cost(graph, run.poses) if run.poses is not None else float("nan")
+        moved = run.poses is not None and F < linearize.cost(graph) * (1 - 1e-9)
+        note = run.error or ("" if moved else "no decrease: stopped at the initial guess")
+        gt = med[GTSAM] if moved else None
+        rows.append((GTSAM, F, run.iterations, med[GTSAM], note))
+    ours = {}
+    for label, _ in solvers_to_run:
+        if label == GTSAM:
+            continue
+        res = last[label]
+        ours[label] = (med[label], res)
+        rows.append((label, res.cost, res.iterations, med[label], f"stop: {res.stop_reason}"))
     if ref is None:  # synthetic world: the best cost found stands in for the optimum
         ref = min(r[1] for r in rows if np.isfinite(r[1]))
 
@@ -186,8 +208,8 @@ def scaling(args, out: list[str]) -> float:
     out.append("ordering, is reported apart). An iteration = linearize (e, A, B) + assemble H, g + refactor + solve")
     out.append("+ F at the new point.")
     out.append("")
-    out.append("| poses | edges | n = 3(N-1) | nnz(H) | nnz(L) | linearize [ms] | assemble [ms] | factor [ms] "
-               "| solve [ms] | cost [ms] | iteration [ms] | first factor [ms] |")
+    out.append("| poses | edges | n = 3(N-1) | nnz(H) | nnz(L) | linearize [ms] | assemble (incl. lin.) [ms] "
+               "| factor [ms] | solve [ms] | cost [ms] | iteration [ms] | first factor [ms] |")
     out.append("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     rows = []
     for n in sizes:
@@ -202,11 +224,11 @@ def scaling(args, out: list[str]) -> float:
         print(out[-1], flush=True)
     m = np.log([r[0] for r in rows])
     slope = float(np.polyfit(m, np.log([r[1]["iteration"] for r in rows]), 1)[0])
-    lin = float(np.polyfit(m, np.log([r[1]["linearize"] + r[1]["assemble"] + r[1]["cost"] for r in rows]), 1)[0])
+    lin = float(np.polyfit(m, np.log([r[1]["assemble"] + r[1]["cost"] for r in rows]), 1)[0])
     fac = float(np.polyfit(m, np.log([r[1]["factor"] + r[1]["solve"] for r in rows]), 1)[0])
     out.append("")
     out.append(f"Log-log slope of the time per iteration vs edges ({sizes[0]}..{sizes[-1]} poses): **{slope:.2f}** "
-               f"(linearize + assemble + cost alone: {lin:.2f}; factor + solve alone: {fac:.2f}).")
+               f"(assemble + cost alone: {lin:.2f}; factor + solve alone: {fac:.2f}).")
     print(out[-1], flush=True)
     return slope
 
@@ -262,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     WORLD_POSES[0] = args.world_poses
     info = machine()
     out = ["# posegraph_lesson benchmark", ""]
-    out += [f"- Machine: `{info['uname']}`", f"- CPU: {info['cpu']}; {info['threads']}; {info['load']}",
+    out += [f"- Machine (`uname -a`): `{info['uname']}`", f"- CPU: {info['cpu']}; {info['threads']}; {info['load']}",
             f"- Versions: {info['versions']}; linear solver 'auto' = {linalg.resolve_name('auto')}",
             f"- Date: {info['date']}; command: `python benchmarks/run.py {' '.join(argv or sys.argv[1:])}`".rstrip()]
     print("\n".join(out), flush=True)
@@ -270,7 +292,8 @@ def main(argv: list[str] | None = None) -> int:
         print("GTSAM not importable: its rows are skipped (pip install 'posegraph_lesson[peers]').", flush=True)
         out.append("- GTSAM not installed: no GTSAM rows, no ratios.")
     out.append("\n## Full solves from the file's initial guess\n")
-    out.append(f"Median wall time over {args.repeats} runs. '/ GTSAM' = this row's time / GTSAM LM's time in this run.")
+    out.append(f"Median wall time over {args.repeats} runs, the solvers taking turns. '/ GTSAM' = this row's time / "
+               "GTSAM LM's time in this run.")
     results = [bench_map(name, args, out) for name in args.maps.split(",") if name]
 
     slope = scaling(args, out) if not args.no_scaling else None

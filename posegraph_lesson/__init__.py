@@ -12,7 +12,8 @@ Submodules hold the rest: se2, graph, io, datasets, synthetic, linearize, linalg
 symbolic, plotting, widgets, checks, grading.
 """
 
-from . import datasets, gauge, initial, io, linearize, se2, solvers, synthetic
+from . import covariance, datasets, gauge, initial, io, linearize, peers, se2, solvers, synthetic
+from .covariance import marginal_covariances, to_pose_frame
 from .graph import PoseGraph
 from .initial import initial_guess
 from .io import GraphFileError, read_graph, write_g2o
@@ -27,6 +28,7 @@ __all__ = [
     "PoseGraph",
     "SolverResult",
     "cost",
+    "covariance",
     "datasets",
     "gauge",
     "gauss_newton",
@@ -35,9 +37,12 @@ __all__ = [
     "io",
     "levenberg_marquardt",
     "linearize",
+    "marginal_covariances",
+    "peers",
     "read_graph",
     "se2",
     "solvers",
     "synthetic",
+    "to_pose_frame",
     "write_g2o",
 ]

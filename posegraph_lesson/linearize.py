@@ -305,37 +305,54 @@ class NormalEquations:
         self._up_indptr = np.concatenate([[0], np.cumsum(up_counts)]).astype(np.int32)
         self.upper_pattern = sp.csc_matrix((np.ones(nnz_up), up_indices, self._up_indptr), shape=(self.n, self.n))
 
-        # Where each full entry reads its value in the upper data: itself above the diagonal, (min, max)
-        # on a diagonal block, the transposed entry of the mirror block (Q, P) below.
-        mirror = np.searchsorted(ub, np.maximum(bP, bQ) * nf + np.minimum(bP, bQ)) if nf else ub
-        src = np.where(uok, upos, 0)
-        lo = np.broadcast_to(kind[:, None, None] < 0, (K, 3, 3))
-        src = np.where(lo, np.swapaxes(upos[mirror], 1, 2), src)  # entry (a, b) of k = entry (b, a) of its mirror
-        dg = np.broadcast_to((kind == 0)[:, None, None], (K, 3, 3)) & ~uok
-        src = np.where(dg, np.swapaxes(upos, 1, 2), src)  # a > b on a diagonal block: entry (b, a)
-        self._full_from_up = np.empty(nnz, np.int64)
-        self._full_from_up[fpos] = src.reshape(-1)
         #: Positions of the diagonal in the data arrays of :meth:`assemble` / :meth:`assemble_upper` output.
         kd = np.searchsorted(ub, diag * (nf + 1))
         self.diagonal_slots = (fbase[kd][:, None] + a3 + fstride[kd][:, None] * a3).reshape(-1)
         self.upper_diagonal_slots = self._up_indptr[1:].astype(np.int64) - 1  # last entry of each upper column
 
-        # Slots of the 36 entries of every edge's 6x6 block (row-major: (s_r, a, s_c, b)), (M*36,);
-        # entries of anchored poses, and for the upper triangle the lower ones, go to the spare slot.
+        # Slots of the 36 entries of every edge's 6x6 block (row-major: (s_r, a, s_c, b)), (M*36,), in
+        # the upper data; entries of anchored poses and of the lower triangle go to the spare slot.
         M = graph.n_edges
         okb = ok.reshape(M, 2, 1, 2, 1)
         kb = np.where(ok.reshape(-1), binv, 0).reshape(M, 2, 1, 2, 1)
         ea, eb = a3[None, None, :, None, None], a3[None, None, None, None, :]
-        fslot = np.where(okb, fbase[kb] + ea + fstride[kb] * eb, nnz)
         ue = ustart[kb] + ea + ustride[kb] * eb + eb * (eb + 1) // 2
         uok_e = okb & ((kind[kb] > 0) | ((kind[kb] == 0) & (ea <= eb)))
-        uslot = np.where(uok_e, ue, nnz_up)
         # Priors: a 3x3 block on their pose's diagonal (9 values each, row-major (a, b)).
         pk = np.searchsorted(ub, prior_pose[prior_pose >= 0] * (nf + 1))
-        pf = [(fbase[k] + a_ + fstride[k] * b_).reshape(-1) for k in pk]
         pu = [np.where(uok[k], upos[k], nnz_up).reshape(-1) for k in pk]
-        self._slot = np.concatenate([fslot.reshape(-1)] + pf).astype(np.int64)
-        self._up_slot = np.concatenate([uslot.reshape(-1)] + pu).astype(np.int64)
+        self._up_slot = np.concatenate([np.where(uok_e, ue, nnz_up).reshape(-1)] + pu).astype(np.int64)
+
+        def full_slots() -> NDArray[np.int64]:
+            # The same for the full data (both triangles): built on first use, the fast path never needs it.
+            fslot = np.where(okb, fbase[kb] + ea + fstride[kb] * eb, nnz)
+            pf = [(fbase[k] + a_ + fstride[k] * b_).reshape(-1) for k in pk]
+            return np.concatenate([fslot.reshape(-1)] + pf).astype(np.int64)
+
+        def full_from_up() -> NDArray[np.int64]:
+            # Where each full entry reads its value in the upper data: itself above the diagonal, the
+            # entry (b, a) below the diagonal of a diagonal block, entry (b, a) of the mirror block (Q, P)
+            # below the diagonal.
+            mirror = np.searchsorted(ub, np.maximum(bP, bQ) * nf + np.minimum(bP, bQ)) if nf else ub
+            src = np.where(uok, upos, 0)
+            lo = np.broadcast_to(kind[:, None, None] < 0, (K, 3, 3))
+            src = np.where(lo, np.swapaxes(upos[mirror], 1, 2), src)
+            dg = np.broadcast_to((kind == 0)[:, None, None], (K, 3, 3)) & ~uok
+            src = np.where(dg, np.swapaxes(upos, 1, 2), src)
+            out = np.empty(nnz, np.int64)
+            out[fpos] = src.reshape(-1)
+            return out
+
+        self._lazy = {"_slot": full_slots, "_full_from_up": full_from_up}
+
+    def __getattr__(self, name: str):
+        # Lazily built index arrays of the full H (see _build_pattern); called only for missing attributes.
+        lazy = self.__dict__.get("_lazy")
+        if lazy is not None and name in lazy:
+            value = lazy.pop(name)()
+            setattr(self, name, value)
+            return value
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def linearize(self, poses: ArrayLike) -> tuple[Array, Array, Array]:
         """Residuals e (M, 3) and Jacobian blocks A, B (M, 3, 3) at ``poses`` (N, 3)."""
@@ -358,6 +375,8 @@ class NormalEquations:
         J = np.concatenate([A, B], axis=2)  # (M, 3, 6)
         JtO = np.swapaxes(J, 1, 2) @ Om  # J^T Omega, (M, 6, 3)
         blocks = JtO @ J  # J^T Omega J = [[Hii, Hij], [Hji, Hjj]], (M, 6, 6)
+        # Symmetric to the last bit, so H == H^T exactly (SuperLU's pivoting and fill follow those bits).
+        blocks = 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
         Oe = np.einsum("mij,mj->mi", Om, e)
         F = float(np.einsum("mi,mi->", e, Oe))
         gvals = np.einsum("mki,mk->mi", J, Oe)  # J^T Omega e, (M, 6)
@@ -402,7 +421,8 @@ class NormalEquations:
         x = np.asarray(poses, dtype=float)
         e = self._fun(x[self.graph.i], x[self.graph.j], self.graph.z)
         self._cache = (x.copy(), e)  # LM assembles at this point next if the step is kept
-        return float(np.einsum("mi,mij,mj->", e, self.graph.info, e)) + prior_cost(self.priors, x)
+        Oe = np.einsum("mij,mj->mi", self.graph.info, e)
+        return float(np.einsum("mi,mi->", e, Oe)) + prior_cost(self.priors, x)
 
 
 def _indptr(col_of_entry: NDArray[np.int64], n: int) -> NDArray[np.int32]:

@@ -45,9 +45,13 @@ CHROMIUM_ARGS = [
     "--disable-dev-shm-usage",
 ]
 
-#: What marks a code cell as one that builds widgets: ``interactive(``/``interact(``, ``widgets.`` (the
-#: package's module or ipywidgets), an ``ipywidgets`` import, or a call of a ``..._widget(`` builder.
-WIDGET_PATTERN = re.compile(r"\binteractive\(|\binteract\(|\bwidgets\.|\bipywidgets\b|\w_widget\(")
+#: What marks a code cell as one that builds widgets: ``interactive(``/``interact(``, an ``ipywidgets``
+#: import, a ``..._widget(`` builder (``posegraph_lesson.widgets``) or a ``widgets.XxxSlider(``. A bare
+#: ``widgets.`` is not enough: the package's ``widgets`` module also has plain helpers (``position_rms``).
+WIDGET_PATTERN = re.compile(r"\binteractive\(|\binteract\(|\bipywidgets\b|\w_widget\(|\bwidgets\.\w*Slider\(")
+
+#: The MIME type of a displayed widget in a saved (executed) notebook.
+WIDGET_VIEW = "application/vnd.jupyter.widget-view+json"
 
 #: An error line as IPython and Python print it (``ValueError: ...``, ``ValueError   Traceback ...``).
 ERROR_LINE = re.compile(r"^\s*\w*(Error|Exception)\b", re.MULTILINE)
@@ -55,9 +59,15 @@ ERROR_LINE = re.compile(r"^\s*\w*(Error|Exception)\b", re.MULTILINE)
 
 # --------------------------------------------------------------------------------------------- notebooks
 def has_widgets(path: Path) -> bool:
-    """True when a code cell of the notebook at ``path`` builds ipywidgets (see ``WIDGET_PATTERN``)."""
+    """True when the notebook at ``path`` has widgets: a code cell builds some (see ``WIDGET_PATTERN``)
+    or a saved output displays one."""
     nb = nbformat.read(path, as_version=4)
-    return any(cell.cell_type == "code" and WIDGET_PATTERN.search(cell.source) for cell in nb.cells)
+    for cell in nb.cells:
+        if cell.cell_type != "code":
+            continue
+        if WIDGET_PATTERN.search(cell.source) or any(WIDGET_VIEW in out.get("data", {}) for out in cell.outputs):
+            return True
+    return False
 
 
 def default_url_from_makefile(makefile: Path) -> str:
@@ -378,6 +388,12 @@ def wait_all_executed(page, timeout: float) -> list[dict]:
     return wait_for(done, timeout, "all cells to finish", interval=1.0)
 
 
+def _summary(text: str, tail: int = 700) -> str:
+    """An error output in short: its last line (the exception) first, then its last ``tail`` characters."""
+    lines = [line for line in text.strip().splitlines() if line.strip()]
+    return (lines[-1] if lines else "") + "\n" + text.strip()[-tail:]
+
+
 def page_errors(page) -> list[str]:
     """Everything on the open notebook that looks like an error, one message per problem found.
 
@@ -389,13 +405,12 @@ def page_errors(page) -> list[str]:
     texts = page.evaluate(_OUTPUT_TEXT)
     for text in texts["stderr"]:
         if "Traceback" in text or ERROR_LINE.search(text):
-            problems.append("stderr output: " + text[-800:])
+            problems.append("stderr output: " + _summary(text))
     for text in texts["all"]:
-        if "Traceback (most recent call last)" in text and not any(text[-800:] in p for p in problems):
-            problems.append("output with a traceback: " + text[-800:])
-    body = page.locator(".jp-NotebookPanel").first.text_content()
-    if "Error displaying widget" in body:
-        problems.append("'Error displaying widget' on the page")
+        if "Traceback (most recent call last)" in text and not any(_summary(text) in p for p in problems):
+            problems.append("output with a traceback: " + _summary(text))
+    if any("Error displaying widget" in text for text in texts["all"]):
+        problems.append("'Error displaying widget' in an output")
     return problems
 
 

@@ -55,7 +55,9 @@ if sync_playwright is None:
 #: Where ``make lab`` opens the course, e.g. /lab/tree/notebooks/00_setup_and_notation.ipynb.
 DEFAULT_URL = bh.default_url_from_makefile(ROOT / "Makefile")
 FIRST = DEFAULT_URL.removeprefix("/lab/tree/")
-WIDGET_NOTEBOOKS = sorted(p.name for p in NOTEBOOKS.glob("*.ipynb") if bh.has_widgets(p))
+# The first notebook is the landing case (its sliders, if any, are moved there).
+WIDGET_NOTEBOOKS = sorted(p.name for p in NOTEBOOKS.glob("*.ipynb")
+                          if f"notebooks/{p.name}" != FIRST and bh.has_widgets(p))
 
 CASES = [pytest.param(None, id="make-lab-landing")]
 CASES += [pytest.param(f"notebooks/{name}", id=name.removesuffix(".ipynb")) for name in WIDGET_NOTEBOOKS]

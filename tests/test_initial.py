@@ -379,10 +379,14 @@ def test_cli_reports_a_broken_odometry_chain(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", _ALL_FILES)
 def test_cli_solve_every_file_with_every_init(name, tmp_path):
-    """The full matrix, LM (the CLI default): every file x every init, and each file without its vertices."""
+    """The full matrix, LM (the CLI default): every file x every init, and each file without its vertices.
+
+    A few iterations show the command works end to end; the costs each guess reaches are pinned by the
+    solver tests above.
+    """
     for init in initial.INITS:
-        _check_cli_output(_cli(str(datasets.path(name)), "--init", init, "--max-iterations", "30"), init)
+        _check_cli_output(_cli(str(datasets.path(name)), "--init", init, "--max-iterations", "3"), init)
     src = datasets.path(name)
     no_vertices = _edges_only(src, tmp_path / f"edges_only{src.suffix}")
     for init in initial.INITS:
-        _check_cli_output(_cli(str(no_vertices), "--init", init, "--max-iterations", "30"), init)
+        _check_cli_output(_cli(str(no_vertices), "--init", init, "--max-iterations", "3"), init)

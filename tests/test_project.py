@@ -14,9 +14,14 @@ ROOT = Path(__file__).resolve().parents[1]
 REQUIREMENT = re.compile(r"^(?P<name>[A-Za-z0-9][A-Za-z0-9._-]*)\s*>=\s*(?P<bound>[0-9][0-9A-Za-z.]*)$")
 
 
+#: conda-forge names that differ from the PyPI names.
+CONDA_TO_PYPI = {"qdldl-python": "qdldl"}
+
+
 def normalize(name: str) -> str:
-    """PEP 503 name normalization (conda-forge uses the same dashes for these packages)."""
-    return re.sub(r"[-_.]+", "-", name).lower()
+    """PEP 503 name normalization; conda-forge names mapped to their PyPI names."""
+    n = re.sub(r"[-_.]+", "-", name).lower()
+    return CONDA_TO_PYPI.get(n, n)
 
 
 def parse_requirements(lines: list[str]) -> dict[str, str]:
@@ -96,7 +101,7 @@ def test_pyproject_dependencies_are_lower_bounded(pyproject):
 def test_ci_runs_make_test():
     ci = (ROOT / ".ci" / "run").read_text()
     commands = [line.strip() for line in ci.splitlines() if line.strip() and not line.lstrip().startswith("#")]
-    assert "make test" in commands
+    assert any(c == "make test" or c.startswith("make test ") for c in commands), commands
     assert (ROOT / ".ci" / "run").stat().st_mode & 0o111, ".ci/run must be executable"
 
 
