@@ -73,7 +73,10 @@ def plot_trajectory(
     """Draw a trajectory (N, 3) as a line through the positions, optionally with heading arrows."""
     x = np.asarray(poses, dtype=float)
     ax = _axes(ax)
-    ax.plot(x[:, 0], x[:, 1], "-", lw=kwargs.pop("lw", 1.2), label=label, color=color, **kwargs)
+    kwargs.setdefault("lw", 1.2)
+    if "ls" not in kwargs and "linestyle" not in kwargs:
+        kwargs["ls"] = "-"
+    ax.plot(x[:, 0], x[:, 1], label=label, color=color, **kwargs)
     if headings:
         s = slice(None, None, max(1, every))
         scale = 0.3 * float(np.median(np.linalg.norm(np.diff(x[:, :2], axis=0), axis=1))) if len(x) > 1 else 1.0

@@ -261,16 +261,18 @@ def levenberg_marquardt(
     otherwise the damped system is solved at the same point. Every kept step still lowers F, so this
     is still a monotone (descent) LM, but near the optimum it takes Gauss-Newton's quadratically
     convergent steps instead of waiting for lambda to shrink: on M3500 it needs about as many solves
-    as GN (8, not 15) and on intel a few dozen, not ~580 (the damped steps crawl along a curved
-    valley there, while GN steps from inside the valley converge). ``try_gauss_newton=False`` is
-    classic LM. The GN trial is skipped with ``gauge="none"`` (H is singular then).
+    as GN (8, not 15). It does not help on intel, where the damped steps crawl along a curved valley
+    for ~590 solves either way (GN, which accepts its first, uphill step, needs 7).
+    ``try_gauss_newton=False`` is classic LM. The GN trial is skipped with ``gauge="none"`` (H is
+    singular then).
 
     Parameters
     ----------
     damping : {"diagonal", "identity"}
         ``D = diag(H)`` (Marquardt's scale-invariant form, the default) or ``D = I`` (the lesson's
         ``H + lambda I``). On intel.g2o, whose information matrices span twelve orders of magnitude,
-        classic LM with ``D = I`` stalls in a local minimum near F = 6241 while ``D = diag(H)`` reaches F = 215.83.
+        classic LM with ``D = I`` started at ``lambda_init=1`` stalls near F = 6241, while ``D = diag(H)``
+        reaches F = 215.83 (from the default ``lambda_init`` both reach it, ``D = I`` in more solves).
     lambda_init : float
         Starting damping (GTSAM's default, 1e-5); the first solve always uses it.
     lambda_max : float
@@ -340,7 +342,8 @@ def levenberg_marquardt(
             if gn_trial:
                 gn_backoff = 0  # GN works here: try it again after the next step too
             else:
-                lam *= max(1.0 / 3.0, 1.0 - (2.0 * min(rho, 1.0) - 1.0) ** 3)
+                r = min(max(rho, 0.0), 1.0)  # a kept step whose model predicted no decrease: r = 0
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * r - 1.0) ** 3)
                 nu = 2.0
                 gn_wait -= 1
             gn_trial = allow_gn and gn_wait <= 0

@@ -24,7 +24,8 @@ def clean(nb: nbformat.NotebookNode) -> None:
             cell.metadata.pop(key, None)
 
 
-def execute(path: Path, timeout: int = 900) -> None:
+def execute(path: Path, timeout: int = 300) -> None:
+    """Run one notebook in a fresh kernel and write it back, outputs included."""
     nb = nbformat.read(path, as_version=4)
     client = NotebookClient(nb, timeout=timeout, kernel_name="python3",
                             resources={"metadata": {"path": str(path.parent)}})
@@ -36,7 +37,12 @@ def execute(path: Path, timeout: int = 900) -> None:
 def main(argv: list[str]) -> int:
     for name in argv:
         print(f"executing {name}", flush=True)
-        execute(Path(name))
+        try:
+            execute(Path(name))
+        except TimeoutError:
+            # A kernel that stops answering (seen on a loaded machine) gets one more fresh start.
+            print(f"  {name}: a cell timed out; running it once more in a new kernel", flush=True)
+            execute(Path(name))
     return 0
 
 
