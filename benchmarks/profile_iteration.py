@@ -15,7 +15,8 @@ from posegraph_lesson import linalg, linearize
 from posegraph_lesson.graph import PoseGraph
 
 
-def _median(fn, repeats: int) -> tuple[float, object]:
+def median_time(fn, repeats: int) -> tuple[float, object]:
+    """(median seconds, last result) of ``fn()`` run ``repeats`` times."""
     times, out = [], None
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -36,19 +37,19 @@ def profile(graph: PoseGraph, repeats: int = 3, linear_solver: str = "auto") -> 
         the new point) and ``iteration`` = assemble + factor + solve + cost.
     """
     x = graph.poses
-    setup, ne = _median(lambda: linearize.NormalEquations(graph, (0,)), 1)
+    setup, ne = median_time(lambda: linearize.NormalEquations(graph, (0,)), 1)
     solver = linalg.make_solver(linear_solver)
     upper = bool(getattr(solver, "prefers_upper", False))
     assemble = ne.assemble_upper if upper else ne.assemble
-    t_lin, _ = _median(lambda: ne.linearize(x), repeats)
-    t_asm, (H, g, _) = _median(lambda: assemble(x), repeats)
+    t_lin, _ = median_time(lambda: ne.linearize(x), repeats)
+    t_asm, (H, g, _) = median_time(lambda: assemble(x), repeats)
     t0 = time.perf_counter()
     solver.factor(H, upper=upper)
     first = time.perf_counter() - t0
-    t_fac, _ = _median(lambda: solver.factor(H, upper=upper), repeats)
-    t_sol, dx = _median(lambda: solver.solve(g), repeats)
+    t_fac, _ = median_time(lambda: solver.factor(H, upper=upper), repeats)
+    t_sol, dx = median_time(lambda: solver.solve(g), repeats)
     x_new = linearize.apply_increment(x, -dx, (0,))
-    t_cost, _ = _median(lambda: ne.cost(x_new), repeats)
+    t_cost, _ = median_time(lambda: ne.cost(x_new), repeats)
     nnz_L = solver.factor_nnz() if hasattr(solver, "factor_nnz") else -1
     return {
         "n": ne.n, "nnz_H": int(ne.pattern.nnz), "nnz_L": nnz_L, "setup": setup, "first_factor": first,

@@ -42,6 +42,7 @@ sys.path.insert(0, str(HERE.parent))
 import lesson_loop  # noqa: E402
 import peers  # noqa: E402
 import profile_iteration  # noqa: E402
+from profile_iteration import median_time  # noqa: E402
 
 from posegraph_lesson import datasets, linalg, linearize, solvers, synthetic  # noqa: E402
 
@@ -89,14 +90,6 @@ def machine() -> dict[str, str]:
     }
 
 
-def median_time(fn, repeats: int):
-    """(median seconds, last result) of ``fn()`` run ``repeats`` times."""
-    times, out = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)), out
 
 
 def load_problem(name: str):
