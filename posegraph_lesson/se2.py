@@ -139,12 +139,19 @@ def between_error(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> Array:
         ``[R(dtheta)^T (R(theta_i)^T (t_j - t_i) - [dx, dy]) ; wrap(theta_j - theta_i - dtheta)]``.
     """
     pi_, pj, pz = _as_poses(xi), _as_poses(xj), _as_poses(z)
-    _edge_shape(pi_, pj, pz)
-    zhat = relative_pose(pi_, pj)
-    Rzt = np.swapaxes(rot(pz[..., 2]), -1, -2)
-    et = np.einsum("...ij,...j->...i", Rzt, zhat[..., :2] - pz[..., :2])
-    eth = wrap(pj[..., 2] - pi_[..., 2] - pz[..., 2])
-    return np.concatenate([et, eth[..., None]], axis=-1)
+    shape = _edge_shape(pi_, pj, pz)
+    # Written out entry by entry (no stacks of 2x2 rotations): the solvers call this at every
+    # iteration on every edge. u = R(theta_i)^T (t_j - t_i) is z_hat's translation.
+    ci, si = np.cos(pi_[..., 2]), np.sin(pi_[..., 2])
+    cz, sz = np.cos(pz[..., 2]), np.sin(pz[..., 2])
+    dx, dy = pj[..., 0] - pi_[..., 0], pj[..., 1] - pi_[..., 1]
+    ax = ci * dx + si * dy - pz[..., 0]  # u - [dx, dy]
+    ay = -si * dx + ci * dy - pz[..., 1]
+    e = np.empty(shape + (3,))
+    e[..., 0] = cz * ax + sz * ay  # R(dtheta)^T (u - [dx, dy])
+    e[..., 1] = -sz * ax + cz * ay
+    e[..., 2] = wrap(pj[..., 2] - pi_[..., 2] - pz[..., 2])
+    return e
 
 
 def between_jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array, Array]:
@@ -164,16 +171,17 @@ def between_jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array
     """
     pi_, pj, pz = _as_poses(xi), _as_poses(xj), _as_poses(z)
     shape = _edge_shape(pi_, pj, pz)
-    Rzt = np.swapaxes(rot(pz[..., 2]), -1, -2)
-    Rit = np.swapaxes(rot(pi_[..., 2]), -1, -2)
-    M = Rzt @ Rit
-    dt = pj[..., :2] - pi_[..., :2]
-    col = -np.einsum("...ij,jk,...k->...i", Rzt, S, np.einsum("...ij,...j->...i", Rit, dt))
+    ci, si = np.cos(pi_[..., 2]), np.sin(pi_[..., 2])
+    cz, sz = np.cos(pz[..., 2]), np.sin(pz[..., 2])
+    c, s = cz * ci - sz * si, sz * ci + cz * si  # cos, sin of dtheta + theta_i: M = R(dtheta + theta_i)^T
+    dx, dy = pj[..., 0] - pi_[..., 0], pj[..., 1] - pi_[..., 1]
+    ux, uy = ci * dx + si * dy, -si * dx + ci * dy  # u = R(theta_i)^T dt
     A = np.zeros(shape + (3, 3))
     B = np.zeros(shape + (3, 3))
-    A[..., :2, :2] = -M
-    A[..., :2, 2] = col
+    B[..., 0, 0], B[..., 0, 1], B[..., 1, 0], B[..., 1, 1] = c, s, -s, c
+    A[..., :2, :2] = -B[..., :2, :2]
+    A[..., 0, 2] = cz * uy - sz * ux  # -R(dtheta)^T S u, with S u = [-u_y, u_x]
+    A[..., 1, 2] = -sz * uy - cz * ux
     A[..., 2, 2] = -1.0
-    B[..., :2, :2] = M
     B[..., 2, 2] = 1.0
     return A, B
