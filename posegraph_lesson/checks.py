@@ -744,7 +744,9 @@ def _judge_assemble(cases: list[Case], outputs: list[Output]) -> list[Line]:
         d[idx >= 0] = step.reshape(-1, 3)
         r = e + A @ d[i] + B @ d[j]  # the edge's linearized residual after the step
         res.append(float(r @ graph.info[k] @ r))
-    ok = res[1] < res[0]
+    # A clear margin, not a rounding-level difference: weights that never reach the step leave the two
+    # residuals equal up to the last bits, which then decide a bare "<" either way.
+    ok = res[1] < 0.5 * res[0]
     lines.append(Line("raising one loop closure's weight 1000x pulls the step toward satisfying it", ok,
                       "" if ok else "the heavier edge is not fitted better: the weights do not reach the step"))
     return lines
