@@ -20,16 +20,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from posegraph_lesson import peers
 from posegraph_lesson.graph import PoseGraph
 
 
 def import_gtsam():
     """The ``gtsam`` module, or None when it is not installed."""
-    try:
-        import gtsam
-    except ImportError:
-        return None
-    return gtsam
+    return peers.gtsam_module() if peers.have_gtsam() else None
 
 
 @dataclass
@@ -41,18 +38,8 @@ class GtsamRun:
 
 
 def build(graph: PoseGraph):
-    """GTSAM's factor graph and initial Values from a PoseGraph (not timed)."""
-    gtsam = import_gtsam()
-    fg = gtsam.NonlinearFactorGraph()
-    for i, j, z, om in zip(graph.i, graph.j, graph.z, graph.info, strict=True):
-        noise = gtsam.noiseModel.Gaussian.Information(np.asarray(om, dtype=float))
-        fg.add(gtsam.BetweenFactorPose2(int(i), int(j), gtsam.Pose2(*map(float, z)), noise))
-    anchor = gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)
-    fg.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*map(float, graph.poses[0])), anchor))
-    values = gtsam.Values()
-    for k, p in enumerate(graph.poses):
-        values.insert(k, gtsam.Pose2(*map(float, p)))
-    return fg, values
+    """GTSAM's factor graph and initial Values from a PoseGraph (not timed): the package's builder."""
+    return peers.gtsam_problem(graph, prior_sigma=1e-6)
 
 
 def levenberg_marquardt(graph: PoseGraph, built=None) -> GtsamRun:
@@ -67,5 +54,4 @@ def levenberg_marquardt(graph: PoseGraph, built=None) -> GtsamRun:
     except RuntimeError as exc:  # e.g. "Indeterminant linear system"
         return GtsamRun(None, 0, time.perf_counter() - t0, str(exc).splitlines()[0][:80])
     seconds = time.perf_counter() - t0
-    poses = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(k) for k in range(graph.n_poses))])
-    return GtsamRun(poses, int(opt.iterations()), seconds)
+    return GtsamRun(peers.gtsam_poses(result, graph.n_poses), int(opt.iterations()), seconds)

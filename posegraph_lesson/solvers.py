@@ -151,6 +151,20 @@ def _solve(solver: linalg.LinearSolver, H, g: Array, what: str, upper: bool = Fa
     return dx
 
 
+def damping_diagonal(diag_H: ArrayLike, damping: str) -> Array:
+    """The diagonal of D in LM's ``(H + lambda D) dx = -g``, shape (n,).
+
+    ``"identity"``: ``D = I`` (the lesson's ``H + lambda I``). ``"diagonal"``: ``D = diag(H)``
+    (Marquardt's scale-invariant form; floored at 1e-12 so D stays positive definite).
+    """
+    d = np.asarray(diag_H, dtype=float)
+    if damping == "identity":
+        return np.ones_like(d)
+    if damping == "diagonal":
+        return np.maximum(d, 1e-12)
+    raise ValueError(f"unknown damping {damping!r}; use 'identity' or 'diagonal'")
+
+
 def gauss_newton(
     graph: PoseGraph,
     *,
@@ -295,8 +309,7 @@ def levenberg_marquardt(
     x, fixed, ne, solver = _setup(
         graph, poses, init, gauge, anchor, prior_info, error, linear_solver, gauge != "none"
     )
-    if damping not in ("identity", "diagonal"):
-        raise ValueError(f"unknown damping {damping!r}; use 'identity' or 'diagonal'")
+    damping_diagonal(np.zeros(0), damping)  # reject an unknown damping before any work
     F0 = cost(graph, x, error=error)
     upper = bool(getattr(solver, "prefers_upper", False))
     assemble = ne.assemble_upper if upper else ne.assemble
@@ -315,7 +328,7 @@ def levenberg_marquardt(
         if gn_trial:
             lam_k, A = 0.0, H
         else:
-            d = np.ones(ne.n) if damping == "identity" else np.maximum(H.data[dslots], 1e-12)
+            d = damping_diagonal(H.data[dslots], damping)
             data = H.data.copy()
             data[dslots] += lam * d
             lam_k, A = lam, type(H)((data, H.indices, H.indptr), shape=H.shape)

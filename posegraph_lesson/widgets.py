@@ -24,7 +24,7 @@ import scipy.sparse as sp
 from matplotlib.axes import Axes
 from numpy.typing import ArrayLike, NDArray
 
-from . import linalg, plotting, se2, synthetic
+from . import linalg, plotting, se2, solvers, synthetic
 from .graph import PoseGraph
 from .linearize import NormalEquations, apply_increment, cost
 from .solvers import gauss_newton
@@ -73,13 +73,7 @@ def damped_step(H: sp.spmatrix, g: ArrayLike, lam: float, damping: str = "identi
     """
     if not lam >= 0.0:
         raise ValueError(f"lambda must be >= 0, got {lam}")
-    n = H.shape[0]
-    if damping == "identity":
-        D = sp.identity(n, format="csc")
-    elif damping == "diagonal":
-        D = sp.diags(np.maximum(H.diagonal(), 1e-12), format="csc")
-    else:
-        raise ValueError(f"unknown damping {damping!r}; use 'identity' or 'diagonal'")
+    D = sp.diags(solvers.damping_diagonal(H.diagonal(), damping), format="csc")
     solver = linalg.make_solver("splu")
     solver.factor(sp.csc_matrix(H + lam * D))
     return -solver.solve(np.asarray(g, dtype=float))
