@@ -1,4 +1,5 @@
-# Conda / Binder environment. Kept equal to pyproject.toml's dependency list by tests/test_project.py.
+# Conda / Binder environment. Kept equal to pyproject.toml's dependencies plus the fast and dev extras
+# by tests/test_project.py.
 name: posegraph-lesson
 channels:
   - conda-forge
@@ -17,6 +18,7 @@ dependencies:
   - nbval>=0.11
   - pytest>=8.0
   - qdldl-python>=0.1.9
+  - cvxopt>=1.3.2
   - pytest-xdist>=3.5
   - hypothesis>=6.100
   - ruff>=0.6

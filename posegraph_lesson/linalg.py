@@ -11,10 +11,14 @@ builds it directly).
 
 Solvers
 -------
+``"cholmod"``
+    Supernodal sparse Cholesky (SuiteSparse CHOLMOD, from the package ``cvxopt``) with the AMD
+    ordering and the symbolic analysis computed once, on the first ``factor``; later calls with the
+    same pattern only redo the numeric factorization. The fast path.
 ``"qdldl"``
-    Sparse LDL^T (the QDLDL code of the OSQP project, optional package ``qdldl``) with the AMD
-    fill-reducing ordering and the elimination tree computed once, on the first ``factor``; later
-    calls with the same pattern only redo the numeric factorization. The fast path.
+    Sparse LDL^T (the QDLDL code of the OSQP project, package ``qdldl``), reusing its ordering and
+    elimination tree the same way. Simplicial (column by column): as fast as CHOLMOD on M3500,
+    2-5x slower on larger maps. The fallback where cvxopt has no wheel.
 ``"splu"``
     SciPy's SuperLU with the COLAMD ordering, refactored from scratch each time: the teaching
     baseline that needs nothing beyond SciPy (MMD_AT_PLUS_A takes minutes on city10000).
@@ -23,7 +27,7 @@ Solvers
 ``"dense"``
     Dense Cholesky, for small graphs and the dense-vs-sparse comparison.
 ``"auto"``
-    The fastest installed: ``"qdldl"`` when the package imports, else ``"splu"``.
+    The fastest installed: ``"cholmod"``, else ``"qdldl"``, else ``"splu"``.
 """
 
 from __future__ import annotations
@@ -148,35 +152,52 @@ def _import_qdldl():
     return qdldl
 
 
-class QDLDLSolver:
-    """Sparse LDL^T with an AMD ordering and symbolic analysis computed once (package ``qdldl``).
+def _import_cholmod():
+    try:
+        import cvxopt
+        import cvxopt.cholmod
+    except ImportError:
+        return None
+    return cvxopt
 
-    The first :meth:`factor` runs AMD, the elimination tree and the numeric factorization; each
-    later call whose H has the same sparsity pattern (same ``indptr`` and ``indices`` of the upper
-    triangle) only refactors the numbers (``qdldl.Solver.update``), which is what Gauss-Newton and
-    Levenberg-Marquardt need: H and ``H + lambda D`` keep one pattern for a whole run. A new pattern
-    starts over.
 
-    ``qdldl`` does not report a zero pivot on ``update``; every :meth:`solve` therefore checks the
-    residual ``||H x - b||`` and raises :class:`SingularSystemError` when the factorization was bad.
+def _upper_csc(H: sp.spmatrix, upper: bool) -> sp.csc_matrix:
+    """The upper triangle of H (with the diagonal) as CSC with sorted indices."""
+    if upper:
+        U = H if sp.isspmatrix_csc(H) and H.has_sorted_indices else sp.csc_matrix(H)
+        if not U.has_sorted_indices:
+            U = U.sorted_indices()
+    else:
+        U = sp.triu(sp.csc_matrix(H), format="csc")
+        U.sort_indices()
+    if U.shape[0] == 0:
+        raise SingularSystemError("H is empty (no free poses)")
+    return U
+
+
+class _ReusedAnalysisSolver:
+    """A factorization whose ordering and symbolic analysis are computed once per sparsity pattern.
+
+    The first :meth:`factor` computes the fill-reducing ordering, the symbolic analysis and the
+    numeric factorization; each later call whose H has the same pattern (same ``indptr`` and
+    ``indices`` of the upper triangle) only refactors the numbers, which is what Gauss-Newton and
+    Levenberg-Marquardt need: H and ``H + lambda D`` keep one pattern for a whole run. A new
+    pattern starts over. Every :meth:`solve` checks the residual ``||H x - b||`` and raises
+    :class:`SingularSystemError` when the factorization was bad (a zero pivot that a refactorization
+    did not report, or a singular H that rounding made look definite).
+
+    Subclasses implement ``_analyse_and_factor(U)``, ``_refactor(U)`` and ``_solve(b)``, with ``U``
+    the upper triangle as CSC.
     """
 
-    name = "qdldl"
     prefers_upper = True
     #: Residual check: ``||H x - b||_inf <= tol * (max|H| ||x||_inf + ||b||_inf)``; loose, it only catches garbage.
     residual_tol = 1e-6
 
     def __init__(self) -> None:
-        self._qdldl = _import_qdldl()
-        if self._qdldl is None:
-            raise ImportError(
-                "linear solver 'qdldl' needs the qdldl package (pip install qdldl); "
-                "linear_solver='splu' works with SciPy alone"
-            )
-        self._solver = None
         self._indptr: NDArray[np.int32] | None = None
         self._indices: NDArray[np.int32] | None = None
-        self.symbolic_analyses = 0  # how many times the ordering and elimination tree were computed
+        self.symbolic_analyses = 0  # how many times the ordering and symbolic analysis were computed
         self.numeric_factorizations = 0
 
     def _same_pattern(self, U: sp.csc_matrix) -> bool:
@@ -193,29 +214,18 @@ class QDLDLSolver:
 
     def factor(self, H: sp.spmatrix, upper: bool = False) -> None:
         _check_square(H)
-        if upper:
-            U = H if sp.isspmatrix_csc(H) and H.has_sorted_indices else sp.csc_matrix(H)
-            if not U.has_sorted_indices:
-                U = U.sorted_indices()
-        else:
-            U = sp.triu(sp.csc_matrix(H), format="csc")
-            U.sort_indices()
-        if U.shape[0] == 0:
-            raise SingularSystemError("H is empty (no free poses)")
+        U = _upper_csc(H, upper)
         self._U = U
         self._scale = float(np.abs(U.data).max()) if U.nnz else 0.0
         if self._same_pattern(U):
-            self._solver.update(U, upper=True)
+            self._refactor(U)
         else:
             self._new_factorization(U)
         self.numeric_factorizations += 1
 
     def _new_factorization(self, U: sp.csc_matrix) -> None:
-        try:
-            self._solver = self._qdldl.Solver(U, upper=True)
-        except (RuntimeError, ValueError) as exc:  # zero pivot: "not quasi-definite"
-            self._solver, self._indptr, self._indices = None, None, None
-            raise SingularSystemError(f"sparse LDL^T failed: {exc}") from None
+        self._indptr, self._indices = None, None
+        self._analyse_and_factor(U)  # raises SingularSystemError on a zero pivot
         self._indptr, self._indices = U.indptr, U.indices
         self.symbolic_analyses += 1
 
@@ -227,14 +237,110 @@ class QDLDLSolver:
 
     def solve(self, b: Array) -> Array:
         b = np.ascontiguousarray(b, dtype=float)
-        x = self._solver.solve(b)
+        x = self._solve(b)
         if not self._residual_ok(x, b):
-            # update() keeps going past a zero pivot; a fresh factorization reports it (or fixes a bad update).
+            # A fresh factorization reports a zero pivot that a refactorization passed over (or fixes a bad one).
             self._new_factorization(self._U)
-            x = self._solver.solve(b)
+            x = self._solve(b)
             if not self._residual_ok(x, b):
-                raise SingularSystemError("sparse LDL^T gave a solution with a large residual (H singular?)")
+                raise SingularSystemError(f"{self.name}: the solution has a large residual (H singular?)")
         return x
+
+
+class CholmodSolver(_ReusedAnalysisSolver):
+    """Supernodal sparse Cholesky ``H = L L^T`` (SuiteSparse CHOLMOD, through the package ``cvxopt``).
+
+    CHOLMOD's AMD ordering and supernodal symbolic analysis are computed once per pattern; each
+    iteration copies the new values into the same matrix and refactors. Dense BLAS kernels on the
+    supernodes make it several times faster than ``"qdldl"`` once the factor is large (city10000:
+    about 2x; a 100k-pose world: about 5x). Needs H positive definite (gauge fixed, or damped): a
+    zero or negative pivot raises :class:`SingularSystemError`.
+    """
+
+    name = "cholmod"
+
+    def __init__(self) -> None:
+        self._cvxopt = _import_cholmod()
+        if self._cvxopt is None:
+            raise ImportError(
+                "linear solver 'cholmod' needs the cvxopt package (pip install cvxopt); "
+                "linear_solver='qdldl' or 'splu' work without it"
+            )
+        super().__init__()
+
+    def _numeric(self) -> None:
+        cholmod = self._cvxopt.cholmod
+        try:
+            cholmod.numeric(self._A, self._F)
+        except ArithmeticError as exc:  # CHOLMOD reports the column of the failed pivot
+            raise SingularSystemError(f"sparse Cholesky failed: H is not positive definite (pivot {exc})") from None
+
+    def _analyse_and_factor(self, U: sp.csc_matrix) -> None:
+        cvxopt = self._cvxopt
+        n = U.shape[0]
+        rows = cvxopt.matrix(U.indices.astype(np.int64))
+        cols = cvxopt.matrix(np.repeat(np.arange(n, dtype=np.int64), np.diff(U.indptr)))
+        self._A = cvxopt.spmatrix(cvxopt.matrix(U.data), rows, cols, (n, n))
+        # cvxopt keeps explicit zeros and sorts by (column, row): its storage is U's CSC order, so
+        # later iterations can copy U.data straight in.
+        if len(self._A) != U.nnz:
+            raise RuntimeError(f"cvxopt stored {len(self._A)} of the {U.nnz} entries of H")
+        saved = dict(cvxopt.cholmod.options)
+        cvxopt.cholmod.options.clear()
+        cvxopt.cholmod.options["supernodal"] = 2  # CHOLMOD_SUPERNODAL
+        try:
+            self._F = cvxopt.cholmod.symbolic(self._A, uplo="U")
+        finally:
+            cvxopt.cholmod.options.clear()
+            cvxopt.cholmod.options.update(saved)
+        self._numeric()
+
+    def _refactor(self, U: sp.csc_matrix) -> None:
+        self._A.V = self._cvxopt.matrix(U.data)
+        self._numeric()
+
+    def _solve(self, b: Array) -> Array:
+        B = self._cvxopt.matrix(b)
+        self._cvxopt.cholmod.solve(self._F, B)
+        return np.array(B, dtype=float).ravel()
+
+    def factor_nnz(self) -> int:
+        """Nonzeros of the strictly lower part of the factor L (the fill)."""
+        L = self._cvxopt.cholmod.getfactor(self._F)
+        return int(len(L) - L.size[0])
+
+
+class QDLDLSolver(_ReusedAnalysisSolver):
+    """Sparse LDL^T with an AMD ordering and symbolic analysis computed once (package ``qdldl``).
+
+    See :class:`_ReusedAnalysisSolver` for the reuse. ``qdldl`` does not report a zero pivot on
+    ``update``; the residual check of :meth:`solve` catches it.
+    """
+
+    name = "qdldl"
+
+    def __init__(self) -> None:
+        self._qdldl = _import_qdldl()
+        if self._qdldl is None:
+            raise ImportError(
+                "linear solver 'qdldl' needs the qdldl package (pip install qdldl); "
+                "linear_solver='splu' works with SciPy alone"
+            )
+        super().__init__()
+        self._solver = None
+
+    def _analyse_and_factor(self, U: sp.csc_matrix) -> None:
+        try:
+            self._solver = self._qdldl.Solver(U, upper=True)
+        except (RuntimeError, ValueError) as exc:  # zero pivot: "not quasi-definite"
+            self._solver = None
+            raise SingularSystemError(f"sparse LDL^T failed: {exc}") from None
+
+    def _refactor(self, U: sp.csc_matrix) -> None:
+        self._solver.update(U, upper=True)
+
+    def _solve(self, b: Array) -> Array:
+        return self._solver.solve(b)
 
     def factor_nnz(self) -> int:
         """Nonzeros of the strictly lower factor L (the fill; D is the diagonal)."""
@@ -243,6 +349,7 @@ class QDLDLSolver:
 
 
 SOLVERS: dict[str, type] = {
+    "cholmod": CholmodSolver,
     "qdldl": QDLDLSolver,
     "splu": SuperLUSolver,
     "spsolve": SpsolveSolver,
@@ -250,15 +357,18 @@ SOLVERS: dict[str, type] = {
 }
 
 
+_OPTIONAL = {"cholmod": _import_cholmod, "qdldl": _import_qdldl}
+
+
 def available_solvers() -> list[str]:
-    """Names of the solvers that work in this environment (``"qdldl"`` only when its package imports)."""
-    return [name for name in SOLVERS if name != "qdldl" or _import_qdldl() is not None]
+    """Names of the solvers that work in this environment (``"cholmod"``, ``"qdldl"`` only when their packages import)."""
+    return [name for name in SOLVERS if name not in _OPTIONAL or _OPTIONAL[name]() is not None]
 
 
 def resolve_name(name: str = "auto") -> str:
-    """The solver ``name`` stands for: ``"auto"`` becomes ``"qdldl"`` if installed, else ``"splu"``."""
+    """The solver ``name`` stands for: ``"auto"`` is the first of ``"cholmod"``, ``"qdldl"``, ``"splu"`` installed."""
     if name == "auto":
-        return "qdldl" if _import_qdldl() is not None else "splu"
+        return next(n for n in ("cholmod", "qdldl", "splu") if n not in _OPTIONAL or _OPTIONAL[n]() is not None)
     if name not in SOLVERS:
         raise ValueError(f"unknown linear solver {name!r}; choose from {sorted(SOLVERS)} or 'auto'")
     return name

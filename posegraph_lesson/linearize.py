@@ -277,12 +277,19 @@ class NormalEquations:
         fstride = 3 * nb[bQ]
         nnz = 9 * K
         a_, b_ = a3[None, :, None], a3[None, None, :]
-        fpos = (fbase[:, None, None] + a_ + fstride[:, None, None] * b_).reshape(-1)  # (K*9,), (a, b) order
-        indices = np.empty(nnz, np.int32)
-        indices[fpos] = np.broadcast_to(3 * bP[:, None, None] + a_, (K, 3, 3)).reshape(-1)
-        self._nnz, self._indices = nnz, indices
+        self._nnz = nnz
         self._indptr = np.concatenate([[0], np.cumsum(np.repeat(3 * nb, 3))]).astype(np.int32)
-        self.pattern = sp.csc_matrix((np.ones(nnz), indices, self._indptr), shape=(self.n, self.n))
+
+        def full_positions() -> NDArray[np.int64]:
+            return (fbase[:, None, None] + a_ + fstride[:, None, None] * b_).reshape(-1)  # (K*9,), (a, b) order
+
+        def full_indices() -> NDArray[np.int32]:
+            indices = np.empty(nnz, np.int32)
+            indices[self._fpos] = np.broadcast_to(3 * bP[:, None, None] + a_, (K, 3, 3)).reshape(-1)
+            return indices
+
+        def full_pattern() -> sp.csc_matrix:
+            return sp.csc_matrix((np.ones(nnz), self._indices, self._indptr), shape=(self.n, self.n))
 
         # Upper pattern. In block column Q the off = nbu - 1 blocks above the diagonal come first (rows
         # sorted), then the diagonal block's rows a <= b: column 3Q + b starts at
@@ -312,22 +319,22 @@ class NormalEquations:
 
         # Slots of the 36 entries of every edge's 6x6 block (row-major: (s_r, a, s_c, b)), (M*36,), in
         # the upper data; entries of anchored poses and of the lower triangle go to the spare slot.
+        # An edge's block (s_r, s_c) is block kb of H (K, a spare all-cut-off block, for anchored poses):
+        # its 9 slots are that block's, gathered in one go, (M, 2, 2, 3, 3) -> (M, s_r, a, s_c, b).
         M = graph.n_edges
-        okb = ok.reshape(M, 2, 1, 2, 1)
-        kb = np.where(ok.reshape(-1), binv, 0).reshape(M, 2, 1, 2, 1)
-        ea, eb = a3[None, None, :, None, None], a3[None, None, None, None, :]
-        ue = ustart[kb] + ea + ustride[kb] * eb + eb * (eb + 1) // 2
-        uok_e = okb & ((kind[kb] > 0) | ((kind[kb] == 0) & (ea <= eb)))
+        kb = np.where(ok, binv.reshape(M, 2, 2), K)
+        spare = np.full((1, 3, 3), nnz_up, np.int64)
+        up_blocks = np.concatenate([np.where(uok, upos, nnz_up), spare])  # (K + 1, 3, 3)
+        e_up = up_blocks[kb].transpose(0, 1, 3, 2, 4).reshape(-1)
         # Priors: a 3x3 block on their pose's diagonal (9 values each, row-major (a, b)).
         pk = np.searchsorted(ub, prior_pose[prior_pose >= 0] * (nf + 1))
-        pu = [np.where(uok[k], upos[k], nnz_up).reshape(-1) for k in pk]
-        self._up_slot = np.concatenate([np.where(uok_e, ue, nnz_up).reshape(-1)] + pu).astype(np.int64)
+        self._up_slot = np.concatenate([e_up] + [up_blocks[k].reshape(-1) for k in pk]).astype(np.int64)
 
         def full_slots() -> NDArray[np.int64]:
             # The same for the full data (both triangles): built on first use, the fast path never needs it.
-            fslot = np.where(okb, fbase[kb] + ea + fstride[kb] * eb, nnz)
-            pf = [(fbase[k] + a_ + fstride[k] * b_).reshape(-1) for k in pk]
-            return np.concatenate([fslot.reshape(-1)] + pf).astype(np.int64)
+            full_blocks = np.concatenate([self._fpos.reshape(K, 3, 3), np.full((1, 3, 3), nnz, np.int64)])
+            fslot = full_blocks[kb].transpose(0, 1, 3, 2, 4).reshape(-1)
+            return np.concatenate([fslot] + [full_blocks[k].reshape(-1) for k in pk]).astype(np.int64)
 
         def full_from_up() -> NDArray[np.int64]:
             # Where each full entry reads its value in the upper data: itself above the diagonal, the
@@ -340,10 +347,14 @@ class NormalEquations:
             dg = np.broadcast_to((kind == 0)[:, None, None], (K, 3, 3)) & ~uok
             src = np.where(dg, np.swapaxes(upos, 1, 2), src)
             out = np.empty(nnz, np.int64)
-            out[fpos] = src.reshape(-1)
+            out[self._fpos] = src.reshape(-1)
             return out
 
-        self._lazy = {"_slot": full_slots, "_full_from_up": full_from_up}
+        # The full H's index arrays are built on first use: the fast (upper-triangle) path never needs them.
+        self._lazy = {
+            "_fpos": full_positions, "_indices": full_indices, "pattern": full_pattern,
+            "_slot": full_slots, "_full_from_up": full_from_up,
+        }
 
     def __getattr__(self, name: str):
         # Lazily built index arrays of the full H (see _build_pattern); called only for missing attributes.

@@ -68,7 +68,8 @@ class SolverResult:
     iterations : int
         Number of iterations run (linear solves).
     stop_reason : str
-        ``"step"`` (||dx|| < step_tol), ``"cost"`` (relative decrease < cost_tol), ``"max_iterations"``,
+        ``"step"`` (||dx|| < step_tol), ``"cost"`` (relative decrease < cost_tol), ``"rate"`` (the
+        decrease still to come, estimated from two Gauss-Newton steps, < rate_tol), ``"max_iterations"``,
         ``"lambda"`` (LM damping grew past its cap without finding a better point) or ``"diverged"``
         (the cost became non-finite).
     history : list of IterationRecord
@@ -93,7 +94,7 @@ class SolverResult:
     @property
     def converged(self) -> bool:
         """True when a tolerance (not the cap or a failure) ended the run."""
-        return self.stop_reason in ("step", "cost")
+        return self.stop_reason in ("step", "cost", "rate")
 
     def costs(self) -> Array:
         """F at the start of each iteration followed by the final F, shape (iterations + 1,)."""
@@ -151,6 +152,25 @@ def _solve(solver: linalg.LinearSolver, H, g: Array, what: str, upper: bool = Fa
     return dx
 
 
+def remaining_decrease(previous: float, current: float) -> float:
+    """Estimated relative decrease still to come after two Gauss-Newton steps, ``d_k^2 / (d_{k-1} - d_k)``.
+
+    ``previous`` and ``current`` are the relative decreases ``d = (F_k - F_{k+1}) / F_k`` of two
+    consecutive accepted undamped steps. If the decreases shrink geometrically with ratio
+    ``c = d_k / d_{k-1}`` (Gauss-Newton's linear rate on a problem with residuals; faster than that
+    is quadratic convergence, for which this overestimates), the decreases still to come add up to
+    ``d_k c / (1 - c)``. Returns ``inf`` when the decreases do not shrink or one is unknown (inf).
+    """
+    if not (0.0 <= current < previous < np.inf):
+        return np.inf
+    return current * current / (previous - current)
+
+
+def _well_modelled(rho: float) -> bool:
+    # The quadratic model predicted the decrease (rho near 1): the rate estimate can be trusted.
+    return 0.5 <= rho <= 1.5
+
+
 def damping_diagonal(diag_H: ArrayLike, damping: str) -> Array:
     """The diagonal of D in LM's ``(H + lambda D) dx = -g``, shape (n,).
 
@@ -177,6 +197,7 @@ def gauss_newton(
     max_iterations: int = 50,
     step_tol: float = 1e-8,
     cost_tol: float = 1e-12,
+    rate_tol: float = 1e-10,
     linear_solver: str = "auto",
     verbose: bool = False,
 ) -> SolverResult:
@@ -202,6 +223,12 @@ def gauss_newton(
         Stop when ``||dx|| < step_tol``.
     cost_tol : float
         Stop when ``|F_k - F_{k+1}| / F_k < cost_tol``.
+    rate_tol : float
+        Stop when two consecutive Gauss-Newton steps, each decreasing F as the quadratic model
+        predicted (gain ratio in [0.5, 1.5]), show a rate at which the decrease still to come,
+        :func:`remaining_decrease`, is below ``rate_tol`` (relative to F). This saves the one or two
+        iterations that ``cost_tol`` needs to confirm a converged run (M3500: 6 solves, not 8).
+        ``0`` turns it off.
     linear_solver : str
         ``"auto"`` or a name from :data:`posegraph_lesson.linalg.SOLVERS`.
     verbose : bool
@@ -219,6 +246,7 @@ def gauss_newton(
     H, g, F = assemble(x)
     history: list[IterationRecord] = []
     reason = "max_iterations"
+    last_decrease = np.inf  # relative decrease of the previous well-modelled step
     for k in range(max_iterations):
         dx = _solve(solver, H, g, "H", upper)
         step = float(np.linalg.norm(dx))
@@ -239,6 +267,11 @@ def gauss_newton(
         if F_old <= 0.0 or abs(F_old - F_new) <= cost_tol * F_old:
             reason = "cost"
             break
+        decrease = (F_old - F_new) / F_old if _well_modelled(rho) else np.inf
+        if remaining_decrease(last_decrease, decrease) < rate_tol:
+            reason = "rate"
+            break
+        last_decrease = decrease
     return SolverResult(
         x, cost(graph, x, error=error), F0, len(history), reason, history, "gauss_newton", init,
         time.perf_counter() - t0,
@@ -260,6 +293,7 @@ def levenberg_marquardt(
     max_iterations: int = 1000,
     step_tol: float = 1e-8,
     cost_tol: float = 1e-12,
+    rate_tol: float = 1e-10,
     linear_solver: str = "auto",
     verbose: bool = False,
     try_gauss_newton: bool = True,
@@ -297,6 +331,10 @@ def levenberg_marquardt(
         Cap on the number of linear solves (history records), GN trials included.
     try_gauss_newton : bool
         Try the undamped step first after each accepted step (see above).
+    rate_tol : float
+        As for :func:`gauss_newton`, from consecutive accepted Gauss-Newton trials only: damped
+        steps say nothing about how far the minimum is (on intel they creep along a valley with small
+        relative decreases, and ``cost_tol=1e-5`` stops there 1.2e-4 above the optimum).
 
     Other parameters are as for :func:`gauss_newton`.
 
@@ -322,6 +360,7 @@ def levenberg_marquardt(
     gn_trial = False  # the first solve is damped; after accepted steps GN is tried first
     allow_gn = try_gauss_newton and gauge != "none"
     gn_wait, gn_backoff = 0, 0  # accepted damped steps to wait before the next GN trial, and its growth
+    last_decrease = np.inf  # relative decrease of the previous accepted, well-modelled GN step
     for k in range(max_iterations):
         # H + lambda D has H's pattern: only the diagonal entries change (the factorization's
         # ordering and symbolic analysis are reused by solvers that cache them).
@@ -349,8 +388,19 @@ def levenberg_marquardt(
         accepted = bool(np.isfinite(F_new) and F_new < F)
         history.append(IterationRecord(k, F, step, F_new, float(rho), lam_k, accepted))
         if accepted:
-            F_old = F
-            x = x_new
+            F_old, x = F, x_new
+            # The stopping tests come before the assembly at the new point: a last H is not needed.
+            if step < step_tol:
+                reason = "step"
+                break
+            if F_old <= 0.0 or abs(F_old - F_new) <= cost_tol * F_old:
+                reason = "cost"
+                break
+            decrease = (F_old - F_new) / F_old if gn_trial and _well_modelled(rho) else np.inf
+            if remaining_decrease(last_decrease, decrease) < rate_tol:
+                reason = "rate"
+                break
+            last_decrease = decrease
             H, g, F = assemble(x)
             if gn_trial:
                 gn_backoff = 0  # GN works here: try it again after the next step too
@@ -360,12 +410,6 @@ def levenberg_marquardt(
                 nu = 2.0
                 gn_wait -= 1
             gn_trial = allow_gn and gn_wait <= 0
-            if step < step_tol:
-                reason = "step"
-                break
-            if F_old <= 0.0 or abs(F_old - F) <= cost_tol * F_old:
-                reason = "cost"
-                break
         elif gn_trial:
             # The GN step failed: solve the damped system at the same point, and wait longer
             # (1, 2, 4, ... accepted steps) before the next trial, so failing trials cost few solves.

@@ -76,7 +76,7 @@ def test_solve_prints_iterations_and_summary(solved, name, method):
     assert len(iters) == int(s["iterations"]) >= 1
     assert abs(float(s["initial"]) - cost(graph)) <= 1e-6 * cost(graph)
     assert abs(float(s["final"]) - OPTIMA[name]) <= 1e-6 * OPTIMA[name]
-    assert s["reason"] in ("step", "cost")
+    assert s["reason"] in ("step", "cost", "rate")
     if method == "lm":
         assert all("lambda=" in line for line in iters)
 

@@ -2,7 +2,7 @@
 
 Random SPD systems (with the block sparsity of a pose graph), the H of real maps, the upper-triangle
 input, the reuse of the symbolic factorization after the values change (and after the pattern
-changes), singular systems, and "auto" without the optional qdldl package.
+changes), singular systems, and "auto" without the optional packages (cvxopt's CHOLMOD, qdldl).
 """
 
 from __future__ import annotations
@@ -17,8 +17,11 @@ from conftest import needs_data
 from posegraph_lesson import datasets, linalg, linearize, solvers, synthetic
 
 HAVE_QDLDL = linalg._import_qdldl() is not None
-needs_qdldl = pytest.mark.skipif(not HAVE_QDLDL, reason="the optional qdldl package is not installed")
-SPARSE = ["splu", "spsolve"] + (["qdldl"] if HAVE_QDLDL else [])
+HAVE_CHOLMOD = linalg._import_cholmod() is not None
+needs_cholmod = pytest.mark.skipif(not HAVE_CHOLMOD, reason="cvxopt (CHOLMOD) is not installed")
+#: The solvers that reuse their ordering and symbolic analysis across factorizations.
+REUSING = (["qdldl"] if HAVE_QDLDL else []) + (["cholmod"] if HAVE_CHOLMOD else [])
+SPARSE = ["splu", "spsolve"] + REUSING
 ALL = SPARSE + ["dense"]
 
 
@@ -88,12 +91,12 @@ def test_upper_input_equals_full_input():
     np.testing.assert_allclose(linalg.symmetric_from_upper(sp.triu(H)).toarray(), H.toarray())
 
 
-@needs_qdldl
-def test_qdldl_reuses_its_symbolic_factorization_when_values_change():
+@pytest.mark.parametrize("name", REUSING)
+def test_reused_symbolic_factorization_when_values_change(name):
     """Same pattern, new values (as in GN iterations and H + lambda D): one analysis, correct answers."""
     graph, _ = synthetic.manhattan_world(400, seed=1)
     ne = linearize.NormalEquations(graph, (0,))
-    s = linalg.make_solver("qdldl")
+    s = linalg.make_solver(name)
     rng = np.random.default_rng(0)
     x = graph.poses
     for k in range(4):
@@ -110,9 +113,9 @@ def test_qdldl_reuses_its_symbolic_factorization_when_values_change():
     assert s.symbolic_analyses == 1 and s.numeric_factorizations == 4
 
 
-@needs_qdldl
-def test_qdldl_starts_over_on_a_new_pattern():
-    s = linalg.make_solver("qdldl")
+@pytest.mark.parametrize("name", REUSING)
+def test_new_pattern_starts_over(name):
+    s = linalg.make_solver(name)
     for seed in (0, 1):  # two different random patterns
         H = random_spd(50, 0.08, seed)
         b = np.ones(50)
@@ -135,10 +138,10 @@ def test_singular_system_is_reported(name):
     assert not np.allclose(H @ x, b), "a singular, inconsistent system must not look solved"
 
 
-@needs_qdldl
-def test_qdldl_update_to_a_singular_matrix_raises():
-    """qdldl's refactorization does not report a zero pivot: the residual check must catch it."""
-    s = linalg.make_solver("qdldl")
+@pytest.mark.parametrize("name", REUSING)
+def test_refactorization_to_a_singular_matrix_raises(name):
+    """qdldl's refactorization does not report a zero pivot (the residual check must catch it); CHOLMOD's does."""
+    s = linalg.make_solver(name)
     good = sp.csc_matrix(np.array([[2.0, 1.0], [1.0, 2.0]]))
     s.factor(good)
     bad = sp.csc_matrix(np.array([[1.0, 1.0], [1.0, 1.0]]))  # same pattern, singular
@@ -147,29 +150,53 @@ def test_qdldl_update_to_a_singular_matrix_raises():
         s.solve(np.array([1.0, 0.0]))
 
 
-def test_auto_without_qdldl(monkeypatch):
-    """'auto' falls back to SciPy's SuperLU when qdldl cannot be imported, and the solvers still work."""
-    monkeypatch.setitem(sys.modules, "qdldl", None)  # makes `import qdldl` raise ImportError
-    assert linalg.resolve_name("auto") == "splu"
-    assert "qdldl" not in linalg.available_solvers()
-    assert isinstance(linalg.make_solver("auto"), linalg.SuperLUSolver)
-    with pytest.raises(ImportError, match="pip install qdldl"):
-        linalg.make_solver("qdldl")
+@pytest.mark.parametrize(
+    ("missing", "expected"),
+    [(["cvxopt"], "qdldl"), (["qdldl"], "cholmod"), (["cvxopt", "qdldl"], "splu")],
+    ids=["no-cvxopt", "no-qdldl", "neither"],
+)
+def test_auto_without_the_optional_solvers(monkeypatch, missing, expected):
+    """'auto' takes the next solver when a package cannot be imported, down to SciPy's SuperLU; all still work."""
+    if expected != "splu" and expected not in linalg.available_solvers():
+        pytest.skip(f"{expected} itself is not installed")
+    for module in missing:
+        monkeypatch.setitem(sys.modules, module, None)  # makes `import module` raise ImportError
+        monkeypatch.setitem(sys.modules, f"{module}.cholmod", None)
+    assert linalg.resolve_name("auto") == expected
+    assert isinstance(linalg.make_solver("auto"), linalg.SOLVERS[expected])
+    for module, name in (("cvxopt", "cholmod"), ("qdldl", "qdldl")):
+        if module in missing:
+            assert name not in linalg.available_solvers()
+            with pytest.raises(ImportError, match=f"pip install {module}"):
+                linalg.make_solver(name)
     graph, _ = synthetic.lesson_arc()
     result = solvers.levenberg_marquardt(graph)  # linear_solver="auto"
     ref = solvers.gauss_newton(graph, linear_solver="dense")
     assert abs(result.cost - ref.cost) <= 1e-9 * ref.cost
 
 
-@needs_qdldl
-def test_auto_picks_qdldl_when_installed():
-    assert linalg.resolve_name("auto") == "qdldl"
-    assert isinstance(linalg.make_solver(), linalg.QDLDLSolver)
+@needs_cholmod
+def test_auto_picks_cholmod_when_installed():
+    assert linalg.resolve_name("auto") == "cholmod"
+    assert isinstance(linalg.make_solver(), linalg.CholmodSolver)
+
+
+@needs_cholmod
+def test_cholmod_leaves_cvxopts_options_as_it_found_them():
+    import cvxopt.cholmod
+
+    cvxopt.cholmod.options["supernodal"] = 0
+    try:
+        s = linalg.make_solver("cholmod")
+        s.factor(random_spd(30, 0.1, 0))
+        assert cvxopt.cholmod.options == {"supernodal": 0}
+    finally:
+        cvxopt.cholmod.options.clear()
 
 
 def test_unknown_solver_and_bad_shape():
     with pytest.raises(ValueError, match="unknown linear solver"):
-        linalg.make_solver("cholmod")
+        linalg.make_solver("cholesky")
     with pytest.raises(ValueError, match="square"):
         linalg.make_solver("splu").factor(sp.csc_matrix(np.ones((2, 3))))
 

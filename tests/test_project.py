@@ -79,7 +79,8 @@ def pyproject() -> dict:
 def test_environment_yml_equals_pyproject(pyproject):
     conda, pip, channels = environment_yml()
     project = pyproject["project"]
-    wanted = parse_requirements(project["dependencies"] + project["optional-dependencies"]["dev"])
+    extras = project["optional-dependencies"]
+    wanted = parse_requirements(project["dependencies"] + extras["fast"] + extras["dev"])
     # python and pip are the conda environment's own; python's bound is pyproject's requires-python.
     rest = [c for c in conda if normalize(c.split(">")[0].split("=")[0]) not in ("python", "pip")]
     assert parse_requirements(rest) == wanted

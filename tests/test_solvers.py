@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 from conftest import OPTIMA, needs_data
 
-from posegraph_lesson import SolverResult, datasets, gauss_newton, levenberg_marquardt, se2, synthetic
+from posegraph_lesson import SolverResult, datasets, gauss_newton, levenberg_marquardt, linalg, se2, synthetic
 from posegraph_lesson import linearize as L
 from posegraph_lesson.graph import PoseGraph
 
 SOLVERS = {"gn": gauss_newton, "lm": levenberg_marquardt}
-STOP_REASONS = {"step", "cost", "max_iterations", "lambda", "diverged"}
+STOP_REASONS = {"step", "cost", "rate", "max_iterations", "lambda", "diverged"}
 LOG_LINE = re.compile(r"^iter=\d\d chi2=\S+ \|dx\|=\S+")
 
 
@@ -106,7 +106,7 @@ def test_lesson_arc_converges_as_the_lesson_says(arc, method):
     graph, truth = arc
     result = SOLVERS[method](graph)
     assert_valid_result(result, graph)
-    assert result.stop_reason in ("step", "cost")
+    assert result.stop_reason in ("step", "cost", "rate")
     assert result.iterations <= (6 if method == "gn" else 10)
     costs = result.costs()
     # chi2 falls by orders of magnitude in the first step, then settles at its minimum.
@@ -300,10 +300,10 @@ def test_iteration_cap(arc):
         assert not result.converged
 
 
-@pytest.mark.parametrize("solver", ["splu", "spsolve", "dense", "qdldl"])
+@pytest.mark.parametrize("solver", ["splu", "spsolve", "dense", "qdldl", "cholmod"])
 def test_linear_solvers_agree(arc, solver):
-    if solver == "qdldl":
-        pytest.importorskip("qdldl")  # an optional extra; "auto" picks it when installed
+    if solver not in linalg.available_solvers():
+        pytest.skip(f"{solver}'s package is not installed")
     graph, _ = arc
     ref = gauss_newton(graph)
     result = gauss_newton(graph, linear_solver=solver)
@@ -345,3 +345,59 @@ def test_result_summary_and_history_fields(arc):
     h = result.history[0]
     assert h.iteration == 0 and h.lam == 1e-5 and h.step_norm > 0 and np.isfinite(h.gain_ratio)
     assert gauss_newton(arc[0]).history[0].lam == 0.0
+
+
+# --------------------------------------------------------------------------------------------------
+# The rate stopping rule (rate_tol)
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("ratio", [1e-4, 0.01, 0.3, 0.7])
+def test_remaining_decrease_sums_a_geometric_tail(ratio):
+    """For decreases d, d c, d c^2, ... the estimate after two of them is the sum of all that follow."""
+    from posegraph_lesson.solvers import remaining_decrease
+
+    d0 = 1e-3
+    tail = sum(d0 * ratio ** k for k in range(2, 400))
+    assert remaining_decrease(d0, d0 * ratio) == pytest.approx(tail, rel=1e-9)
+
+
+def test_remaining_decrease_is_infinite_without_two_shrinking_decreases():
+    from posegraph_lesson.solvers import remaining_decrease
+
+    assert remaining_decrease(np.inf, 1e-9) == np.inf  # no previous Gauss-Newton step
+    assert remaining_decrease(1e-6, 1e-6) == np.inf  # not shrinking
+    assert remaining_decrease(1e-6, 2e-6) == np.inf
+    assert remaining_decrease(1e-6, np.inf) == np.inf
+
+
+@pytest.mark.parametrize("method", ["gn", "lm"])
+@pytest.mark.parametrize("seed", range(6))
+def test_rate_rule_stops_at_the_tight_optimum_with_fewer_solves(method, seed):
+    """On random worlds, stopping by rate ends within 1e-9 (relative) of a run to cost_tol=1e-14, sooner."""
+    graph, _ = synthetic.manhattan_world(400 + 150 * seed, seed=seed, noise_xy=0.05, noise_theta=0.02)
+    poses = synthetic.odometry_chain(graph.z[: graph.n_poses - 1])
+    fast = SOLVERS[method](graph, poses=poses)
+    tight = SOLVERS[method](graph, poses=poses, rate_tol=0.0, cost_tol=1e-14)
+    assert tight.converged and fast.converged
+    assert abs(fast.cost - tight.cost) <= 1e-9 * tight.cost, (fast.summary(), tight.summary())
+    assert fast.iterations <= tight.iterations
+    if fast.stop_reason == "rate":
+        assert fast.iterations < tight.iterations
+
+
+def test_rate_rule_needs_gauss_newton_steps(arc):
+    """Classic LM (damped steps only) never stops by rate: a damped step's decrease says nothing of the minimum."""
+    result = levenberg_marquardt(arc[0], try_gauss_newton=False)
+    assert result.converged and result.stop_reason != "rate"
+    assert all(h.lam > 0 for h in result.history)
+
+
+@needs_data
+@pytest.mark.parametrize("name", ["m3500", "city10000", "csail"])
+def test_rate_rule_saves_the_confirming_solves_on_real_maps(name):
+    graph = datasets.load(name)
+    fast = levenberg_marquardt(graph)
+    slow = levenberg_marquardt(graph, rate_tol=0.0)
+    assert fast.stop_reason == "rate" and fast.iterations < slow.iterations
+    assert abs(fast.cost - OPTIMA[name]) <= 1e-8 * OPTIMA[name]
