@@ -361,7 +361,7 @@ _OPTIONAL = {"cholmod": _import_cholmod, "qdldl": _import_qdldl}
 
 
 def available_solvers() -> list[str]:
-    """Names of the solvers that work in this environment (``"cholmod"``, ``"qdldl"`` only when their packages import)."""
+    """Names of the solvers that work here (``"cholmod"`` and ``"qdldl"`` only when their packages import)."""
     return [name for name in SOLVERS if name not in _OPTIONAL or _OPTIONAL[name]() is not None]
 
 
