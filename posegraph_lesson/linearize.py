@@ -378,16 +378,21 @@ class NormalEquations:
         A, B = self._jac(xi, xj, z)
         return e, A, B
 
-    def _values(self, poses: ArrayLike) -> tuple[Array, Array, float]:
-        """Per-entry values (36 M + 9 P,) of H in slot order, g (n,) and F, priors included."""
+    def _values(self, poses: ArrayLike, symmetrize: bool = True) -> tuple[Array, Array, float]:
+        """Per-entry values (36 M + 9 P,) of H in slot order, g (n,) and F, priors included.
+
+        ``symmetrize=False`` leaves each edge block ``J^T Omega J`` as computed (symmetric up to
+        rounding): enough when only one triangle of it is read, as :meth:`assemble_upper` does.
+        """
         x = np.asarray(poses, dtype=float)
         e, A, B = self.linearize(x)
         Om = self.graph.info
         J = np.concatenate([A, B], axis=2)  # (M, 3, 6)
         JtO = np.swapaxes(J, 1, 2) @ Om  # J^T Omega, (M, 6, 3)
         blocks = JtO @ J  # J^T Omega J = [[Hii, Hij], [Hji, Hjj]], (M, 6, 6)
-        # Symmetric to the last bit, so H == H^T exactly (SuperLU's pivoting and fill follow those bits).
-        blocks = 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
+        if symmetrize:
+            # Symmetric to the last bit, so H == H^T exactly (SuperLU's pivoting and fill follow those bits).
+            blocks = 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
         Oe = np.einsum("mij,mj->mi", Om, e)
         F = float(np.einsum("mi,mi->", e, Oe))
         gvals = np.einsum("mki,mk->mi", J, Oe)  # J^T Omega e, (M, 6)
@@ -417,7 +422,7 @@ class NormalEquations:
 
         Half the scatter work of the full H; what :class:`posegraph_lesson.linalg.QDLDLSolver` reads.
         """
-        vals, g, F = self._values(poses)
+        vals, g, F = self._values(poses, symmetrize=False)
         data = np.bincount(self._up_slot, weights=vals, minlength=self._nnz_up + 1)[: self._nnz_up]
         U = sp.csc_matrix((data, self._up_indices, self._up_indptr), shape=(self.n, self.n))
         return U, g, F

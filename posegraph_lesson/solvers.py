@@ -141,6 +141,11 @@ def _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, 
     return x, fixed, ne, linalg.make_solver(linear_solver)
 
 
+def _edge_cost(ne: NormalEquations, x: Array, F: float) -> float:
+    """F of the edges alone at x (what SolverResult reports), from ``F`` (priors included) when there are none."""
+    return F if not ne.priors else cost(ne.graph, x, error=ne.error)
+
+
 def _solve(solver: linalg.LinearSolver, H, g: Array, what: str, upper: bool = False) -> Array:
     try:
         solver.factor(H, upper=upper)
@@ -240,10 +245,10 @@ def gauss_newton(
     """
     t0 = time.perf_counter()
     x, fixed, ne, solver = _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, True)
-    F0 = cost(graph, x, error=error)
     upper = bool(getattr(solver, "prefers_upper", False))
     assemble = ne.assemble_upper if upper else ne.assemble
     H, g, F = assemble(x)
+    F0 = _edge_cost(ne, x, F)
     history: list[IterationRecord] = []
     reason = "max_iterations"
     last_decrease = np.inf  # relative decrease of the previous well-modelled step
@@ -273,7 +278,7 @@ def gauss_newton(
             break
         last_decrease = decrease
     return SolverResult(
-        x, cost(graph, x, error=error), F0, len(history), reason, history, "gauss_newton", init,
+        x, _edge_cost(ne, x, F_new if history else F), F0, len(history), reason, history, "gauss_newton", init,
         time.perf_counter() - t0,
     )
 
@@ -348,11 +353,12 @@ def levenberg_marquardt(
         graph, poses, init, gauge, anchor, prior_info, error, linear_solver, gauge != "none"
     )
     damping_diagonal(np.zeros(0), damping)  # reject an unknown damping before any work
-    F0 = cost(graph, x, error=error)
     upper = bool(getattr(solver, "prefers_upper", False))
     assemble = ne.assemble_upper if upper else ne.assemble
     dslots = ne.upper_diagonal_slots if upper else ne.diagonal_slots
     H, g, F = assemble(x)
+    F_x = F  # F at x, priors included
+    F0 = _edge_cost(ne, x, F)
     lam = float(lambda_init)
     nu = 2.0
     history: list[IterationRecord] = []
@@ -388,7 +394,7 @@ def levenberg_marquardt(
         accepted = bool(np.isfinite(F_new) and F_new < F)
         history.append(IterationRecord(k, F, step, F_new, float(rho), lam_k, accepted))
         if accepted:
-            F_old, x = F, x_new
+            F_old, x, F_x = F, x_new, F_new
             # The stopping tests come before the assembly at the new point: a last H is not needed.
             if step < step_tol:
                 reason = "step"
@@ -426,6 +432,6 @@ def levenberg_marquardt(
                 reason = "lambda"
                 break
     return SolverResult(
-        x, cost(graph, x, error=error), F0, len(history), reason, history, "levenberg_marquardt", init,
+        x, _edge_cost(ne, x, F_x), F0, len(history), reason, history, "levenberg_marquardt", init,
         time.perf_counter() - t0,
     )

@@ -145,8 +145,8 @@ def test_refactorization_to_a_singular_matrix_raises(name):
     good = sp.csc_matrix(np.array([[2.0, 1.0], [1.0, 2.0]]))
     s.factor(good)
     bad = sp.csc_matrix(np.array([[1.0, 1.0], [1.0, 1.0]]))  # same pattern, singular
-    s.factor(bad)
     with pytest.raises(linalg.SingularSystemError):
+        s.factor(bad)  # CHOLMOD reports it here, qdldl's solution fails the residual check
         s.solve(np.array([1.0, 0.0]))
 
 

@@ -59,6 +59,13 @@ def assert_assemblies_agree(graph, poses=None, fixed=(0,), priors=(), error="les
     np.testing.assert_allclose(H2.toarray(), H1.toarray(), rtol=RTOL, atol=RTOL * abs(H1).max())
     assert rel_err(g1, g2) <= RTOL
     assert abs(F1 - F2) <= RTOL * abs(F1)
+    # The upper-triangle assembly (the fast path) holds the same upper triangle, g and F.
+    ne = L.NormalEquations(graph, fixed, priors, error)
+    U, g3, F3 = ne.assemble_upper(graph.poses if poses is None else poses)
+    assert (U.indices == ne.upper_pattern.indices).all() and (sp.tril(U, -1).nnz == 0)
+    np.testing.assert_allclose(U.toarray(), np.triu(H1.toarray()), rtol=RTOL, atol=RTOL * abs(H1).max())
+    np.testing.assert_allclose(ne.full_from_upper(U).toarray(), H1.toarray(), rtol=RTOL, atol=RTOL * abs(H1).max())
+    assert rel_err(g1, g3) <= RTOL and abs(F1 - F3) <= RTOL * abs(F1)
     return H2, g2, F2
 
 
