@@ -27,9 +27,9 @@ $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "posegraph-lesson needs Python 3.11 or newer"'
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet --only-binary=cvxopt -e '.[$(EXTRAS),fast]' \
-	  || { echo "note: no cvxopt wheel fits this machine; installing without it (linear solver: qdldl)"; \
-	       $(BIN)/python -m pip install --quiet -e '.[$(EXTRAS)]'; }
+	$(BIN)/python -m pip install --quiet -e '.[$(EXTRAS)]'
+	$(BIN)/python -m pip install --quiet --only-binary=cvxopt,pymetis -e '.[fast]' \
+	  || echo "note: no cvxopt/pymetis wheel fits this machine; the solvers use qdldl instead (slower on large maps)"
 	$(BIN)/python -m ipykernel install --sys-prefix --name python3 --display-name "Python 3 (posegraph-lesson)" >/dev/null
 	touch $(STAMP)
 

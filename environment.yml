@@ -19,6 +19,7 @@ dependencies:
   - pytest>=8.0
   - qdldl-python>=0.1.9
   - cvxopt>=1.3.2
+  - pymetis>=2023.1
   - pytest-xdist>=3.5
   - hypothesis>=6.100
   - ruff>=0.6

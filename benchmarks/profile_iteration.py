@@ -31,7 +31,8 @@ def profile(graph: PoseGraph, repeats: int = 3, linear_solver: str = "auto") -> 
     Returns
     -------
     dict
-        ``n``, ``nnz_H`` (full), ``nnz_L`` (the factor's fill), ``setup`` (pattern of H), ``first_factor``
+        ``n``, ``nnz_H`` (full), ``nnz_L`` (the factor's fill), ``ordering`` (the solver's fill-reducing
+        ordering, when it says), ``setup`` (pattern of H), ``first_factor``
         (ordering + symbolic + numeric), and per iteration ``linearize`` (e, A, B alone), ``assemble`` (H
         and g, linearization included), ``factor`` (numeric refactorization), ``solve``, ``cost`` (F at
         the new point) and ``iteration`` = assemble + factor + solve + cost.
@@ -52,7 +53,8 @@ def profile(graph: PoseGraph, repeats: int = 3, linear_solver: str = "auto") -> 
     t_cost, _ = median_time(lambda: ne.cost(x_new), repeats)
     nnz_L = solver.factor_nnz() if hasattr(solver, "factor_nnz") else -1
     return {
-        "n": ne.n, "nnz_H": int(ne.pattern.nnz), "nnz_L": nnz_L, "setup": setup, "first_factor": first,
+        "n": ne.n, "nnz_H": int(ne.pattern.nnz), "nnz_L": nnz_L, "ordering": getattr(solver, "ordering", "-"),
+        "setup": setup, "first_factor": first,
         "linearize": t_lin, "assemble": t_asm, "factor": t_fac, "solve": t_sol, "cost": t_cost,
         "iteration": t_asm + t_fac + t_sol + t_cost,
     }

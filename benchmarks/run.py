@@ -9,8 +9,9 @@ What is timed
 -------------
 * posegraph_lesson GN and LM: the whole call (pattern of H, ordering, symbolic analysis, every
   iteration), from the file's initial guess (the synthetic world: its odometry chain), anchored pose 0,
-  ``linear_solver="auto"``. LM is run twice: with the lesson's tolerances (the package defaults,
-  ``cost_tol=1e-12``) and with GTSAM's stopping rule (``cost_tol=1e-5``, GTSAM's relativeErrorTol).
+  ``linear_solver="auto"``. LM is run twice: with the package defaults (``cost_tol=1e-12`` and the
+  rate rule, ``rate_tol=1e-10``) and with GTSAM's stopping rule added (``cost_tol=1e-5``, GTSAM's
+  relativeErrorTol).
 * the lesson's listing (``lesson_loop.py``): per-edge loop, ``lil_matrix`` scatter, ``spsolve``. On the
   big maps it runs only ``--loop-iterations`` iterations; its total is then extrapolated as
   (median time per iteration) x (GN's iteration count), and marked so.
@@ -68,7 +69,7 @@ def machine() -> dict[str, str]:
     import scipy
 
     versions["scipy"] = scipy.__version__
-    for mod in ("qdldl", "gtsam"):
+    for mod in ("cvxopt", "qdldl", "gtsam"):
         try:
             from importlib.metadata import version
 
@@ -154,7 +155,7 @@ def bench_map(name: str, args, out: list[str]) -> dict:
         ref = min(r[1] for r in rows if np.isfinite(r[1]))
 
     # The lesson's listing: full run on small maps, a few iterations and extrapolation on big ones.
-    if not args.no_loop:
+    if not args.no_loop and not (huge and args.no_big_loop):
         edges = lesson_loop.edges_of(graph)
         first = next(iter(ours))
         gn_its = ours[first][1].iterations
@@ -197,20 +198,22 @@ def scaling(args, out: list[str]) -> float:
     sizes = [int(s) for s in args.sizes.split(",")]
     out.append("\n### Time per iteration vs size (synthetic manhattan_world, seed 0, at the odometry guess)")
     out.append("")
-    out.append("Median of 3 iterations with the symbolic factorization reused (the first factorization, with the AMD")
+    out.append("Median of 5 iterations with the symbolic factorization reused (the first factorization, with the")
     out.append("ordering, is reported apart). An iteration = linearize (e, A, B) + assemble H, g + refactor + solve")
     out.append("+ F at the new point.")
     out.append("")
-    out.append("| poses | edges | n = 3(N-1) | nnz(H) | nnz(L) | linearize [ms] | assemble (incl. lin.) [ms] "
-               "| factor [ms] | solve [ms] | cost [ms] | iteration [ms] | first factor [ms] |")
-    out.append("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    out.append("| poses | edges | n = 3(N-1) | nnz(H) | ordering | nnz(L) | linearize [ms] "
+               "| assemble (incl. lin.) [ms] | factor [ms] | solve [ms] | cost [ms] | iteration [ms] "
+               "| first factor [ms] |")
+    out.append("|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     rows = []
     for n in sizes:
         graph, _ = synthetic.manhattan_world(n, seed=0)
-        p = profile_iteration.profile(graph, repeats=3)
+        p = profile_iteration.profile(graph, repeats=5)
         rows.append((graph.n_edges, p))
         out.append(
-            f"| {n} | {graph.n_edges} | {p['n']} | {p['nnz_H']} | {p['nnz_L']} | {1e3 * p['linearize']:.1f} | "
+            f"| {n} | {graph.n_edges} | {p['n']} | {p['nnz_H']} | {p['ordering']} | {p['nnz_L']} | "
+            f"{1e3 * p['linearize']:.1f} | "
             f"{1e3 * p['assemble']:.1f} | {1e3 * p['factor']:.1f} | {1e3 * p['solve']:.1f} | {1e3 * p['cost']:.1f} | "
             f"{1e3 * p['iteration']:.1f} | {1e3 * p['first_factor']:.1f} |"
         )
@@ -219,9 +222,10 @@ def scaling(args, out: list[str]) -> float:
     slope = float(np.polyfit(m, np.log([r[1]["iteration"] for r in rows]), 1)[0])
     lin = float(np.polyfit(m, np.log([r[1]["assemble"] + r[1]["cost"] for r in rows]), 1)[0])
     fac = float(np.polyfit(m, np.log([r[1]["factor"] + r[1]["solve"] for r in rows]), 1)[0])
+    fill = float(np.polyfit(m, np.log([r[1]["nnz_L"] for r in rows]), 1)[0])
     out.append("")
     out.append(f"Log-log slope of the time per iteration vs edges ({sizes[0]}..{sizes[-1]} poses): **{slope:.2f}** "
-               f"(assemble + cost alone: {lin:.2f}; factor + solve alone: {fac:.2f}).")
+               f"(assemble + cost alone: {lin:.2f}; factor + solve alone: {fac:.2f}; nnz(L): {fill:.2f}).")
     print(out[-1], flush=True)
     return slope
 
@@ -234,8 +238,9 @@ def memory(args, out: list[str]) -> float:
     out.append("")
     out.append(f"Peak memory of LM on the {WORLD}-pose world ({info['iterations']} iterations: setup, ordering, "
                f"factorizations; later iterations reuse the same buffers) in a fresh process: max RSS "
-               f"**{info['maxrss_mb']:.0f} MB** (tracemalloc peak of Python/NumPy allocations "
-               f"{info['traced_mb']:.0f} MB; qdldl's C++ buffers count in RSS only); {info['seconds']:.1f} s.")
+               f"**{info['maxrss_mb']:.0f} MB** (VmHWM; tracemalloc peak of Python/NumPy allocations "
+               f"{info['traced_mb']:.0f} MB; the factorization's C buffers count in RSS only); "
+               f"{info['seconds']:.1f} s.")
     print(out[-1], flush=True)
     return info["maxrss_mb"]
 
@@ -249,10 +254,25 @@ def memory_child(n: int) -> None:
     res = solvers.levenberg_marquardt(graph, max_iterations=MEMORY_ITERATIONS)
     seconds = time.perf_counter() - t0
     _, peak = tracemalloc.get_traced_memory()
-    maxrss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kilobytes on Linux
-    scale = 1.0 / 1024 if sys.platform != "darwin" else 1.0 / 1024**2
-    print(json.dumps({"maxrss_mb": maxrss_kb * scale, "traced_mb": peak / 2**20, "cost": res.cost,
+    print(json.dumps({"maxrss_mb": peak_rss_mb(), "traced_mb": peak / 2**20, "cost": res.cost,
                       "iterations": res.iterations, "seconds": seconds}))
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory in MB.
+
+    Linux: ``VmHWM`` of /proc/self/status, the high-water mark of this program's own memory. Not
+    ``ru_maxrss``: Linux carries that over from the parent through fork and exec, so a child started
+    by a big parent would report the parent's peak.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024  # kB
+    except OSError:
+        pass
+    maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kilobytes (bytes on macOS)
+    return maxrss / (1024**2 if sys.platform == "darwin" else 1024)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -264,6 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", default="1000,2000,5000,10000,20000,50000,100000")
     ap.add_argument("--no-gtsam", action="store_true")
     ap.add_argument("--no-loop", action="store_true")
+    ap.add_argument("--no-big-loop", action="store_true", help="skip the lesson's listing on the 100k world (~10 min)")
     ap.add_argument("--no-scaling", action="store_true")
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--out", default=str(HERE / "RESULTS.md"), help="Markdown file to write ('' for none)")
@@ -297,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in results:
         if r["name"] in ("m3500", "city10000") and r["gtsam"]:
             within = {True: "within", False: "NOT within"}
-            out.append(f"- {r['name']}: LM / GTSAM LM = {r['lm'] / r['gtsam']:.2f} (lesson tolerances, final F "
+            out.append(f"- {r['name']}: LM / GTSAM LM = {r['lm'] / r['gtsam']:.2f} (package defaults, final F "
                        f"{within[r['lm_ok']]} 1e-6), {r['lm5'] / r['gtsam']:.2f} (GTSAM's stopping rule, F "
                        f"{within[r['lm5_ok']]} 1e-6); target <= 0.5.")
         if r["name"] == "city10000" and r["loop"]:

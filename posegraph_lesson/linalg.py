@@ -161,6 +161,53 @@ def _import_cholmod():
     return cvxopt
 
 
+def _import_metis():
+    try:
+        import pymetis
+    except ImportError:
+        return None
+    return pymetis
+
+
+#: Below this many unknowns CHOLMOD's own AMD ordering is used even when METIS is installed: there the
+#: factorization is cheap and AMD's fill is as good (M3500, city10000), and METIS would only add its time.
+METIS_MIN_UNKNOWNS = 50_000
+
+
+def block_nested_dissection(U: sp.csc_matrix, block: int = 3) -> NDArray[np.int64] | None:
+    """A nested-dissection ordering of H's unknowns from METIS, computed on H's graph of ``block`` x ``block`` blocks.
+
+    Parameters
+    ----------
+    U : csc_matrix, shape (n, n)
+        The upper triangle of H.
+    block : int
+        Unknowns per pose. The ordering keeps each pose's unknowns together: METIS orders the pose
+        graph (n / block nodes, one per block column), and each pose's unknowns follow in turn.
+
+    Returns
+    -------
+    ndarray of int64, shape (n,), or None
+        The elimination order (a permutation of 0..n-1), or None when the package ``pymetis`` is
+        missing or H is not made of full ``block`` x ``block`` blocks.
+    """
+    metis = _import_metis()
+    n = U.shape[0]
+    if metis is None or n % block or n < 2 * block:
+        return None
+    S = sp.csc_matrix((np.ones(U.nnz), U.indices, U.indptr), shape=U.shape)
+    S = (S + S.T).tocsc()
+    B = S[::block, ::block]  # block rows/columns: one unknown of each pose
+    if B.nnz * block * block != S.nnz:  # not full blocks (some pose pair couples only some unknowns)
+        return None
+    B = B.tocsr()
+    B.setdiag(0)
+    B.eliminate_zeros()
+    order, _ = metis.nested_dissection(xadj=B.indptr, adjncy=B.indices)
+    poses = np.asarray(order, dtype=np.int64)
+    return (block * poses[:, None] + np.arange(block)).reshape(-1)
+
+
 def _upper_csc(H: sp.spmatrix, upper: bool) -> sp.csc_matrix:
     """The upper triangle of H (with the diagonal) as CSC with sorted indices."""
     if upper:
@@ -250,14 +297,18 @@ class _ReusedAnalysisSolver:
 class CholmodSolver(_ReusedAnalysisSolver):
     """Supernodal sparse Cholesky ``H = L L^T`` (SuiteSparse CHOLMOD, through the package ``cvxopt``).
 
-    CHOLMOD's AMD ordering and supernodal symbolic analysis are computed once per pattern; each
-    iteration copies the new values into the same matrix and refactors. Dense BLAS kernels on the
-    supernodes make it several times faster than ``"qdldl"`` once the factor is large (city10000:
-    about 2x; a 100k-pose world: about 5x). Needs H positive definite (gauge fixed, or damped): a
-    zero or negative pivot raises :class:`SingularSystemError`.
+    The fill-reducing ordering and the supernodal symbolic analysis are computed once per pattern;
+    each iteration copies the new values into the same matrix and refactors. Dense BLAS kernels on
+    the supernodes make it several times faster than ``"qdldl"`` once the factor is large
+    (city10000: about 2x; a 100k-pose world: about 8x). The ordering is CHOLMOD's AMD, or, from
+    :data:`METIS_MIN_UNKNOWNS` unknowns on and when the package ``pymetis`` is installed, METIS's
+    nested dissection of the pose graph (:func:`block_nested_dissection`), whose factor on large 2D
+    maps takes about half the work; :attr:`ordering` says which. Needs H positive definite (gauge
+    fixed, or damped): a zero or negative pivot raises :class:`SingularSystemError`.
     """
 
     name = "cholmod"
+    ordering = "amd"  #: the ordering of the current factorization: "amd" or "metis"
 
     def __init__(self) -> None:
         self._cvxopt = _import_cholmod()
@@ -285,11 +336,17 @@ class CholmodSolver(_ReusedAnalysisSolver):
         # later iterations can copy U.data straight in.
         if len(self._A) != U.nnz:
             raise RuntimeError(f"cvxopt stored {len(self._A)} of the {U.nnz} entries of H")
+        perm = block_nested_dissection(U) if n >= METIS_MIN_UNKNOWNS else None
+        self.ordering = "amd" if perm is None else "metis"
         saved = dict(cvxopt.cholmod.options)
         cvxopt.cholmod.options.clear()
         cvxopt.cholmod.options["supernodal"] = 2  # CHOLMOD_SUPERNODAL
         try:
-            self._F = cvxopt.cholmod.symbolic(self._A, uplo="U")
+            if perm is None:
+                self._F = cvxopt.cholmod.symbolic(self._A, uplo="U")
+            else:
+                cvxopt.cholmod.options["nmethods"] = 1  # use the given ordering, do not try AMD as well
+                self._F = cvxopt.cholmod.symbolic(self._A, p=cvxopt.matrix(perm), uplo="U")
         finally:
             cvxopt.cholmod.options.clear()
             cvxopt.cholmod.options.update(saved)

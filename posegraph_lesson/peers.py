@@ -37,6 +37,9 @@ INSTALL_HINT = "pip install 'posegraph-lesson[peers]'  (or: pip install gtsam g2
 
 #: Convergence threshold for "tight" runs: relative decrease of the cost per iteration.
 TIGHT_RELATIVE_DECREASE = 1e-12
+#: The same tight rule for this package's solvers (keyword arguments): the relative-decrease test alone,
+#: without the rate rule, which judges F only and may stop while the poses still move by ~1e-3 (ring).
+TIGHT = {"cost_tol": TIGHT_RELATIVE_DECREASE, "step_tol": 0.0, "rate_tol": 0.0}
 
 
 class PeerUnavailable(ImportError):

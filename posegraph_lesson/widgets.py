@@ -325,7 +325,7 @@ def gn_step_demo(iteration: int = 0, *, ax: Axes | None = None) -> dict[str, flo
     k = int(iteration)
     if k < 0:
         raise ValueError(f"iteration must be >= 0, got {iteration}")
-    res = gauss_newton(graph, max_iterations=k, step_tol=0.0, cost_tol=0.0)
+    res = gauss_newton(graph, max_iterations=k, step_tol=0.0, cost_tol=0.0, rate_tol=0.0)
     out = {
         "iteration": float(k),
         "cost": float(res.cost),

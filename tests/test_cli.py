@@ -150,9 +150,9 @@ def test_main_in_process(tmp_path, capsys):
 
     graph, _ = synthetic.lesson_arc()
     f = write_g2o(graph, tmp_path / "arc.g2o")
-    assert cli.main(["solve", str(f), "--method", "gn", "--max-iterations", "3"]) == 0
+    assert cli.main(["solve", str(f), "--method", "gn", "--max-iterations", "2"]) == 0
     out = capsys.readouterr().out
-    assert sum(bool(ITER_LINE.match(line)) for line in out.splitlines()) == 3
+    assert sum(bool(ITER_LINE.match(line)) for line in out.splitlines()) == 2
     assert "stop reason max_iterations" in out
 
 

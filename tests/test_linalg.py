@@ -209,3 +209,50 @@ def test_solvers_reach_the_same_optimum(name):
     for fn in (solvers.gauss_newton, solvers.levenberg_marquardt):
         result = fn(graph, linear_solver=name)
         assert abs(result.cost - ref.cost) <= 1e-8 * ref.cost, (fn.__name__, name)
+
+
+HAVE_METIS = linalg._import_metis() is not None
+needs_metis = pytest.mark.skipif(not HAVE_METIS, reason="pymetis is not installed")
+
+
+@needs_metis
+def test_block_nested_dissection_keeps_each_poses_unknowns_together():
+    graph, _ = synthetic.manhattan_world(500, seed=4)
+    U, _, _ = linearize.NormalEquations(graph, (0,)).assemble_upper(graph.poses)
+    p = linalg.block_nested_dissection(U)
+    n = U.shape[0]
+    assert p.shape == (n,) and np.array_equal(np.sort(p), np.arange(n))
+    blocks = p.reshape(-1, 3)
+    np.testing.assert_array_equal(blocks - blocks[:, :1], np.broadcast_to([0, 1, 2], blocks.shape))
+    assert np.all(blocks[:, 0] % 3 == 0)
+
+
+def test_block_nested_dissection_declines_what_it_cannot_order(monkeypatch):
+    H = random_spd(60, 0.05, 0)  # not made of 3x3 blocks
+    assert linalg.block_nested_dissection(sp.triu(H, format="csc")) is None
+    monkeypatch.setitem(sys.modules, "pymetis", None)
+    graph, _ = synthetic.manhattan_world(100, seed=0)
+    U, _, _ = linearize.NormalEquations(graph, (0,)).assemble_upper(graph.poses)
+    assert linalg.block_nested_dissection(U) is None
+
+
+@needs_cholmod
+@pytest.mark.parametrize("metis", [True, False], ids=["metis", "no-metis"])
+def test_cholmod_orders_large_systems_with_metis_when_it_can(monkeypatch, metis):
+    """Above METIS_MIN_UNKNOWNS (lowered here) CHOLMOD factors in METIS's order; below it, or without pymetis, AMD's."""
+    if metis and not HAVE_METIS:
+        pytest.skip("pymetis is not installed")
+    if not metis:
+        monkeypatch.setitem(sys.modules, "pymetis", None)
+    graph, _ = synthetic.manhattan_world(600, seed=5)
+    ne = linearize.NormalEquations(graph, (0,))
+    U, g, _ = ne.assemble_upper(graph.poses)
+    ref = dense_solution(ne.full_from_upper(U), g)
+    for threshold, expected in ((U.shape[0] + 1, "amd"), (10, "metis" if metis else "amd")):
+        monkeypatch.setattr(linalg, "METIS_MIN_UNKNOWNS", threshold)
+        s = linalg.make_solver("cholmod")
+        s.factor(U, upper=True)
+        assert s.ordering == expected
+        np.testing.assert_allclose(s.solve(g), ref, rtol=1e-8, atol=1e-10 * np.abs(ref).max())
+        s.factor(U, upper=True)  # the refactorization keeps the ordering
+        assert s.ordering == expected and s.symbolic_analyses == 1

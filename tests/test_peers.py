@@ -17,7 +17,7 @@ needs_g2o = pytest.mark.skipif(not peers.have_g2o(), reason=peers.status()["g2o"
 #: Agreement asked of the optimized poses (metres, radians).
 POSE_TOL = 1e-5
 #: Our solvers run to the same tight tolerance as the peers.
-TIGHT = {"cost_tol": peers.TIGHT_RELATIVE_DECREASE, "step_tol": 0.0}
+TIGHT = peers.TIGHT
 
 
 @functools.cache

@@ -25,10 +25,10 @@ def normalize(name: str) -> str:
 
 
 def parse_requirements(lines: list[str]) -> dict[str, str]:
-    """``{name: lower bound}`` of ``name>=X`` lines; anything else (pins, markers, no bound) fails."""
+    """``{name: lower bound}`` of ``name>=X`` lines (a platform marker after ``;`` is allowed); pins etc. fail."""
     out = {}
     for line in lines:
-        m = REQUIREMENT.match(line.strip())
+        m = REQUIREMENT.match(line.split(";", 1)[0].strip())
         assert m, f"not a lower-bounded requirement: {line!r}"
         name = normalize(m["name"])
         assert name not in out, f"{name} listed twice"
