@@ -69,7 +69,7 @@ def machine() -> dict[str, str]:
     import scipy
 
     versions["scipy"] = scipy.__version__
-    for mod in ("cvxopt", "qdldl", "gtsam"):
+    for mod in ("cvxopt", "pymetis", "qdldl", "gtsam"):
         try:
             from importlib.metadata import version
 

@@ -169,6 +169,11 @@ def _import_metis():
     return pymetis
 
 
+def metis_available() -> bool:
+    """True when the package ``pymetis`` imports (the METIS ordering of :class:`CholmodSolver`)."""
+    return _import_metis() is not None
+
+
 #: Below this many unknowns CHOLMOD's own AMD ordering is used even when METIS is installed: there the
 #: factorization is cheap and AMD's fill is as good (M3500, city10000), and METIS would only add its time.
 METIS_MIN_UNKNOWNS = 50_000
@@ -310,14 +315,26 @@ class CholmodSolver(_ReusedAnalysisSolver):
     name = "cholmod"
     ordering = "amd"  #: the ordering of the current factorization: "amd" or "metis"
 
-    def __init__(self) -> None:
+    def __init__(self, ordering: str = "auto") -> None:
+        """``ordering``: "auto" (METIS from :data:`METIS_MIN_UNKNOWNS` unknowns on, if installed), "amd", "metis"."""
+        if ordering not in ("auto", "amd", "metis"):
+            raise ValueError(f"unknown ordering {ordering!r}; use 'auto', 'amd' or 'metis'")
         self._cvxopt = _import_cholmod()
         if self._cvxopt is None:
             raise ImportError(
                 "linear solver 'cholmod' needs the cvxopt package (pip install cvxopt); "
                 "linear_solver='qdldl' or 'splu' work without it"
             )
+        self._ordering_choice = ordering
         super().__init__()
+
+    def _metis_order(self, U: sp.csc_matrix) -> NDArray[np.int64] | None:
+        if self._ordering_choice == "amd" or (self._ordering_choice == "auto" and U.shape[0] < METIS_MIN_UNKNOWNS):
+            return None
+        perm = block_nested_dissection(U)
+        if perm is None and self._ordering_choice == "metis":
+            raise ImportError("ordering='metis' needs the pymetis package (pip install pymetis) and H of 3x3 blocks")
+        return perm
 
     def _numeric(self) -> None:
         cholmod = self._cvxopt.cholmod
@@ -336,7 +353,7 @@ class CholmodSolver(_ReusedAnalysisSolver):
         # later iterations can copy U.data straight in.
         if len(self._A) != U.nnz:
             raise RuntimeError(f"cvxopt stored {len(self._A)} of the {U.nnz} entries of H")
-        perm = block_nested_dissection(U) if n >= METIS_MIN_UNKNOWNS else None
+        perm = self._metis_order(U)
         self.ordering = "amd" if perm is None else "metis"
         saved = dict(cvxopt.cholmod.options)
         cvxopt.cholmod.options.clear()

@@ -211,7 +211,7 @@ def test_solvers_reach_the_same_optimum(name):
         assert abs(result.cost - ref.cost) <= 1e-8 * ref.cost, (fn.__name__, name)
 
 
-HAVE_METIS = linalg._import_metis() is not None
+HAVE_METIS = linalg.metis_available()
 needs_metis = pytest.mark.skipif(not HAVE_METIS, reason="pymetis is not installed")
 
 
@@ -256,3 +256,19 @@ def test_cholmod_orders_large_systems_with_metis_when_it_can(monkeypatch, metis)
         np.testing.assert_allclose(s.solve(g), ref, rtol=1e-8, atol=1e-10 * np.abs(ref).max())
         s.factor(U, upper=True)  # the refactorization keeps the ordering
         assert s.ordering == expected and s.symbolic_analyses == 1
+
+
+@needs_cholmod
+def test_cholmod_ordering_can_be_chosen():
+    graph, _ = synthetic.manhattan_world(300, seed=6)
+    ne = linearize.NormalEquations(graph, (0,))
+    U, g, _ = ne.assemble_upper(graph.poses)
+    ref = dense_solution(ne.full_from_upper(U), g)
+    choices = ["amd"] + (["metis"] if HAVE_METIS else [])
+    for ordering in choices:
+        s = linalg.CholmodSolver(ordering=ordering)
+        s.factor(U, upper=True)
+        assert s.ordering == ordering
+        np.testing.assert_allclose(s.solve(g), ref, rtol=1e-8, atol=1e-10 * np.abs(ref).max())
+    with pytest.raises(ValueError, match="unknown ordering"):
+        linalg.CholmodSolver(ordering="colamd")
