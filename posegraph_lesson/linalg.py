@@ -208,7 +208,10 @@ def block_nested_dissection(U: sp.csc_matrix, block: int = 3) -> NDArray[np.int6
     B = B.tocsr()
     B.setdiag(0)
     B.eliminate_zeros()
-    order, _ = metis.nested_dissection(xadj=B.indptr, adjncy=B.indices)
+    if hasattr(metis, "CSRAdjacency"):  # pymetis >= 2025.2 (xadj/adjncy keywords deprecated)
+        order, _ = metis.nested_dissection(metis.CSRAdjacency(B.indptr, B.indices))
+    else:
+        order, _ = metis.nested_dissection(xadj=B.indptr, adjncy=B.indices)
     poses = np.asarray(order, dtype=np.int64)
     return (block * poses[:, None] + np.arange(block)).reshape(-1)
 
@@ -343,11 +346,21 @@ class CholmodSolver(_ReusedAnalysisSolver):
         except ArithmeticError as exc:  # CHOLMOD reports the column of the failed pivot
             raise SingularSystemError(f"sparse Cholesky failed: H is not positive definite (pivot {exc})") from None
 
+    def _ints(self, a: NDArray[np.integer]):
+        """A cvxopt integer matrix of ``a``, through the exact C type cvxopt's buffers use.
+
+        cvxopt reads only the buffer format it writes itself (``"l"`` on Linux): an int64 NumPy array
+        whose format is ``"q"`` (``long long``, e.g. one derived from METIS's output) is refused.
+        """
+        cvxopt = self._cvxopt
+        dtype = np.asarray(cvxopt.matrix(0, (1, 1), "i")).dtype
+        return cvxopt.matrix(np.ascontiguousarray(a, dtype=dtype))
+
     def _analyse_and_factor(self, U: sp.csc_matrix) -> None:
         cvxopt = self._cvxopt
         n = U.shape[0]
-        rows = cvxopt.matrix(U.indices.astype(np.int64))
-        cols = cvxopt.matrix(np.repeat(np.arange(n, dtype=np.int64), np.diff(U.indptr)))
+        rows = self._ints(U.indices)
+        cols = self._ints(np.repeat(np.arange(n), np.diff(U.indptr)))
         self._A = cvxopt.spmatrix(cvxopt.matrix(U.data), rows, cols, (n, n))
         # cvxopt keeps explicit zeros and sorts by (column, row): its storage is U's CSC order, so
         # later iterations can copy U.data straight in.
@@ -363,7 +376,7 @@ class CholmodSolver(_ReusedAnalysisSolver):
                 self._F = cvxopt.cholmod.symbolic(self._A, uplo="U")
             else:
                 cvxopt.cholmod.options["nmethods"] = 1  # use the given ordering, do not try AMD as well
-                self._F = cvxopt.cholmod.symbolic(self._A, p=cvxopt.matrix(perm), uplo="U")
+                self._F = cvxopt.cholmod.symbolic(self._A, p=self._ints(perm), uplo="U")
         finally:
             cvxopt.cholmod.options.clear()
             cvxopt.cholmod.options.update(saved)
