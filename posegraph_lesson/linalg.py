@@ -12,13 +12,14 @@ builds it directly).
 Solvers
 -------
 ``"cholmod"``
-    Supernodal sparse Cholesky (SuiteSparse CHOLMOD, from the package ``cvxopt``) with the AMD
-    ordering and the symbolic analysis computed once, on the first ``factor``; later calls with the
-    same pattern only redo the numeric factorization. The fast path.
+    Supernodal sparse Cholesky (SuiteSparse CHOLMOD, from the package ``cvxopt``) with the
+    fill-reducing ordering (AMD; METIS's nested dissection on large systems when ``pymetis`` is
+    installed) and the symbolic analysis computed once, on the first ``factor``; later calls with
+    the same pattern only redo the numeric factorization. The fast path.
 ``"qdldl"``
-    Sparse LDL^T (the QDLDL code of the OSQP project, package ``qdldl``), reusing its ordering and
-    elimination tree the same way. Simplicial (column by column): as fast as CHOLMOD on M3500,
-    2-5x slower on larger maps. The fallback where cvxopt has no wheel.
+    Sparse LDL^T (the QDLDL code of the OSQP project, package ``qdldl``), reusing its AMD ordering
+    and elimination tree the same way. Simplicial (column by column): as fast as CHOLMOD on M3500,
+    2-8x slower on larger maps. The fallback where cvxopt has no wheel.
 ``"splu"``
     SciPy's SuperLU with the COLAMD ordering, refactored from scratch each time: the teaching
     baseline that needs nothing beyond SciPy (MMD_AT_PLUS_A takes minutes on city10000).
@@ -444,18 +445,19 @@ SOLVERS: dict[str, type] = {
 }
 
 
+#: The solvers that need a package besides SciPy, with the function that imports it (None when missing).
 _OPTIONAL = {"cholmod": _import_cholmod, "qdldl": _import_qdldl}
 
 
 def available_solvers() -> list[str]:
-    """Names of the solvers that work here (``"cholmod"`` and ``"qdldl"`` only when their packages import)."""
+    """Names of the solvers that work here, fastest first ("cholmod", "qdldl" only when their packages import)."""
     return [name for name in SOLVERS if name not in _OPTIONAL or _OPTIONAL[name]() is not None]
 
 
 def resolve_name(name: str = "auto") -> str:
     """The solver ``name`` stands for: ``"auto"`` is the first of ``"cholmod"``, ``"qdldl"``, ``"splu"`` installed."""
     if name == "auto":
-        return next(n for n in ("cholmod", "qdldl", "splu") if n not in _OPTIONAL or _OPTIONAL[n]() is not None)
+        return available_solvers()[0]  # SOLVERS lists cholmod, qdldl, splu first; splu always works
     if name not in SOLVERS:
         raise ValueError(f"unknown linear solver {name!r}; choose from {sorted(SOLVERS)} or 'auto'")
     return name

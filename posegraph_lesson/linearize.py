@@ -420,7 +420,7 @@ class NormalEquations:
     def assemble_upper(self, poses: ArrayLike) -> tuple[sp.csc_matrix, Array, float]:
         """Like :meth:`assemble`, but H as its upper triangle with the diagonal (csc, pattern :attr:`upper_pattern`).
 
-        Half the scatter work of the full H; what :class:`posegraph_lesson.linalg.QDLDLSolver` reads.
+        Half the scatter work of the full H; what the Cholesky and LDL^T solvers of :mod:`posegraph_lesson.linalg` read.
         """
         vals, g, F = self._values(poses, symmetrize=False)
         data = np.bincount(self._up_slot, weights=vals, minlength=self._nnz_up + 1)[: self._nnz_up]
