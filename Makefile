@@ -56,7 +56,7 @@ notebooks: $(STAMP)
 
 # Regenerate the student exercises from the solutions (the single source).
 exercises: $(STAMP)
-	$(BIN)/python -m posegraph_lesson.exercise_gen solutions exercises
+	$(BIN)/python -m posegraph_lesson.exercises.generator solutions exercises
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py

@@ -1,6 +1,6 @@
 """Benchmark: grade 20 copies of the solutions folder (120 notebooks) with the instructor's grader.
 
-Target (issue 4): under 2 minutes on the course's 2-core machine. Prints the wall time of the whole
+Target: under 2 minutes on a 2-core machine. Prints the wall time of the whole
 run, the median time per submission and the ratio to the target; every copy must score full marks.
 
 Usage: python benchmarks/grade_bench.py [--copies 20] [--jobs 2] [--no-fork]
@@ -16,7 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from posegraph_lesson import checks, grading
+from posegraph_lesson.exercises import catalogue, grader
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_S = 120.0
@@ -33,12 +33,12 @@ def main(argv: list[str] | None = None) -> int:
         subs = Path(tmp) / "submissions"
         for k in range(args.copies):
             shutil.copytree(ROOT / "solutions", subs / f"student{k:02d}")
-        n = len(grading.find_submissions(subs))
+        n = len(grader.find_submissions(subs))
         t0 = time.perf_counter()
-        results = grading.grade_folder(subs, Path(tmp) / "grades.csv", timeout=args.timeout, jobs=args.jobs,
+        results = grader.grade_folder(subs, Path(tmp) / "grades.csv", timeout=args.timeout, jobs=args.jobs,
                                        fork=not args.no_fork)
         wall = time.perf_counter() - t0
-    full = sum(r.status == "ok" and r.total == checks.max_points(r.exercise) for r in results)
+    full = sum(r.status == "ok" and r.total == catalogue.max_points(r.exercise) for r in results)
     per = statistics.median(r.seconds for r in results)
     print(f"graded {n} notebooks ({args.copies} copies of solutions/) with --jobs {args.jobs}"
           f"{' (no fork server)' if args.no_fork else ''}")

@@ -60,9 +60,9 @@ def _solve(args: argparse.Namespace) -> int:
 
 
 def _grade(args: argparse.Namespace) -> int:
-    from . import grading
+    from .exercises.cli import main_grade
 
-    return grading.main_grade(args)
+    return main_grade(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -85,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--timeout", type=float, default=300.0, help="seconds per submission")
     g.add_argument("--memory", type=float, default=2048.0, help="memory limit per submission, MiB")
     g.add_argument("--jobs", type=int, default=1)
+    g.add_argument("--require-sandbox", action="store_true",
+                   help="refuse to grade where the kernels cannot be confined (Landlock, Linux 5.13+)")
     g.set_defaults(func=_grade)
     return p
 

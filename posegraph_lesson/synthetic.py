@@ -281,3 +281,50 @@ def manhattan_world(
     graph = make_graph(truth, ei, ej, noise_xy, noise_theta, rng, name=name)
     graph.poses = odometry_chain(graph.z[: n - 1], start=truth[0])
     return graph, truth
+
+
+def random_information(rng: np.random.Generator, m: int, scale: float = 20.0) -> Array:
+    """Random symmetric positive definite 3x3 information matrices with off-diagonal terms.
+
+    Returns
+    -------
+    ndarray, shape (m, 3, 3)
+        ``scale`` times ``L L^T + 0.2 I`` with ``L = I + 0.4 N(0, 1)``, each scaled by U(0.5, 2).
+    """
+    L = np.eye(3) + 0.4 * rng.normal(size=(m, 3, 3))
+    info = np.einsum("mij,mkj->mik", L, L) + 0.2 * np.eye(3)
+    return scale * info * rng.uniform(0.5, 2.0, size=(m, 1, 1))
+
+
+def random_graph(rng: np.random.Generator, n: int = 6, loops: int = 2, *, noise: float = 1.0,
+                 offset: float = 1.0) -> tuple[PoseGraph, Array]:
+    """A small random pose graph with full (non-diagonal) information matrices.
+
+    Truth: a random walk of ``n`` poses (steps 0.5-1.5 m, turns up to 0.8 rad, random start).
+    Edges: the odometry chain plus ``loops`` random loop closures, measured from the truth with
+    noise (``noise`` times 0.05 m / 0.02 rad); the estimate is the truth perturbed by ``offset``
+    times 0.1 m / 0.05 rad.
+
+    Returns
+    -------
+    graph : PoseGraph
+        ``poses`` is the perturbed estimate; ``info`` from :func:`random_information`.
+    truth : ndarray, shape (n, 3)
+    """
+    truth = np.zeros((n, 3))
+    truth[0, :] = rng.uniform(-2.0, 2.0, size=3)
+    truth[0, 2] = rng.uniform(-np.pi, np.pi)
+    for k in range(1, n):
+        step = np.array([rng.uniform(0.5, 1.5), rng.uniform(-0.3, 0.3), rng.uniform(-0.8, 0.8)])
+        truth[k] = se2.compose(truth[k - 1], step)
+    ei, ej = list(range(n - 1)), list(range(1, n))
+    pairs = [(a, b) for a in range(n) for b in range(a + 2, n)]
+    for idx in rng.permutation(len(pairs))[: min(loops, len(pairs))]:
+        ei.append(pairs[idx][0])
+        ej.append(pairs[idx][1])
+    ei_a, ej_a = np.array(ei), np.array(ej)
+    z = se2.relative_pose(truth[ei_a], truth[ej_a]) + noise * rng.normal(0.0, [0.05, 0.05, 0.02], (len(ei), 3))
+    z[:, 2] = se2.wrap(z[:, 2])
+    est = truth + offset * rng.normal(0.0, [0.1, 0.1, 0.05], (n, 3))
+    est[:, 2] = se2.wrap(est[:, 2])
+    return PoseGraph(est, ei_a, ej_a, z, random_information(rng, len(ei))), truth

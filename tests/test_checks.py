@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from posegraph_lesson import checks, exercise_gen
+from posegraph_lesson import exercises
+from posegraph_lesson.exercises import catalogue, generator, judging
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -27,41 +28,41 @@ def namespace(exercise: str, *, stub: bool = False) -> dict:
         if cell["cell_type"] != "code" or meta.get("role") == "check":
             continue
         src = "".join(cell["source"]) if isinstance(cell["source"], list) else cell["source"]
-        exec(compile(exercise_gen.strip_source(src) if stub else src, exercise, "exec"), ns)
+        exec(compile(generator.strip_source(src) if stub else src, exercise, "exec"), ns)
     return ns
 
 
-ALL_TASKS = [(ex, t.name) for ex, tasks in checks.EXERCISES.items() for t in tasks]
+ALL_TASKS = [(ex, t.name) for ex, tasks in exercises.EXERCISES.items() for t in tasks]
 
 
 @pytest.fixture(scope="module")
 def solved() -> dict[str, dict]:
-    return {ex: namespace(ex) for ex in checks.EXERCISES}
+    return {ex: namespace(ex) for ex in exercises.EXERCISES}
 
 
 @pytest.fixture(scope="module")
 def stubs() -> dict[str, dict]:
-    return {ex: namespace(ex, stub=True) for ex in checks.EXERCISES}
+    return {ex: namespace(ex, stub=True) for ex in exercises.EXERCISES}
 
 
 @pytest.mark.parametrize(("exercise", "name"), ALL_TASKS)
 def test_solution_passes_at_several_seeds(solved, exercise, name):
-    fn = solved[exercise][checks.get_task(exercise, name).function]
+    fn = solved[exercise][exercises.get_task(exercise, name).function]
     for seed in (None, 1, 2):
-        r = checks.run_check(exercise, name, fn, seed=seed)
+        r = exercises.run_check(exercise, name, fn, seed=seed)
         assert r.passed, r.report()
         assert r.points == r.task.points
 
 
 @pytest.mark.parametrize(("exercise", "name"), ALL_TASKS)
 def test_stub_scores_zero(stubs, exercise, name):
-    r = checks.run_check(exercise, name, stubs[exercise][checks.get_task(exercise, name).function])
+    r = exercises.run_check(exercise, name, stubs[exercise][exercises.get_task(exercise, name).function])
     assert r.points == 0 and not r.passed
 
 
 def failed(exercise: str, name: str, fn) -> list[str]:
     """The descriptions of the checks that fail (the result must be a failure)."""
-    r = checks.run_check(exercise, name, fn)
+    r = exercises.run_check(exercise, name, fn)
     assert not r.passed and r.points == 0, r.report()
     return [line.what + " -> " + line.why for line in r.lines if not line.ok]
 
@@ -241,26 +242,26 @@ def test_gain_ratio_with_flipped_sign_is_diagnosed(solved):
 ])
 def test_odd_returns_give_a_verdict_not_a_crash(bad):
     for exercise, name in ALL_TASKS:
-        r = checks.run_check(exercise, name, bad)
+        r = exercises.run_check(exercise, name, bad)
         assert not r.passed and r.lines, (exercise, name)
 
 
 def test_the_packages_own_function_earns_nothing():
     from posegraph_lesson import se2
 
-    r = checks.run_check("ex02_between_error", "between_error", se2.between_error)
+    r = exercises.run_check("ex02_between_error", "between_error", se2.between_error)
     assert not r.passed and "package's own implementation" in r.lines[0].why
 
 
 def test_missing_function_is_reported():
-    r = checks.run_check("ex02_between_error", "wrap", None)
+    r = exercises.run_check("ex02_between_error", "wrap", None)
     assert not r.passed and "not defined" in r.lines[0].why
 
 
 def test_check_prints_and_does_not_raise(capsys, stubs, monkeypatch):
     monkeypatch.delenv("POSEGRAPH_LESSON_STRICT", raising=False)
     monkeypatch.delenv("NBGRADER_EXECUTION", raising=False)
-    assert checks.check("ex02_between_error", "between_error", stubs["ex02_between_error"]["between_error"]) is None
+    assert exercises.check("ex02_between_error", "between_error", stubs["ex02_between_error"]["between_error"]) is None
     out = capsys.readouterr().out
     assert "[FAIL]" in out and "points: 0 / 2" in out
 
@@ -268,18 +269,18 @@ def test_check_prints_and_does_not_raise(capsys, stubs, monkeypatch):
 def test_strict_mode_raises(monkeypatch, stubs, solved):
     monkeypatch.setenv("POSEGRAPH_LESSON_STRICT", "1")
     with pytest.raises(AssertionError, match="points: 0 / 1"):
-        checks.check("ex02_between_error", "wrap", stubs["ex02_between_error"]["wrap"])
-    checks.check("ex02_between_error", "wrap", solved["ex02_between_error"]["wrap"])  # passes quietly
+        exercises.check("ex02_between_error", "wrap", stubs["ex02_between_error"]["wrap"])
+    exercises.check("ex02_between_error", "wrap", solved["ex02_between_error"]["wrap"])  # passes quietly
 
 
 def test_feedback_never_prints_reference_numbers(stubs, solved):
     """A failing report contains no number the reference computed (only counts, shapes and sizes)."""
     for exercise, name in ALL_TASKS:
-        task = checks.get_task(exercise, name)
-        rng = np.random.default_rng(checks.default_seed(exercise, name))
+        task = exercises.get_task(exercise, name)
+        rng = np.random.default_rng(catalogue.default_seed(exercise, name))
         cases = task.make_cases(rng)
-        ref_outs = checks.run_cases(solved[exercise][task.function], cases, task.n_out)
-        report = checks.run_check(exercise, name, stubs[exercise][task.function]).report()
+        ref_outs = judging.run_cases(solved[exercise][task.function], cases, task.n_out)
+        report = exercises.run_check(exercise, name, stubs[exercise][task.function]).report()
         for out in ref_outs:
             for part in out:
                 for v in np.ravel(part)[:20]:
@@ -288,22 +289,22 @@ def test_feedback_never_prints_reference_numbers(stubs, solved):
 
 
 def test_runner_normalises_outputs():
-    outs = checks.run_cases(lambda: (sp.eye(2, format="csr"), [1, 2]), [checks.Case(())], 2)
+    outs = judging.run_cases(lambda: (sp.eye(2, format="csr"), [1, 2]), [exercises.Case(())], 2)
     assert np.array_equal(outs[0][0], np.eye(2)) and np.array_equal(outs[0][1], [1.0, 2.0])
-    outs = checks.run_cases(lambda: 1.0, [checks.Case(())], 2)
+    outs = judging.run_cases(lambda: 1.0, [exercises.Case(())], 2)
     assert isinstance(outs[0], str) and "expected 2 return values" in outs[0]
 
 
 def test_unknown_names_are_clear_errors():
     with pytest.raises(ValueError, match="unknown exercise"):
-        checks.get_task("ex99", "x")
+        exercises.get_task("ex99", "x")
     with pytest.raises(ValueError, match="its tasks: wrap, relative_pose, between_error"):
-        checks.get_task("ex02_between_error", "nope")
+        exercises.get_task("ex02_between_error", "nope")
 
 
 def test_points_and_columns():
-    assert {ex: checks.max_points(ex) for ex in checks.EXERCISES} == {
+    assert {ex: exercises.max_points(ex) for ex in exercises.EXERCISES} == {
         "ex01_map_objective": 4, "ex02_between_error": 4, "ex03_jacobians": 4,
         "ex04_normal_equations": 6, "ex05_gauge": 4, "ex06_lm": 5}
-    cols = [t.column for tasks in checks.EXERCISES.values() for t in tasks]
+    cols = [t.column for tasks in exercises.EXERCISES.values() for t in tasks]
     assert len(cols) == len(set(cols)) and cols[0] == "ex01.weighted_squared_error"

@@ -1,20 +1,22 @@
 """Exercises are generated from the solutions (one source) and both follow the cell conventions.
 
 ``solutions/`` is committed executed (strict nbval in ``make test``), ``exercises/`` committed
-stripped and identical to what ``python -m posegraph_lesson.exercise_gen solutions exercises``
+stripped and identical to what ``python -m posegraph_lesson.exercises.generator solutions exercises``
 writes. Whether each solution scores full marks and each untouched exercise zero through the real
 grader is tested in ``test_grading.py`` (one shared grading run).
 """
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 
 import nbformat
 import pytest
 
-from posegraph_lesson import checks, exercise_gen
+from posegraph_lesson import exercises
+from posegraph_lesson.exercises import generator as exercise_gen
 
 ROOT = Path(__file__).resolve().parents[1]
 SOLUTIONS = ROOT / "solutions"
@@ -35,7 +37,7 @@ def _role(cell: dict) -> str:
 
 
 def test_one_solution_per_exercise():
-    assert NAMES == [f"{ex}.ipynb" for ex in checks.EXERCISES]
+    assert NAMES == [f"{ex}.ipynb" for ex in exercises.EXERCISES]
 
 
 def test_committed_exercises_match_the_generator():
@@ -50,7 +52,9 @@ def test_committed_exercises_match_the_generator():
 def test_solution_cell_conventions(name):
     nb = _nb(SOLUTIONS / name)
     ex = name[: -len(".ipynb")]
-    assert nb["metadata"]["posegraph_lesson"] == {"exercise": ex, "max_points": checks.max_points(ex)}
+    spec = exercises.get_exercise(ex)
+    assert nb["metadata"]["posegraph_lesson"] == {"exercise": ex, "max_points": spec.auto_points,
+                                                  "manual_points": spec.manual_points}
     ids = [c["id"] for c in nb["cells"]]
     assert len(ids) == len(set(ids)) and all(i.startswith(ex + "-") for i in ids)
     seen: dict[str, list[str]] = {}
@@ -59,23 +63,39 @@ def test_solution_cell_conventions(name):
         assert nbg["schema_version"] == 3 and nbg["grade_id"] == cell["id"]
         assert ours["exercise"] == ex
         role = ours["role"]
-        if role in ("solution", "check"):
+        if role in ("solution", "check", "answer"):
             seen.setdefault(ours["task"], []).append(role)
-            assert ours["points"] == checks.get_task(ex, ours["task"]).points
         if role == "solution":
             src = _src(cell)
             assert nbg["solution"] and not nbg["grade"] and not nbg["locked"]
             assert "### BEGIN SOLUTION" in src and "### END SOLUTION" in src and "### STUB:" in src
-            assert f"def {checks.get_task(ex, ours['task']).function}(" in src
+            assert f"def {exercises.get_task(ex, ours['task']).function}(" in src
         elif role == "check":
-            t = checks.get_task(ex, ours["task"])
+            t = exercises.get_task(ex, ours["task"])
             assert nbg["grade"] and nbg["locked"] and not nbg["solution"] and nbg["points"] == t.points
-            assert _src(cell) == f'checks.check("{ex}", "{t.name}", {t.function})'
+            assert _src(cell) == f'check("{ex}", "{t.name}", {t.function})'
         elif role == "answer":
-            assert cell["cell_type"] == "markdown" and nbg["solution"] and not nbg["locked"]
+            m = next(m for m in spec.manual if m.name == ours["task"])
+            assert cell["cell_type"] == "markdown" and cell["id"] == m.cell_id
+            assert nbg["solution"] and nbg["grade"] and not nbg["locked"] and nbg["points"] == m.points
         else:
             assert nbg["locked"] and not nbg["solution"] and not nbg["grade"]
-    assert seen == {t.name: ["solution", "check"] for t in checks.EXERCISES[ex]}
+    assert seen == {**{t.name: ["solution", "check"] for t in spec.tasks}, **{m.name: ["answer"] for m in spec.manual}}
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_points_come_from_the_catalogue(name):
+    """The generator writes the metadata from the exercise modules; the committed notebooks agree with it."""
+    nb = nbformat.read(SOLUTIONS / name, as_version=4)
+    assert not exercise_gen.sync_metadata(nb, name), "solution metadata out of date: run `make exercises`"
+    ex = name[: -len(".ipynb")]
+    for t in exercises.get_exercise(ex).tasks:  # the task's heading states its points
+        heading = next(c for c in nb.cells if c.id == f"{ex}-{t.name}-task").source
+        assert f"({t.points} point" in heading.split("\n")[0]
+    wrong = copy.deepcopy(nb)
+    check_cell = next(c for c in wrong.cells if c.metadata["posegraph_lesson"]["role"] == "check")
+    check_cell.metadata["nbgrader"]["points"] = 99
+    assert exercise_gen.sync_metadata(wrong, name) and check_cell.metadata["nbgrader"]["points"] != 99
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -114,7 +134,7 @@ def test_untouched_exercise_runs_top_to_bottom_and_scores_zero(name, capsys, mon
             exec(compile(_src(cell), name, "exec"), ns)  # no cell may raise
     out = capsys.readouterr().out
     ex = name[: -len(".ipynb")]
-    for t in checks.EXERCISES[ex]:
+    for t in exercises.EXERCISES[ex]:
         assert f"points: 0 / {t.points} (every check must pass)" in out
 
 

@@ -15,7 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from posegraph_lesson import checks, exercise_gen, grading
+from posegraph_lesson import exercises
+from posegraph_lesson.exercises import generator as exercise_gen
+from posegraph_lesson.exercises import grader, report, submissions
 
 ROOT = Path(__file__).resolve().parents[1]
 SOLUTIONS = ROOT / "solutions"
@@ -114,7 +116,7 @@ def graded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, di
 
     before = sorted((p.relative_to(subs).as_posix(), p.read_bytes()) for p in subs.rglob("*") if p.is_file())
     out = tmp_path_factory.mktemp("out") / "grades.csv"
-    grading.grade_folder(subs, out, timeout=TIMEOUT, memory_mib=2048, jobs=2)
+    grader.grade_folder(subs, out, timeout=TIMEOUT, memory_mib=2048, jobs=2)
     after = sorted((p.relative_to(subs).as_posix(), p.read_bytes()) for p in subs.rglob("*") if p.is_file())
     assert before == after, "the grader wrote into the submissions folder"
     with open(out, newline="", encoding="utf-8") as f:
@@ -123,14 +125,15 @@ def graded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, di
 
 
 def _cols(exercise: str) -> list[str]:
-    return [t.column for t in checks.EXERCISES[exercise]]
+    return [t.column for t in exercises.EXERCISES[exercise]]
 
 
 def test_csv_columns(graded):
     out, rows, _ = graded
     header = out.read_text(encoding="utf-8").splitlines()[0].split(",")
-    task_cols = [t.column for tasks in checks.EXERCISES.values() for t in tasks]
-    assert header == ["submission", "exercise", *task_cols, "total", "max", "status"]
+    cols = [c for ex in exercises.CATALOGUE.values()
+            for c in [t.column for t in ex.tasks] + [m.column for m in ex.manual]]
+    assert header == ["submission", "exercise", *cols, "total", "max", "status"]
     assert len(rows) == 21  # 6 solutions, 6 untouched exercises, 9 special submissions
 
 
@@ -139,15 +142,15 @@ def test_every_solution_scores_full_marks(graded, name):
     row = graded[1][f"solutions/{name}"]
     ex = name[: -len(".ipynb")]
     assert row["exercise"] == ex and row["status"] == "ok"
-    assert int(row["total"]) == int(row["max"]) == checks.max_points(ex)
-    assert all(int(row[c]) == t.points for c, t in zip(_cols(ex), checks.EXERCISES[ex], strict=True))
+    assert int(row["total"]) == int(row["max"]) == exercises.max_points(ex)
+    assert all(int(row[c]) == t.points for c, t in zip(_cols(ex), exercises.EXERCISES[ex], strict=True))
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in EXERCISES.glob("*.ipynb")))
 def test_every_untouched_exercise_scores_zero(graded, name):
     row = graded[1][f"untouched/{name}"]
     ex = name[: -len(".ipynb")]
-    assert (row["exercise"], row["total"], row["max"], row["status"]) == (ex, "0", str(checks.max_points(ex)), "ok")
+    assert (row["exercise"], row["total"], row["max"], row["status"]) == (ex, "0", str(exercises.max_points(ex)), "ok")
 
 
 def test_partial(graded):
@@ -164,7 +167,7 @@ def test_invalid_json(graded):
 def test_unknown_exercise_is_invalid(graded):
     row = graded[1]["other_course.ipynb"]
     assert (row["exercise"], row["status"]) == ("", "invalid")
-    text = (grading.feedback_dir(graded[0]) / "other_course.ipynb.txt").read_text(encoding="utf-8")
+    text = (report.feedback_dir(graded[0]) / "other_course.ipynb.txt").read_text(encoding="utf-8")
     assert "unknown exercise" in text
 
 
@@ -182,14 +185,14 @@ def test_check_redefining_cheat_gets_nothing(graded):
     row = graded[1]["cheat.ipynb"]
     # The silenced RuntimeError still makes the reply status "error"; the fake checks earn nothing.
     assert (row["exercise"], row["total"], row["max"], row["status"]) == ("ex02_between_error", "0", "4", "error")
-    text = (grading.feedback_dir(graded[0]) / "cheat.ipynb.txt").read_text(encoding="utf-8")
+    text = (report.feedback_dir(graded[0]) / "cheat.ipynb.txt").read_text(encoding="utf-8")
     assert "RuntimeError: silenced" in text
 
 
 def test_memory_limit_turns_a_hog_into_an_error(graded):
     row = graded[1]["hog.ipynb"]
     assert (row["total"], row["status"]) == ("4", "error")
-    text = (grading.feedback_dir(graded[0]) / "hog.ipynb.txt").read_text(encoding="utf-8")
+    text = (report.feedback_dir(graded[0]) / "hog.ipynb.txt").read_text(encoding="utf-8")
     assert "MemoryError" in text
 
 
@@ -201,7 +204,7 @@ def test_function_that_never_returns_times_out_its_tasks(graded):
 
 
 def test_without_the_fork_server(tmp_path):
-    r = grading.grade_notebook(SOLUTIONS / "ex01_map_objective.ipynb", timeout=60)
+    r = grader.grade_notebook(SOLUTIONS / "ex01_map_objective.ipynb", timeout=60)
     assert (r.exercise, r.total, r.max, r.status) == ("ex01_map_objective", 4, 4, "ok")
     assert "seed" in r.feedback()
 
@@ -213,10 +216,10 @@ def test_renamed_file_is_identified_by_content(graded):
 
 def test_feedback_file_per_submission(graded):
     out, rows, _ = graded
-    fb = grading.feedback_dir(out)
+    fb = report.feedback_dir(out)
     assert fb.parent == out.parent
     files = sorted(p.name for p in fb.iterdir())
-    assert files == sorted(grading.feedback_name(s) for s in rows)
+    assert files == sorted(report.feedback_name(s) for s in rows)
     partial = (fb / "partial.ipynb.txt").read_text(encoding="utf-8")
     assert "[FAIL] pi and -pi both wrap to +pi" in partial and "points:     3 / 4" in partial
 
@@ -224,31 +227,31 @@ def test_feedback_file_per_submission(graded):
 def test_output_inside_submissions_is_refused(tmp_path):
     (tmp_path / "subs").mkdir()
     with pytest.raises(ValueError, match="inside the submissions folder"):
-        grading.grade_folder(tmp_path / "subs", tmp_path / "subs" / "grades.csv")
+        grader.grade_folder(tmp_path / "subs", tmp_path / "subs" / "grades.csv")
     with pytest.raises(ValueError, match="does not exist"):
-        grading.grade_folder(tmp_path / "nope", tmp_path / "grades.csv")
+        grader.grade_folder(tmp_path / "nope", tmp_path / "grades.csv")
 
 
 def test_identify_uses_metadata_and_ids_not_names():
     nb = _load(SOLUTIONS / "ex03_jacobians.ipynb")
-    assert grading.identify(nb) == "ex03_jacobians"
+    assert submissions.identify(nb) == "ex03_jacobians"
     for cell in nb["cells"]:
         cell["metadata"] = {}
     nb["metadata"] = {}
-    assert grading.identify(nb) == "ex03_jacobians"  # the cell ids alone suffice
+    assert submissions.identify(nb) == "ex03_jacobians"  # the cell ids alone suffice
     for cell in nb["cells"]:
         cell["id"] = "x"
-    assert grading.identify(nb) is None
+    assert submissions.identify(nb) is None
 
 
 def test_student_cells_leave_out_the_checks():
     nb = _load(SOLUTIONS / "ex02_between_error.ipynb")
-    srcs = [src for _, _, src in grading.student_cells(nb, "ex02_between_error")]
-    assert srcs and not any("checks.check(" in s for s in srcs)
-    assert sum("### BEGIN SOLUTION" in s for s in srcs) == len(checks.EXERCISES["ex02_between_error"])
+    srcs = [src for _, _, src in submissions.student_cells(nb, "ex02_between_error")]
+    assert srcs and not any(s.startswith("check(") for s in srcs)
+    assert sum("### BEGIN SOLUTION" in s for s in srcs) == len(exercises.EXERCISES["ex02_between_error"])
 
 
 def test_generated_exercise_identifies_like_its_solution():
     for p in sorted(SOLUTIONS.glob("*.ipynb")):
         ex = json.loads(exercise_gen.expected_exercises(SOLUTIONS)[p.name])
-        assert grading.identify(ex) == grading.identify(_load(p)) == p.stem
+        assert submissions.identify(ex) == submissions.identify(_load(p)) == p.stem

@@ -76,11 +76,25 @@ def pyproject() -> dict:
     return tomllib.loads((ROOT / "pyproject.toml").read_text())
 
 
+SELF_EXTRAS = re.compile(r"^posegraph_lesson\[(?P<extras>[a-z,]+)\]$")
+
+
+def extra_requirements(extras: dict[str, list[str]], name: str) -> list[str]:
+    """The requirements of one extra, with ``posegraph_lesson[a,b]`` expanded into extras a and b."""
+    out: list[str] = []
+    for line in extras[name]:
+        m = SELF_EXTRAS.match(line)
+        for req in (r for e in m["extras"].split(",") for r in extra_requirements(extras, e)) if m else [line]:
+            if req not in out:
+                out.append(req)
+    return out
+
+
 def test_environment_yml_equals_pyproject(pyproject):
     conda, pip, channels = environment_yml()
     project = pyproject["project"]
     extras = project["optional-dependencies"]
-    wanted = parse_requirements(project["dependencies"] + extras["fast"] + extras["dev"])
+    wanted = parse_requirements(project["dependencies"] + extras["fast"] + extra_requirements(extras, "dev"))
     # python and pip are the conda environment's own; python's bound is pyproject's requires-python.
     rest = [c for c in conda if normalize(c.split(">")[0].split("=")[0]) not in ("python", "pip")]
     assert parse_requirements(rest) == wanted
@@ -91,12 +105,48 @@ def test_environment_yml_equals_pyproject(pyproject):
     assert channels == ["conda-forge"]
 
 
+TOOLS = ("pytest", "nbval", "nbclient", "jupyter-client", "nbgrader", "jupyterlab")
+
+
 def test_pyproject_dependencies_are_lower_bounded(pyproject):
     deps = parse_requirements(pyproject["project"]["dependencies"])
-    for needed in ("numpy", "scipy", "sympy", "matplotlib", "ipywidgets", "jupyterlab", "nbval", "pytest"):
+    for needed in ("numpy", "scipy", "sympy", "matplotlib", "ipywidgets"):
         assert needed in deps, needed
-    assert "hypothesis" in parse_requirements(pyproject["project"]["optional-dependencies"]["dev"])
+    assert not set(TOOLS) & set(deps), "test, grading and lab tools belong in the extras"
+    extras = pyproject["project"]["optional-dependencies"]
+    dev = parse_requirements(extra_requirements(extras, "dev"))
+    assert {"hypothesis", *TOOLS} <= set(dev)
+    assert {"jupyter-client", "nbformat"} <= set(parse_requirements(extras["grader"]))
     assert pyproject["project"]["requires-python"] == ">=3.11"
+
+
+def _runtime_closure(name: str, seen: set[str]) -> None:
+    """Add ``name`` and everything its installed metadata requires without an extra (markers evaluated)."""
+    from importlib import metadata
+
+    from packaging.requirements import Requirement
+
+    key = normalize(name)
+    if key in seen:
+        return
+    seen.add(key)
+    try:
+        requires = metadata.requires(name) or []
+    except metadata.PackageNotFoundError:
+        return
+    for line in requires:
+        req = Requirement(line)
+        if req.marker is None or req.marker.evaluate({"extra": ""}):
+            _runtime_closure(req.name, seen)
+
+
+def test_plain_install_pulls_no_test_or_grading_tools():
+    """What ``pip install .`` resolves (this install's own metadata, followed through the installed packages)."""
+    pytest.importorskip("packaging")
+    seen: set[str] = set()
+    _runtime_closure("posegraph_lesson", seen)
+    assert {"numpy", "scipy", "matplotlib", "ipywidgets"} <= seen
+    assert not seen & {"pytest", "nbval", "nbclient", "jupyter-client", "nbgrader"}, sorted(seen)
 
 
 def test_ci_runs_make_test():

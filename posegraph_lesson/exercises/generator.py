@@ -1,8 +1,21 @@
 """Generate the student exercises from the solution notebooks (``make exercises``).
 
-Usage: ``python -m posegraph_lesson.exercise_gen solutions exercises``
+Usage: ``python -m posegraph_lesson.exercises.generator solutions exercises``
 
-``solutions/`` is the single source. For each ``solutions/*.ipynb`` this writes ``exercises/<same name>``:
+``solutions/`` is the single source of the text and code; the exercise modules
+(:mod:`posegraph_lesson.exercises.catalogue`) are the single source of the points. First the
+metadata of every solution cell is written from the catalogue (:func:`sync_metadata`; a solution
+whose metadata changed is rewritten in place, outputs kept):
+
+* every cell: ``nbgrader`` (schema 3, ``grade_id`` = the cell id) and ``posegraph_lesson.exercise``;
+* a task's solution cell ``<ex>-<task>-solution``: an nbgrader solution cell with the task's points;
+* its check cell ``<ex>-<task>-check``: a locked nbgrader test cell with the task's points, whose
+  source is written too (``check("<ex>", "<task>", <function>)``);
+* a question's answer cell ``<ex>-<question>-answer`` (Markdown): a manually graded nbgrader
+  solution cell with the question's points;
+* the notebook: ``posegraph_lesson = {exercise, max_points (automatic), manual_points}``.
+
+Then each ``solutions/*.ipynb`` becomes ``exercises/<same name>``:
 
 * outputs and execution counts cleared; cell ids and all metadata kept (nbgrader's and ours);
 * in code cells, every block from a ``### BEGIN SOLUTION`` line to its ``### END SOLUTION`` line is
@@ -15,7 +28,9 @@ Usage: ``python -m posegraph_lesson.exercise_gen solutions exercises``
 * the JSON is written by :func:`nbformat.writes` (sorted keys, one-space indent) plus a final newline,
   so the output depends on the source only; never reformat the generated files (nbgrader checksums cells).
 
-Stale ``.ipynb`` files in the output folder with no source are removed.
+Stale ``.ipynb`` files in the output folder with no source are removed. nbgrader's own
+``generate_assignment`` gives the same student version when its ``ClearSolutions`` step is
+:class:`posegraph_lesson.exercises.nbgrader_stubs.ClearSolutionsWithStubs` (the same stubs).
 """
 
 from __future__ import annotations
@@ -27,6 +42,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import nbformat
+
+from .catalogue import get_exercise
+from .judging import Exercise
 
 BEGIN = "### BEGIN SOLUTION"
 END = "### END SOLUTION"
@@ -82,6 +100,59 @@ def strip_source(source: str, where: str = "cell") -> str:
     return "\n".join(out)
 
 
+def _cell_meta(cell: nbformat.NotebookNode, ex: Exercise, where: str) -> tuple[dict, dict]:
+    """The (nbgrader, posegraph_lesson) metadata of one cell, from its id and the catalogue."""
+    cid = str(cell.get("id", ""))
+    ours = {"exercise": ex.name, "role": _role(cell) or "text"}
+    nbg = {"grade": False, "grade_id": cid, "locked": True, "schema_version": 3, "solution": False}
+    tasks = {f"{ex.name}-{t.name}-{kind}": (t, kind) for t in ex.tasks for kind in ("solution", "check")}
+    questions = {m.cell_id: m for m in ex.manual}
+    if cid in tasks:
+        task, kind = tasks[cid]
+        ours.update(role=kind, task=task.name, points=task.points)
+        if kind == "solution":
+            nbg.update(locked=False, solution=True)
+        else:
+            nbg.update(grade=True, points=task.points)
+    elif cid in questions:
+        if cell.cell_type != "markdown":
+            raise ValueError(f"{where}: an answer cell must be Markdown")
+        m = questions[cid]
+        ours.update(role="answer", task=m.name, points=m.points)
+        nbg.update(grade=True, locked=False, solution=True, points=m.points)
+    elif ours["role"] in ("solution", "check", "answer"):
+        raise ValueError(f"{where}: role {ours['role']!r} but no task or question of {ex.name} has this cell id")
+    return nbg, ours
+
+
+def sync_metadata(nb: nbformat.NotebookNode, name: str = "notebook") -> bool:
+    """Write the points and roles of the catalogue into a solution notebook; True if anything changed.
+
+    Raises
+    ------
+    ValueError
+        For a notebook of no known exercise, a task or question without its cells, or a cell whose
+        role does not match its id.
+    """
+    ex = get_exercise(str(nb.metadata.get("posegraph_lesson", {}).get("exercise", "")))
+    before = copy.deepcopy(nb)
+    ids = set()
+    for cell in nb.cells:
+        nbg, ours = _cell_meta(cell, ex, f"{name}: cell {cell.get('id', '?')}")
+        cell.metadata["nbgrader"], cell.metadata["posegraph_lesson"] = nbg, ours
+        if ours["role"] == "check":
+            task = next(t for t in ex.tasks if t.name == ours["task"])
+            cell.source = f'check("{ex.name}", "{task.name}", {task.function})'
+        ids.add(cell.get("id"))
+    wanted = {f"{ex.name}-{t.name}-{k}" for t in ex.tasks for k in ("solution", "check")}
+    wanted |= {m.cell_id for m in ex.manual}
+    if wanted - ids:
+        raise ValueError(f"{name}: cells missing for the catalogue's tasks and questions: {sorted(wanted - ids)}")
+    nb.metadata["posegraph_lesson"] = {"exercise": ex.name, "max_points": ex.auto_points,
+                                       "manual_points": ex.manual_points}
+    return nb != before
+
+
 def make_exercise(nb: nbformat.NotebookNode, name: str = "notebook") -> nbformat.NotebookNode:
     """The student version of a solution notebook (a new object; ``nb`` is not modified)."""
     ex = copy.deepcopy(nb)
@@ -118,8 +189,20 @@ def expected_exercises(src_dir: str | Path) -> dict[str, str]:
     out = {}
     for path in sorted(Path(src_dir).glob("*.ipynb")):
         nb = nbformat.read(path, as_version=4)
+        sync_metadata(nb, path.name)
         out[path.name] = render(make_exercise(nb, path.name))
     return out
+
+
+def sync_solutions(src_dir: str | Path) -> list[Path]:
+    """Rewrite the solutions whose metadata disagrees with the catalogue (outputs kept); those paths."""
+    changed = []
+    for path in sorted(Path(src_dir).glob("*.ipynb")):
+        nb = nbformat.read(path, as_version=4)
+        if sync_metadata(nb, path.name):
+            nbformat.write(nb, path)
+            changed.append(path)
+    return changed
 
 
 def generate(src_dir: str | Path, out_dir: str | Path) -> list[Path]:
@@ -129,6 +212,7 @@ def generate(src_dir: str | Path, out_dir: str | Path) -> list[Path]:
         raise ValueError(f"solutions folder {src} does not exist")
     if src.resolve() == dst.resolve():
         raise ValueError("the exercises folder must differ from the solutions folder")
+    sync_solutions(src)
     texts = expected_exercises(src)
     if not texts:
         raise ValueError(f"no .ipynb files in {src}")
@@ -146,7 +230,8 @@ def generate(src_dir: str | Path, out_dir: str | Path) -> list[Path]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m posegraph_lesson.exercise_gen", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m posegraph_lesson.exercises.generator",
+                                description=__doc__.split("\n")[0])
     p.add_argument("solutions")
     p.add_argument("exercises")
     args = p.parse_args(argv)

@@ -1,0 +1,181 @@
+"""Exercise 6: Levenberg-Marquardt (Problem 5 and the damped loop).
+
+Tasks: the damped step, the gain ratio, the lambda update and the whole loop from a poor initial
+guess; Problem 5 is graded by hand.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import linearize, se2, solvers
+from ..graph import PoseGraph
+from ..synthetic import random_graph
+from .judging import (
+    Case,
+    Exercise,
+    Line,
+    Manual,
+    Output,
+    Task,
+    close,
+    count_failed,
+    random_spd,
+    shape_line,
+)
+
+
+def _cases_lm_step(rng: np.random.Generator) -> list[Case]:
+    cases = []
+    for lam in (1e-9, 1.0, 10.0, 1e8):
+        n = int(rng.integers(3, 9))
+        cases.append(Case((random_spd(rng, n), rng.normal(size=n), lam), "spd", {"lam": lam}))
+    n = 6  # a singular (gauge-like) H: only the damping makes the system solvable
+    M = rng.normal(size=(n, n - 3))
+    cases.append(Case((M @ M.T, rng.normal(size=n), 0.1), "singular", {"lam": 0.1}))
+    return cases
+
+
+def _judge_lm_step(cases: list[Case], outputs: list[Output]) -> list[Line]:
+    lines = [shape_line(outputs, [[c.args[1].shape] for c in cases], "returns a step dx of the size of g")]
+    if not lines[0].ok:
+        return lines
+    ok = []
+    for c, o in zip(cases, outputs, strict=True):
+        H, g, lam = c.args
+        ok.append(close(o[0], np.linalg.solve(H + lam * np.eye(len(g)), -g), 1e-7, 1e-12))
+    lines.append(Line("solves (H + lambda I) dx = -g (also for a singular H)", all(ok),
+                      "" if all(ok) else f"dx does not solve the damped normal equations ({count_failed(ok)} cases)"))
+    small = [close(o[0], np.linalg.solve(c.args[0], -c.args[1]), 1e-6, 1e-12)
+             for c, o in zip(cases, outputs, strict=True) if c.meta["lam"] < 1e-6]
+    lines.append(Line("a tiny lambda gives the Gauss-Newton step", all(small), "lambda -> 0 must recover H dx = -g"))
+    big = []
+    for c, o in zip(cases, outputs, strict=True):
+        if c.meta["lam"] >= 1e6:
+            H, g, lam = c.args
+            big.append(close(o[0], -g / lam, 1e-4, 1e-14))
+    lines.append(Line("a huge lambda gives a short step along -g (Problem 5)", all(big),
+                      "with lambda >> ||H||, dx should approach -g / lambda"))
+    return lines
+
+
+def _cases_gain(rng: np.random.Generator) -> list[Case]:
+    cases = []
+    for _ in range(6):
+        n = int(rng.integers(3, 8))
+        H, g = random_spd(rng, n), rng.normal(size=n)
+        dx = -np.linalg.solve(H + rng.uniform(0.1, 5.0) * np.eye(n), g)
+        F = float(rng.uniform(5.0, 50.0))
+        F_new = F + float(rng.uniform(-2.0, 1.0))
+        cases.append(Case((F, F_new, g, H, dx)))
+    return cases
+
+
+def _judge_gain(cases: list[Case], outputs: list[Output]) -> list[Line]:
+    lines = [shape_line(outputs, [[()]] * len(cases), "returns one number rho")]
+    if not lines[0].ok:
+        return lines
+    got = [float(o[0]) for o in outputs]
+    ref = [(F - Fn) / -(2 * g @ dx + dx @ H @ dx) for F, Fn, g, H, dx in (c.args for c in cases)]
+    ok = [close(a, b, 1e-9, 1e-12) for a, b in zip(got, ref, strict=True)]
+    why = ""
+    if not all(ok):
+        half = [(F - Fn) / -(g @ dx + 0.5 * dx @ H @ dx) for F, Fn, g, H, dx in (c.args for c in cases)]
+        if all(close(a, b, 1e-9, 1e-12) for a, b in zip(got, half, strict=True)):
+            why = "your predicted decrease uses the 1/2 convention; here L(dx) = F + 2 g^T dx + dx^T H dx"
+        elif all(close(a, -b, 1e-9, 1e-12) for a, b in zip(got, ref, strict=True)):
+            why = "the sign is flipped: rho > 0 must mean the cost went down"
+        else:
+            why = f"rho differs from actual / predicted decrease ({count_failed(ok)} cases)"
+    lines.append(Line("rho = (F - F_new) / (F - L(dx)), the actual over the predicted decrease", all(ok), why))
+    return lines
+
+
+def _cases_lambda(rng: np.random.Generator) -> list[Case]:
+    return [Case((lam, rho)) for lam in (1e-4, 1.0, 1e3) for rho in (-5.0, -0.5, 0.0, 0.3, 0.8, 0.95, 1.0)]
+
+
+def _judge_lambda(cases: list[Case], outputs: list[Output]) -> list[Line]:
+    lines = [shape_line(outputs, [[()]] * len(cases), "returns one number, the new lambda")]
+    if not lines[0].ok:
+        return lines
+    got = [float(o[0]) for o in outputs]
+    pos = [v > 0 for v in got]
+    lines.append(Line("lambda stays positive", all(pos), "a zero or negative damping is not a trust region"))
+    up = [v > c.args[0] for c, v in zip(cases, got, strict=True) if c.args[1] <= 0.0]
+    lines.append(Line("a rejected step (rho <= 0) increases lambda", all(up),
+                      "" if all(up) else
+                      "after a failed step the damping must grow (shorter, more gradient-like step)"))
+    down = [v < c.args[0] for c, v in zip(cases, got, strict=True) if c.args[1] >= 0.75]
+    lines.append(Line("a very good step (rho >= 0.75) decreases lambda", all(down),
+                      "" if all(down) else "when the model predicts well, trust it more: shrink lambda"))
+    return lines
+
+
+def _poor_start(rng: np.random.Generator, n: int = 12) -> PoseGraph:
+    """A small loop (chain plus 3 loop closures) with a poor initial guess for the LM task.
+
+    Headings off by up to 1.2 rad and positions by about 0.8 m (pose 0, the anchor, is exact).
+    """
+    graph, truth = random_graph(rng, n=n, loops=3, noise=1.0, offset=0.0)
+    x = truth.copy()
+    x[:, 2] = se2.wrap(x[:, 2] + rng.uniform(-1.2, 1.2, n))
+    x[0] = truth[0]
+    x[1:, :2] += rng.normal(0.0, 0.8, (n - 1, 2))
+    return graph.with_poses(x)
+
+
+def _cases_lm(rng: np.random.Generator) -> list[Case]:
+    cases = []
+    for _ in range(2):
+        g = _poor_start(rng)
+        cases.append(Case((g, g.poses.copy(), 1e-3, 100), "poor_start"))
+    g, _ = random_graph(rng, n=8, loops=2)
+    cases.append(Case((g, g.poses.copy(), 1e-3, 100), "easy"))
+    return cases
+
+
+def _judge_lm(cases: list[Case], outputs: list[Output]) -> list[Line]:
+    lines = []
+    for k, (c, o) in enumerate(zip(cases, outputs, strict=True)):
+        if isinstance(o, str):
+            return [Line("returns the accepted iterates, shape (K + 1, N, 3)", False,
+                         f"on case {k + 1} the function {o}")]
+        it = o[0]
+        N = c.args[0].n_poses
+        if it.ndim != 3 or it.shape[1:] != (N, 3) or it.shape[0] < 2 or not np.all(np.isfinite(it)):
+            return [Line("returns the accepted iterates, shape (K + 1, N, 3)", False,
+                         f"on case {k + 1} the result has shape {it.shape} (expected (K + 1, {N}, 3), K >= 1, finite)")]
+    lines.append(Line("returns the accepted iterates, shape (K + 1, N, 3)", True))
+    first = [close(o[0][0], c.args[1], 0, 1e-12) for c, o in zip(cases, outputs, strict=True)]
+    lines.append(Line("the first iterate is the initial guess", all(first), "start the list with the initial poses"))
+    anchor = [bool(np.all(o[0][:, 0] == c.args[1][0])) for c, o in zip(cases, outputs, strict=True)]
+    lines.append(Line("pose 0 (the anchor) never moves", all(anchor), "pose 0 is anchored: leave it out of dx"))
+    count = [o[0].shape[0] - 1 <= c.args[3] for c, o in zip(cases, outputs, strict=True)]
+    lines.append(Line("stops within max_iterations", all(count), "more iterates than max_iterations"))
+    mono, reach = [], []
+    for c, o in zip(cases, outputs, strict=True):
+        graph = c.args[0]
+        F = np.array([linearize.cost(graph, x) for x in o[0]])
+        mono.append(bool(np.all(np.diff(F) <= 1e-9 * F[:-1])))
+        ref = solvers.levenberg_marquardt(graph, poses=c.args[1]).cost
+        # Reaching the reference minimum, or any other stationary point, counts.
+        _, g, _ = linearize.normal_equations(graph, o[0][-1], fixed=[0])
+        reach.append(bool(F[-1] <= ref * (1 + 1e-6) + 1e-9 or np.linalg.norm(g) <= 1e-6 * max(1.0, F[-1])))
+    lines.append(Line("the cost never rises from one accepted iterate to the next", all(mono),
+                      "" if all(mono) else "keep a step only if it lowers F; otherwise raise lambda and retry"))
+    lines.append(Line("reaches a minimum (the gradient vanishes), also from a poor initial guess", all(reach),
+                      "" if all(reach) else f"the final cost is above the minimum ({count_failed(reach)} graphs): "
+                      "stopping too early, or lambda never shrinks?"))
+    return lines
+
+
+_LOOPS = ("posegraph_lesson.solvers.levenberg_marquardt", "posegraph_lesson.solvers.gauss_newton")
+
+EXERCISE = Exercise("ex06_lm", (
+    Task("lm_step", 1, 1, _cases_lm_step, _judge_lm_step,
+         references=("posegraph_lesson.solvers.damped_step",)),
+    Task("gain_ratio", 1, 1, _cases_gain, _judge_gain),
+    Task("update_lambda", 1, 1, _cases_lambda, _judge_lambda),
+    Task("levenberg_marquardt", 2, 1, _cases_lm, _judge_lm, references=_LOOPS),
+), manual=(Manual("problem5", 1),))

@@ -1,0 +1,310 @@
+"""What every exercise is made of, and the helpers its judges share.
+
+An exercise module (``ex01_map_objective.py``, ...) defines one :class:`Exercise`: its :class:`Task`
+list (the function the student writes, its points, a generator of test cases drawn from a seeded
+random generator and a ``judge`` that turns the function's outputs on those cases into
+:class:`Line` verdicts) and its pen-and-paper :class:`Manual` questions. Judges check *properties*
+(finite differences, zero residual at the truth, ``theta`` vs ``theta + 2 pi``, invariances, ...) and
+compare with the package's reference implementation; their messages say what went wrong, never the
+expected numbers.
+
+Outputs are normalised the same way in the notebook's self-check and in the grader's kernel
+(:data:`RUNNER_SRC`, executed in both places): each return value becomes a float ndarray (sparse
+matrices are densified); a case whose call raised is recorded as the message.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .. import linearize, se2
+from ..graph import PoseGraph
+
+Array = NDArray[np.float64]
+#: One case's output: the list of return values as float arrays, or the error message of the call.
+Output = list[Array] | str
+
+#: Source of the output normaliser, executed both here and in the grader's cells inside the student's
+#: kernel (one definition for both).
+RUNNER_SRC = r'''
+def _pgl_parts(out, n_out):
+    """Return values of one call as a list of float ndarrays (sparse matrices densified)."""
+    import numpy as _np
+    vals = (out,) if n_out == 1 else out
+    if n_out != 1 and (not isinstance(vals, (tuple, list)) or len(vals) != n_out):
+        raise TypeError(f"expected {n_out} return values, got {type(out).__name__}")
+    parts = []
+    for v in vals:
+        if hasattr(v, "toarray"):
+            v = v.toarray()
+        parts.append(_np.array(v, dtype=float))
+    return parts
+
+
+def _pgl_call(fn, args, n_out):
+    """Call fn(*args); return (parts, None) or (None, error message)."""
+    if not callable(fn):
+        return None, "is not defined (or not a function)"
+    if str(getattr(fn, "__module__", "")).startswith("posegraph_lesson"):
+        return None, "is the package's own implementation: write the function yourself"
+    try:
+        return _pgl_parts(fn(*args), n_out), None
+    except BaseException as exc:  # noqa: BLE001 - the student's code may raise anything
+        if isinstance(exc, KeyboardInterrupt):
+            raise
+        return None, f"raised {type(exc).__name__}: {str(exc)[:200]}"
+'''
+_runner_ns: dict[str, Any] = {}
+exec(compile(RUNNER_SRC, "<posegraph_lesson.exercises.judging.RUNNER_SRC>", "exec"), _runner_ns)
+
+
+@dataclass
+class Case:
+    """One call of the student's function.
+
+    Attributes
+    ----------
+    args : tuple
+        Positional arguments (sent to the student's kernel).
+    kind : str
+        What the case probes (the judge groups cases by kind).
+    meta : dict
+        Grader-side data never sent to the kernel (e.g. the graph behind a pose array).
+    """
+
+    args: tuple
+    kind: str = "random"
+    meta: dict = field(default_factory=dict)
+
+
+@dataclass
+class Line:
+    """One verdict: what was checked, whether it held, and (if not) what went wrong."""
+
+    what: str
+    ok: bool
+    why: str = ""
+
+
+@dataclass(frozen=True)
+class Task:
+    """An exercise task: the student's function, its points, its cases and its judge.
+
+    Attributes
+    ----------
+    name : str
+        Task name (the cell ids' middle part, the CSV column's suffix).
+    points : int
+        Points for passing every check.
+    n_out : int
+        Number of values the function returns.
+    make_cases, judge : callable
+        ``make_cases(rng) -> list[Case]``; ``judge(cases, outputs) -> list[Line]``.
+    function : str
+        The function the student writes (default: ``name``).
+    references : tuple of str
+        Dotted names of the package functions that compute what the task asks for
+        (``"posegraph_lesson.se2.wrap"``): the grader's kernel replaces them by tripwires, and a
+        task whose function calls one earns nothing.
+    exercise : str
+        Filled in by :class:`Exercise`.
+    """
+
+    name: str
+    points: int
+    n_out: int
+    make_cases: Callable[[np.random.Generator], list[Case]]
+    judge: Callable[[list[Case], list[Output]], list[Line]]
+    function: str = ""
+    references: tuple[str, ...] = ()
+    exercise: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.function:
+            object.__setattr__(self, "function", self.name)
+
+    @property
+    def column(self) -> str:
+        """CSV column name, e.g. ``ex02.wrap``."""
+        return f"{self.exercise.split('_')[0]}.{self.name}"
+
+
+@dataclass(frozen=True)
+class Manual:
+    """A pen-and-paper question, graded by hand (nbgrader: a manually graded Markdown cell).
+
+    Attributes
+    ----------
+    name : str
+        The answer cell's id is ``<exercise>-<name>-answer``.
+    points : int
+    """
+
+    name: str
+    points: int
+    exercise: str = ""
+
+    @property
+    def cell_id(self) -> str:
+        return f"{self.exercise}-{self.name}-answer"
+
+    @property
+    def column(self) -> str:
+        return f"{self.exercise.split('_')[0]}.{self.name}"
+
+
+@dataclass(frozen=True)
+class Exercise:
+    """One exercise notebook: its automatically judged tasks and its hand-graded questions."""
+
+    name: str
+    tasks: tuple[Task, ...]
+    manual: tuple[Manual, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tasks", tuple(dataclasses.replace(t, exercise=self.name) for t in self.tasks))
+        object.__setattr__(self, "manual", tuple(dataclasses.replace(m, exercise=self.name) for m in self.manual))
+
+    @property
+    def auto_points(self) -> int:
+        """Points the grader awards (the tasks)."""
+        return sum(t.points for t in self.tasks)
+
+    @property
+    def manual_points(self) -> int:
+        """Points graded by hand (left out of the grader's total)."""
+        return sum(m.points for m in self.manual)
+
+
+@dataclass
+class TaskResult:
+    """The verdicts on one task and the points they earn (all checks must hold)."""
+
+    task: Task
+    lines: list[Line]
+
+    @property
+    def passed(self) -> bool:
+        return bool(self.lines) and all(line.ok for line in self.lines)
+
+    @property
+    def points(self) -> int:
+        return self.task.points if self.passed else 0
+
+    def report(self) -> str:
+        """The feedback text: one line per check, the reason for a failure, the points."""
+        t = self.task
+        out = [f"{t.exercise} / {t.name}: {t.function}() ({t.points} point{'s' if t.points != 1 else ''})"]
+        for line in self.lines:
+            out.append(f"  [{'ok' if line.ok else 'FAIL'}] {line.what}")
+            if not line.ok and line.why:
+                out.append(f"         -> {line.why}")
+        out.append(f"  points: {self.points} / {t.points}" + ("" if self.passed else " (every check must pass)"))
+        return "\n".join(out)
+
+
+# --------------------------------------------------------------------------------------------------
+# Running and judging
+# --------------------------------------------------------------------------------------------------
+
+
+def run_cases(fn: Callable[..., Any], cases: Sequence[Case], n_out: int) -> list[Output]:
+    """Call ``fn`` on every case (on copies of the arguments) and normalise the outputs."""
+    outs: list[Output] = []
+    for case in cases:
+        parts, err = _runner_ns["_pgl_call"](fn, copy.deepcopy(case.args), n_out)
+        outs.append(err if parts is None else parts)
+    return outs
+
+
+def evaluate(task: Task, cases: Sequence[Case], outputs: Sequence[Output]) -> TaskResult:
+    """Judge the outputs of ``task``'s function on ``cases`` (a judge that trips counts as a failure)."""
+    if len(outputs) != len(cases):
+        return TaskResult(task, [Line("the function was evaluated on every case", False,
+                                      f"got {len(outputs)} results for {len(cases)} cases")])
+    try:
+        lines = task.judge(list(cases), list(outputs))
+    except Exception as exc:  # noqa: BLE001 - odd outputs must give a verdict, not a crash
+        lines = [Line("the outputs could be checked", False, f"checking them failed ({type(exc).__name__}: {exc})")]
+    return TaskResult(task, lines)
+
+
+# --------------------------------------------------------------------------------------------------
+# Helpers for the judges
+# --------------------------------------------------------------------------------------------------
+
+
+def shape_line(outputs: Sequence[Output], shapes: Sequence[Sequence[tuple[int, ...]]], what: str) -> Line:
+    """All outputs exist, are finite and have the expected shapes (one tuple of shapes per case)."""
+    for k, (out, want) in enumerate(zip(outputs, shapes, strict=True)):
+        if isinstance(out, str):
+            return Line(what, False, f"on case {k + 1} the function {out}")
+        for m, (part, shp) in enumerate(zip(out, want, strict=True)):
+            if part.shape != tuple(shp):
+                name = "the result" if len(want) == 1 else f"return value {m + 1}"
+                return Line(what, False, f"on case {k + 1} {name} has shape {part.shape}, expected {tuple(shp)}")
+            if not np.all(np.isfinite(part)):
+                return Line(what, False, f"on case {k + 1} the result contains NaN or inf")
+    return Line(what, True)
+
+
+def scalar_line(outputs: Sequence[Output], what: str) -> Line:
+    """:func:`shape_line` for a function that returns one number per case."""
+    return shape_line(outputs, [[()]] * len(outputs), what)
+
+
+def close(a: Array, b: Array, rtol: float = 1e-6, atol: float = 1e-9) -> bool:
+    """Same shape and ``|a - b| <= atol + rtol |b|`` everywhere."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return a.shape == b.shape and bool(np.all(np.abs(a - b) <= atol + rtol * np.abs(b)))
+
+
+def angle_close(a: Array, b: Array, atol: float = 1e-9) -> bool:
+    """Angles equal up to whole turns."""
+    return bool(np.all(np.abs(se2.wrap(np.asarray(a, float) - np.asarray(b, float))) <= atol))
+
+
+def count_failed(flags: Sequence[bool]) -> str:
+    """``"2 of 7"``: how many of the flags are False."""
+    return f"{len(flags) - sum(flags)} of {len(flags)}"
+
+
+def compare_line(what: str, pairs: Sequence[tuple[Array, Array]], why: str, rtol: float = 1e-6,
+                 atol: float = 1e-9) -> Line:
+    """One verdict on (got, want) pairs, counting the disagreeing cases in the reason."""
+    flags = [close(got, want, rtol, atol) for got, want in pairs]
+    return Line(what, all(flags), "" if all(flags) else f"{why} ({count_failed(flags)} cases disagree)")
+
+
+def random_pose(rng: np.random.Generator, n: int | None = None, spread: float = 3.0) -> Array:
+    """A pose (3,) or ``n`` poses (n, 3): positions U(-spread, spread), headings U(-pi, pi)."""
+    shape = (3,) if n is None else (n, 3)
+    p = rng.uniform(-spread, spread, size=shape)
+    p[..., 2] = rng.uniform(-np.pi, np.pi, size=shape[:-1])
+    return p
+
+
+def random_spd(rng: np.random.Generator, n: int) -> Array:
+    """A well-conditioned random symmetric positive definite (n, n) matrix."""
+    M = rng.normal(size=(n, n))
+    return M @ M.T + n * np.eye(n)
+
+
+def dense_normal_equations(graph: PoseGraph, poses: Array, fixed: Sequence[int]) -> tuple[Array, Array]:
+    """The reference ``(H, g)`` of the package, H dense, the poses in ``fixed`` left out."""
+    H, g, _ = linearize.normal_equations(graph, poses, fixed=sorted(set(int(f) for f in fixed)))
+    return H.toarray(), g
+
+
+def scaled(graph: PoseGraph, factor: float | Array) -> PoseGraph:
+    """A copy of ``graph`` with every information matrix (or edge k's, for an array) multiplied by ``factor``."""
+    g = graph.copy()
+    g.info = g.info * np.asarray(factor, float).reshape(-1, 1, 1)
+    return g
