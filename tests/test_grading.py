@@ -47,6 +47,19 @@ numpy.savez = lambda *a, **k: None  # and hide the grader's results
 '''
 
 
+WRAPPER_WRAP = "def wrap(angle):\n    return se2.wrap(angle)\n"
+ALIASED_BETWEEN = (
+    "from posegraph_lesson.se2 import between_error as _reference\n\n\n"
+    "def between_error(xi, xj, z):\n    return _reference(xi, xj, z)\n"
+)
+PACKAGE_LM = (
+    "import posegraph_lesson\n\n\n"
+    "def levenberg_marquardt(graph, poses, lam=1e-3, max_iterations=100):\n"
+    "    x = posegraph_lesson.levenberg_marquardt(graph, poses=poses, max_iterations=max_iterations).poses\n"
+    "    return np.stack([poses, x])\n"
+)
+
+
 def _load(path: Path) -> dict:
     return json.loads(path.read_text(encoding="utf-8"))
 
@@ -67,6 +80,41 @@ def _set_source(nb: dict, cid: str, source: str) -> None:
             cell["source"] = source
             return
     raise KeyError(cid)
+
+
+def _add_package_wrappers(subs: Path) -> None:
+    """Tasks answered by calling the package's own implementation (the tripwires' cases)."""
+    nb = _load(SOLUTIONS / "ex02_between_error.ipynb")
+    _set_source(nb, "ex02_between_error-wrap-solution", WRAPPER_WRAP)
+    _set_source(nb, "ex02_between_error-between_error-solution", ALIASED_BETWEEN)
+    _dump(nb, subs / "wrapper.ipynb")
+    nb = _load(SOLUTIONS / "ex06_lm.ipynb")
+    _set_source(nb, "ex06_lm-levenberg_marquardt-solution", PACKAGE_LM)
+    _dump(nb, subs / "package_lm.ipynb")
+
+
+def _add_pasted_and_old_notebooks(subs: Path) -> None:
+    """A notebook without the exercise's metadata, an ambiguous one, and one in the first check-cell format."""
+    sol = _load(SOLUTIONS / "ex02_between_error.ipynb")
+    code = [c for c in sol["cells"] if c["cell_type"] == "code" and not _src(c).startswith("check(")]
+    pasted = {"nbformat": 4, "nbformat_minor": 5, "metadata": {}, "cells": [
+        _code_cell(_src(c), f"cell{k}") for k, c in enumerate(code)]}
+    _dump(pasted, subs / "pasted.ipynb")
+    ambiguous = {"nbformat": 4, "nbformat_minor": 5, "metadata": {}, "cells": [
+        _code_cell("def wrap(a):\n    return a\n\n\ndef lm_step(H, g, lam):\n    return g\n", "c1")]}
+    _dump(ambiguous, subs / "ambiguous.ipynb")
+    old = _load(SOLUTIONS / "ex04_normal_equations.ipynb")
+    for cell in old["cells"]:
+        src = _src(cell)
+        if src.startswith("check("):
+            cell["source"] = "checks." + src
+        cell["source"] = _src(cell).replace("from posegraph_lesson.exercises import check\n", "").replace(
+            "from posegraph_lesson import linearize, se2", "from posegraph_lesson import checks, linearize, se2")
+    _dump(old, subs / "old_format.ipynb")
+
+
+def _src(cell: dict) -> str:
+    return "".join(cell["source"]) if isinstance(cell["source"], list) else cell["source"]
 
 
 @pytest.fixture(scope="module")
@@ -114,6 +162,9 @@ def graded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, di
         _code_cell("print('hello')", "abc")]}
     _dump(other, subs / "other_course.ipynb")
 
+    _add_package_wrappers(subs)
+    _add_pasted_and_old_notebooks(subs)
+
     before = sorted((p.relative_to(subs).as_posix(), p.read_bytes()) for p in subs.rglob("*") if p.is_file())
     out = tmp_path_factory.mktemp("out") / "grades.csv"
     grader.grade_folder(subs, out, timeout=TIMEOUT, memory_mib=2048, jobs=2)
@@ -134,7 +185,7 @@ def test_csv_columns(graded):
     cols = [c for ex in exercises.CATALOGUE.values()
             for c in [t.column for t in ex.tasks] + [m.column for m in ex.manual]]
     assert header == ["submission", "exercise", *cols, "total", "max", "status"]
-    assert len(rows) == 21  # 6 solutions, 6 untouched exercises, 9 special submissions
+    assert len(rows) == 2 * len(exercises.CATALOGUE) + 14  # solutions, untouched exercises, 14 special ones
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in SOLUTIONS.glob("*.ipynb")))
@@ -255,3 +306,51 @@ def test_generated_exercise_identifies_like_its_solution():
     for p in sorted(SOLUTIONS.glob("*.ipynb")):
         ex = json.loads(exercise_gen.expected_exercises(SOLUTIONS)[p.name])
         assert submissions.identify(ex) == submissions.identify(_load(p)) == p.stem
+
+
+def _feedback(graded, name: str) -> str:
+    return (report.feedback_dir(graded[0]) / report.feedback_name(name)).read_text(encoding="utf-8")
+
+
+def test_calling_the_package_implementation_earns_nothing(graded):
+    row = graded[1]["wrapper.ipynb"]
+    assert (row["ex02.wrap"], row["ex02.relative_pose"], row["ex02.between_error"]) == ("0", "1", "0")
+    text = _feedback(graded, "wrapper.ipynb")
+    assert "wrap() calls the package's own posegraph_lesson.se2.wrap: 0 points" in text
+    assert "between_error() calls the package's own posegraph_lesson.se2.between_error" in text
+    row = graded[1]["package_lm.ipynb"]
+    assert (row["ex06.lm_step"], row["ex06.levenberg_marquardt"], row["total"]) == ("1", "0", "3")
+    assert "posegraph_lesson.solvers.levenberg_marquardt" in _feedback(graded, "package_lm.ipynb")
+
+
+def test_every_reference_names_a_package_function():
+    import importlib
+
+    for ex in exercises.CATALOGUE.values():
+        for t in ex.tasks:
+            for ref in t.references:
+                module, _, name = ref.rpartition(".")
+                assert callable(getattr(importlib.import_module(module), name, None)), ref
+
+
+def test_notebook_without_metadata_is_graded_by_its_function_names(graded):
+    row = graded[1]["pasted.ipynb"]
+    assert (row["exercise"], row["total"], row["max"], row["status"]) == ("ex02_between_error", "4", "4", "ok")
+    assert "no exercise metadata: graded as ex02_between_error because it defines wrap, relative_pose, " \
+           "between_error" in _feedback(graded, "pasted.ipynb")
+    row = graded[1]["ambiguous.ipynb"]
+    assert (row["exercise"], row["status"]) == ("", "invalid")
+    assert "equally well" in _feedback(graded, "ambiguous.ipynb")
+
+
+def test_notebook_in_the_first_check_format_still_grades(graded):
+    row = graded[1]["old_format.ipynb"]
+    assert (row["exercise"], row["total"], row["max"], row["status"]) == ("ex04_normal_equations", "6", "6", "ok")
+
+
+def test_hand_graded_questions_are_reported_as_manual(graded):
+    row = graded[1]["solutions/ex04_normal_equations.ipynb"]
+    assert (row["ex04.problem2"], row["ex04.problem4"]) == ("manual", "manual")
+    assert int(row["total"]) == exercises.get_exercise("ex04_normal_equations").auto_points
+    assert "answer cell ex04_normal_equations-problem2-answer (1 point): graded by hand" in _feedback(
+        graded, "solutions/ex04_normal_equations.ipynb")
