@@ -12,7 +12,8 @@ INIT_CHOICES = ("file", "odometry", "spanning_tree", "orientation_first")
 
 
 def _solve(args: argparse.Namespace) -> int:
-    from . import initial, io, linearize, solvers
+    from . import io, linearize, solvers
+    from .problem import Problem
 
     try:
         graph = io.read_graph(args.file, skip_unknown=args.skip_unknown)
@@ -25,12 +26,11 @@ def _solve(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         # Built here (not inside the solver) so that its cost can be reported and the plot can draw it.
-        x0 = initial.initial_guess(graph, args.init)
+        problem = Problem.build(graph, init=args.init, error=args.error)
+        x0 = problem.initial
         print(f"initial guess {args.init}: F = {linearize.cost(graph, x0, error=args.error):.6f}")
-        result = fn(
-            graph, poses=x0, init=args.init, max_iterations=args.max_iterations, error=args.error,
-            linear_solver=args.linear_solver, verbose=True,
-        )
+        result = fn(problem=problem, max_iterations=args.max_iterations, linear_solver=args.linear_solver,
+                    verbose=True)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 
 from . import linalg, se2
 from .graph import PoseGraph
+from .problem import default_anchors
 
 __all__ = [
     "INITS",
@@ -124,8 +125,9 @@ class SpanningTree:
 
 
 def _root_of(graph: PoseGraph, root: int | None) -> int:
+    """The root row: ``root`` if given, else the problem's default anchor (the first FIX pose, else 0)."""
     if root is None:
-        return int(graph.fixed[0]) if len(graph.fixed) else 0
+        return int(default_anchors(graph)[0])
     r = int(root)
     if not 0 <= r < graph.n_poses:
         raise ValueError(f"root {root} is outside the {graph.n_poses} poses")
@@ -256,19 +258,6 @@ def spanning_tree(graph: PoseGraph, *, tree: str = "bfs", root: int | None = Non
     )
 
 
-def _wrap_in_range(a: Array) -> Array:
-    """Headings wrapped to (-pi, pi], those already inside left bit-for-bit (so a root keeps its pose)."""
-    from .io import _wrap_out_of_range  # the reader's rule, in one place (io imports this module)
-
-    return _wrap_out_of_range(a)
-
-
-def _wrap_scalar(a: float) -> float:
-    """Python-float twin of :func:`se2.wrap` (same formula), for the per-pose loop."""
-    w = math.pi - (math.pi - a) % _TWO_PI
-    return math.pi if w <= -math.pi else w
-
-
 def compose_along_tree(graph: PoseGraph, tree: SpanningTree) -> Array:
     """Poses (N, 3) composed from the measurements along ``tree``: zero residual on every tree edge.
 
@@ -289,10 +278,11 @@ def compose_along_tree(graph: PoseGraph, tree: SpanningTree) -> Array:
         x, y, th = poses[a]
         c, s = math.cos(th), math.sin(th)
         dx, dy, dth = zf[edge[b]] if fwd[b] else zb[edge[b]]
-        # se2.compose(poses[a], d), written out for scalars (a NumPy call per pose is slow).
-        poses[b] = [x + c * dx - s * dy, y + s * dx + c * dy, _wrap_scalar(th + dth)]
+        # se2.compose(poses[a], d), written out for scalars (a NumPy call per pose is slow); the
+        # headings are wrapped once at the end (cos and sin do not need them in range).
+        poses[b] = [x + c * dx - s * dy, y + s * dx + c * dy, th + dth]
     out = np.array(poses, dtype=float).reshape(graph.n_poses, 3)
-    out[:, 2] = _wrap_in_range(out[:, 2])  # only a root given outside (-pi, pi] changes
+    out[:, 2] = se2.wrap(out[:, 2])  # in-range headings (a root's) are kept bit for bit
     return out
 
 
@@ -343,7 +333,9 @@ def heading_weights(graph: PoseGraph) -> Array:
     return info[:, 2, 2] - np.einsum("mi,mi->m", cross, np.linalg.solve(info[:, :2, :2], cross[..., None])[..., 0])
 
 
-def _solve_anchored(H: sp.spmatrix, rhs: Array, fixed_values: Array, fixed_mask: NDArray[np.bool_]) -> Array:
+def _solve_anchored(
+    H: sp.spmatrix, rhs: Array, fixed_values: Array, fixed_mask: NDArray[np.bool_], linear_solver: str = "auto"
+) -> Array:
     """Solve the SPD system ``H x = rhs`` with the entries ``fixed_mask`` held at ``fixed_values``."""
     x = np.where(fixed_mask, fixed_values, 0.0)
     free = np.flatnonzero(~fixed_mask)
@@ -352,7 +344,7 @@ def _solve_anchored(H: sp.spmatrix, rhs: Array, fixed_values: Array, fixed_mask:
     H = sp.csc_matrix(H)
     Hff = H[free][:, free]
     b = rhs[free] - H[free][:, np.flatnonzero(fixed_mask)] @ x[fixed_mask]
-    solver = linalg.make_solver("splu")
+    solver = linalg.make_solver(linear_solver)
     try:
         solver.factor(Hff)
         x[free] = solver.solve(b)
@@ -438,7 +430,7 @@ def estimate_positions(graph: PoseGraph, headings: Array, *, anchors: IntArray |
     fixed = np.zeros((n, 2), bool)
     fixed[anchors] = True
     t = _solve_anchored(H, rhs, graph.poses[:, :2].ravel(), fixed.ravel())
-    return np.column_stack([t.reshape(n, 2), _wrap_in_range(th)])
+    return np.column_stack([t.reshape(n, 2), se2.wrap(th)])
 
 
 def orientation_first(graph: PoseGraph, *, tree: str = "bfs", root: int | None = None) -> Array:

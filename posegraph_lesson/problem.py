@@ -99,7 +99,7 @@ class Problem:
         elif init == "file":
             x = graph.poses.copy()
         else:
-            from .initial import initial_guess  # initial imports the solvers' helpers
+            from .initial import initial_guess  # initial imports this module (default_anchors)
 
             x = initial_guess(graph, init)
         info = None if prior_info is None else np.array(prior_info, dtype=float)

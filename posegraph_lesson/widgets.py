@@ -20,11 +20,10 @@ from typing import Any
 
 import matplotlib.pyplot as plt
 import numpy as np
-import scipy.sparse as sp
 from matplotlib.axes import Axes
 from numpy.typing import ArrayLike, NDArray
 
-from . import linalg, plotting, se2, solvers, synthetic
+from . import plotting, se2, solvers, synthetic
 from .graph import PoseGraph
 from .linearize import NormalEquations, apply_increment, cost
 from .solvers import gauss_newton
@@ -54,29 +53,7 @@ def position_rms(poses: ArrayLike, truth: ArrayLike) -> float:
     return float(np.sqrt(np.mean(np.sum((x[:, :2] - t[:, :2]) ** 2, axis=1))))
 
 
-def damped_step(H: sp.spmatrix, g: ArrayLike, lam: float, damping: str = "identity") -> Array:
-    """The LM step: solve ``(H + lam D) dx = -g`` with ``D = I`` (the lesson's) or ``D = diag(H)``.
-
-    Parameters
-    ----------
-    H : sparse matrix, shape (n, n)
-        Gauss-Newton Hessian approximation (anchored: positive definite).
-    g : array_like, shape (n,)
-        Gradient vector ``sum J^T Omega e``.
-    lam : float
-        Damping ``lambda >= 0`` (0 gives the Gauss-Newton step).
-    damping : {"identity", "diagonal"}
-
-    Returns
-    -------
-    dx : ndarray, shape (n,)
-    """
-    if not lam >= 0.0:
-        raise ValueError(f"lambda must be >= 0, got {lam}")
-    D = sp.diags(solvers.damping_diagonal(H.diagonal(), damping), format="csc")
-    solver = linalg.make_solver("splu")
-    solver.factor(sp.csc_matrix(H + lam * D))
-    return -solver.solve(np.asarray(g, dtype=float))
+damped_step = solvers.damped_step  # the LM step lives with the solvers; this name is kept for the notebooks
 
 
 def _angle_deg(a: Array, b: Array) -> float:

@@ -1,4 +1,4 @@
-"""Initial guesses (issue 6): trees, the orientation-first initialization, the solvers and the CLI from each."""
+"""Initial guesses: trees, the orientation-first initialization, the solvers and the CLI from each."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Tests of posegraph_lesson.solvers: Gauss-Newton and Levenberg-Marquardt.
 
-The real maps must reach issue 2's optima (conftest.OPTIMA) from each file's own initial guess;
+The real maps must reach their best known optima from each file's own initial guess;
 the lesson's synthetic arc must converge as the lesson says; the gauge, weighting and stopping
 behaviour are checked on small synthetic graphs.
 """
@@ -16,6 +16,7 @@ from conftest import OPTIMA, needs_data
 from posegraph_lesson import SolverResult, datasets, gauss_newton, levenberg_marquardt, linalg, se2, synthetic
 from posegraph_lesson import linearize as L
 from posegraph_lesson.graph import PoseGraph
+from posegraph_lesson.problem import Problem
 
 SOLVERS = {"gn": gauss_newton, "lm": levenberg_marquardt}
 STOP_REASONS = {"step", "cost", "rate", "max_iterations", "lambda", "diverged"}
@@ -60,7 +61,7 @@ def assert_valid_result(result: SolverResult, graph: PoseGraph) -> None:
 
 
 # --------------------------------------------------------------------------------------------------
-# Real maps: issue 2's "Done when"
+# Real maps: the best known optima
 # --------------------------------------------------------------------------------------------------
 
 
@@ -401,3 +402,60 @@ def test_rate_rule_saves_the_confirming_solves_on_real_maps(name):
     slow = levenberg_marquardt(graph, rate_tol=0.0)
     assert fast.stop_reason == "rate" and fast.iterations < slow.iterations
     assert abs(fast.cost - OPTIMA[name]) <= 1e-8 * OPTIMA[name]
+
+
+# --------------------------------------------------------------------------------------------------
+# The result carries its problem
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", ["gn", "lm"])
+def test_result_carries_the_problem_it_solved(arc, method):
+    graph, truth = arc
+    result = SOLVERS[method](graph, poses=truth, error="logmap", gauge="prior", prior_info=4 * np.eye(3), anchor=2)
+    p = result.problem
+    assert p.graph is graph and p.error == "logmap" and p.gauge == "prior" and p.anchors.tolist() == [2]
+    np.testing.assert_array_equal(p.initial, truth)
+    np.testing.assert_array_equal(p.prior_info, 4 * np.eye(3))
+    assert result.init == "given"
+    # The same problem passed back in gives the same run.
+    again = SOLVERS[method](problem=p)
+    np.testing.assert_array_equal(again.poses, result.poses)
+    assert again.problem is p
+
+
+def test_problem_and_its_options_are_not_given_twice(arc):
+    p = Problem.build(arc[0])
+    with pytest.raises(ValueError, match="error"):
+        gauss_newton(problem=p, error="logmap")
+    with pytest.raises(ValueError, match="graph"):
+        levenberg_marquardt(synthetic.lesson_arc(n=8)[0], problem=p)
+    with pytest.raises(ValueError, match="graph"):
+        gauss_newton()
+    assert gauss_newton(arc[0], problem=p).problem is p  # the same graph twice is fine
+
+
+@pytest.mark.parametrize("method", ["gn", "lm"])
+def test_gradient_norm_is_the_final_max_gradient(arc, method):
+    graph, _ = arc
+    result = SOLVERS[method](graph)
+    _, g, _ = L.normal_equations(graph, result.poses, fixed=(0,))
+    assert result.gradient_norm == pytest.approx(np.abs(g).max(), rel=1e-6, abs=1e-12)
+    _, g0, _ = L.normal_equations(graph, graph.poses, fixed=(0,))
+    assert result.gradient_norm <= 1e-6 * np.abs(g0).max()
+    capped = SOLVERS[method](graph, max_iterations=1)
+    assert capped.gradient_norm > 1e3 * result.gradient_norm
+
+
+def test_damped_step_lives_with_the_solvers():
+    from posegraph_lesson import solvers, widgets
+
+    assert widgets.damped_step is solvers.damped_step
+    graph, _ = synthetic.lesson_arc()
+    H, g, _ = L.normal_equations(graph, graph.poses, fixed=(0,))
+    for damping in ("identity", "diagonal"):
+        D = np.diag(solvers.damping_diagonal(H.diagonal(), damping))
+        dense = -np.linalg.solve(H.toarray() + 0.3 * D, g)
+        np.testing.assert_allclose(solvers.damped_step(H, g, 0.3, damping), dense, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(solvers.damped_step(H, g, 0.3, damping, linear_solver="splu"), dense,
+                                   rtol=1e-9, atol=1e-12)
