@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 from pathlib import Path
 
 import nbformat
@@ -191,3 +192,14 @@ def test_generate_writes_and_removes_stale(tmp_path):
     with pytest.raises(ValueError, match="must differ"):
         exercise_gen.generate(SOLUTIONS, SOLUTIONS)
     assert exercise_gen.main([str(tmp_path / "missing"), str(out)]) == 2
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_solution_outputs_carry_no_rounding_noise(name):
+    """Strict nbval compares these outputs on every CPU: verdicts and points only, no digits of a float."""
+    for cell in _nb(SOLUTIONS / name)["cells"]:
+        for out in cell.get("outputs", []):
+            text = "".join(out.get("text", "")) + "".join(out.get("data", {}).get("text/plain", ""))
+            assert not re.search(r"\d\.\d{4,}|\de[+-]?\d", text), (cell["id"], text)
+            for line in text.splitlines():
+                assert re.fullmatch(r"(ex\d\d_\w+ / \w+: .*|  \[ok\] .*|  points: \d+ / \d+)", line), line
