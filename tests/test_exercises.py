@@ -93,6 +93,9 @@ def test_points_come_from_the_catalogue(name):
     for t in exercises.get_exercise(ex).tasks:  # the task's heading states its points
         heading = next(c for c in nb.cells if c.id == f"{ex}-{t.name}-task").source
         assert f"({t.points} point" in heading.split("\n")[0]
+    for m in exercises.get_exercise(ex).manual:  # and each question's
+        heading = next(c for c in nb.cells if c.id == f"{ex}-{m.name}").source
+        assert f"({m.points} point" in heading.split("\n")[0] and "graded by hand" in heading.split("\n")[0]
     wrong = copy.deepcopy(nb)
     check_cell = next(c for c in wrong.cells if c.metadata["posegraph_lesson"]["role"] == "check")
     check_cell.metadata["nbgrader"]["points"] = 99
