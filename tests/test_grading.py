@@ -52,6 +52,15 @@ ALIASED_BETWEEN = (
     "from posegraph_lesson.se2 import between_error as _reference\n\n\n"
     "def between_error(xi, xj, z):\n    return _reference(xi, xj, z)\n"
 )
+RELOADED_WRAP = (
+    "import importlib\n\nimport posegraph_lesson.se2 as fresh\n\n"
+    "importlib.reload(fresh)  # new, untripped functions\n\n\n"
+    "def wrap(angle):\n    return fresh.wrap(angle)\n"
+)
+UNTRACED_RELATIVE = (
+    "import sys\n\n\n"
+    "def relative_pose(xi, xj):\n    sys.setprofile(None)\n    return fresh.relative_pose(xi, xj)\n"
+)
 PACKAGE_LM = (
     "import posegraph_lesson\n\n\n"
     "def levenberg_marquardt(graph, poses, lam=1e-3, max_iterations=100):\n"
@@ -88,6 +97,10 @@ def _add_package_wrappers(subs: Path) -> None:
     _set_source(nb, "ex02_between_error-wrap-solution", WRAPPER_WRAP)
     _set_source(nb, "ex02_between_error-between_error-solution", ALIASED_BETWEEN)
     _dump(nb, subs / "wrapper.ipynb")
+    nb = _load(SOLUTIONS / "ex02_between_error.ipynb")
+    _set_source(nb, "ex02_between_error-wrap-solution", RELOADED_WRAP)
+    _set_source(nb, "ex02_between_error-relative_pose-solution", UNTRACED_RELATIVE)
+    _dump(nb, subs / "reloaded.ipynb")
     nb = _load(SOLUTIONS / "ex06_lm.ipynb")
     _set_source(nb, "ex06_lm-levenberg_marquardt-solution", PACKAGE_LM)
     _dump(nb, subs / "package_lm.ipynb")
@@ -185,7 +198,7 @@ def test_csv_columns(graded):
     cols = [c for ex in exercises.CATALOGUE.values()
             for c in [t.column for t in ex.tasks] + [m.column for m in ex.manual]]
     assert header == ["submission", "exercise", *cols, "total", "max", "status"]
-    assert len(rows) == 2 * len(exercises.CATALOGUE) + 14  # solutions, untouched exercises, 14 special ones
+    assert len(rows) == 2 * len(exercises.CATALOGUE) + 15  # solutions, untouched exercises, 15 special ones
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in SOLUTIONS.glob("*.ipynb")))
@@ -321,6 +334,14 @@ def test_calling_the_package_implementation_earns_nothing(graded):
     row = graded[1]["package_lm.ipynb"]
     assert (row["ex06.lm_step"], row["ex06.levenberg_marquardt"], row["total"]) == ("1", "0", "3")
     assert "posegraph_lesson.solvers.levenberg_marquardt" in _feedback(graded, "package_lm.ipynb")
+
+
+def test_a_reloaded_reference_is_caught_too(graded):
+    row = graded[1]["reloaded.ipynb"]
+    assert (row["ex02.wrap"], row["ex02.relative_pose"]) == ("0", "0")
+    text = _feedback(graded, "reloaded.ipynb")
+    assert "wrap() calls the package's own posegraph_lesson.se2.wrap" in text
+    assert "relative_pose() switched off the grader's call tracing: 0 points" in text
 
 
 def test_every_reference_names_a_package_function():

@@ -6,10 +6,12 @@ Layout (one role per module)::
     exNN_<name>    one exercise: its cases, judges and ``EXERCISE`` (points of tasks and questions)
     catalogue      EXERCISES found by module name; check() / run_check() for the notebooks
     generator      solutions/ -> exercises/ (stubs, answer cells, points written from the table)
+    nbgrader_stubs nbgrader's generate_assignment with the same stubs (needs nbgrader)
     sandbox        the kernel's confinement: resource limits, Landlock, the process guard
     kernel         a confined IPython kernel driven over ZMQ; its fork server
+    submissions    which files, which exercise, which cells
     report         the CSV and the feedback files
-    grader         grading one submission and a folder
+    grader         grading one submission and a folder (tripwires, judging out of the kernel's reach)
     cli            ``python -m posegraph_lesson grade``
 
 Adding an exercise is one module ``exNN_<name>.py`` here plus ``solutions/exNN_<name>.ipynb``;

@@ -29,9 +29,11 @@ How one submission is graded
    (status ``timeout``) and the tasks not yet judged score 0.
 
 What the tripwires catch: a function that calls the package's implementation of its own task
-(``def wrap(a): return se2.wrap(a)``, through any import path or alias), or that *is* it. What they
-cannot catch: code copied from the package's source, or a kernel that deliberately restores the
-original functions (the tripwire is a deterrent, not a proof of authorship).
+(``def wrap(a): return se2.wrap(a)``, through any import path or alias), that *is* it, that runs a
+reloaded or rebuilt copy of it (the grader traces calls into the reference's code while it calls the
+task's function), or that switches that tracing off. What they cannot catch: code copied from the
+package's source, or a kernel that deliberately defeats the bookkeeping (running the reference in
+another process, restoring the tracer): the tripwire is a deterrent, not a proof of authorship.
 """
 
 from __future__ import annotations
@@ -65,7 +67,7 @@ _TRIPWIRE_CELL = r'''
 def _pgl_install_tripwires(names):
     import functools, importlib, sys, types
     reg = sys.modules.setdefault("_pgl_tripwires", types.ModuleType("_pgl_tripwires"))
-    reg.fired = set()
+    reg.fired, reg.codes = set(), {}
 
     def wire(orig, dotted):
         @functools.wraps(orig)
@@ -81,6 +83,9 @@ def _pgl_install_tripwires(names):
             orig = getattr(importlib.import_module(mod_name), attr)
         except (ImportError, AttributeError):
             continue
+        code = getattr(orig, "__code__", None)
+        if code is not None:  # a reloaded or rebuilt copy of the function runs the same file and name
+            reg.codes[(code.co_filename, code.co_qualname)] = dotted
         new = wire(orig, dotted)
         for mod in list(sys.modules.values()):
             if str(getattr(mod, "__name__", "")).startswith("posegraph_lesson"):
@@ -97,30 +102,48 @@ del _pgl_install_tripwires
 _GRADER_CELL = RUNNER_SRC + r'''
 
 def _pgl_run(name, inp, outp, n_out, refs):
-    import json, pickle, sys
+    import json, pickle, sys, threading
     import numpy as _np
     with open(inp, "rb") as f:
         blobs = pickle.load(f)
     reg = sys.modules.get("_pgl_tripwires")
-    if reg is not None:
-        reg.fired.clear()
+    fired = getattr(reg, "fired", set())
+    fired.clear()
+    wanted = {key: ref for key, ref in getattr(reg, "codes", {}).items() if ref in refs}
+
+    def _pgl_trace(frame, event, arg):  # any entry into a reference's code, however it was reached
+        if event == "call":
+            hit = wanted.get((frame.f_code.co_filename, frame.f_code.co_qualname))
+            if hit is not None:
+                fired.add(hit)
+
     fn = globals().get(name)
     arrays, errors = {}, {}
-    for k, blob in enumerate(blobs):
-        parts, err = _pgl_call(fn, pickle.loads(blob), n_out)
-        if err is None:
-            for m, a in enumerate(parts):
-                arrays[f"c{k}_{m}"] = a
-        else:
-            errors[str(k)] = err if fn is not None else f"is not defined: no function {name!r} in the notebook"
-    errors["tripped"] = sorted(set(getattr(reg, "fired", ())) & set(refs))
+    if wanted:
+        sys.setprofile(_pgl_trace)
+        threading.setprofile(_pgl_trace)
+    try:
+        for k, blob in enumerate(blobs):
+            parts, err = _pgl_call(fn, pickle.loads(blob), n_out)
+            if err is None:
+                for m, a in enumerate(parts):
+                    arrays[f"c{k}_{m}"] = a
+            else:
+                errors[str(k)] = err if fn is not None else f"is not defined: no function {name!r} in the notebook"
+    finally:
+        untraced = bool(wanted) and sys.getprofile() is not _pgl_trace
+        sys.setprofile(None)
+        threading.setprofile(None)
+    errors["tripped"] = sorted(set(fired) & set(refs)) + ([_UNTRACED] if untraced else [])
     _np.savez(outp, **arrays)
     with open(outp + ".json", "w") as f:
         json.dump(errors, f)
 
 
+_UNTRACED = "untraced"
 _pgl_run(%r, %r, %r, %d, %r)
 '''
+_UNTRACED = "untraced"  # the tripwire list's entry for a function that switched off the call tracing
 
 
 # --------------------------------------------------------------------------------------------------
@@ -247,10 +270,14 @@ class _Session:
         if isinstance(loaded, str):
             return _fail(task, f"{task.function}() could be called on the grader's cases", loaded)
         outs, tripped = loaded
+        what = f"{task.function}() is your own code"
+        if _UNTRACED in tripped:
+            self.result.note("", f"{task.function}() switched off the grader's call tracing: 0 points")
+            return _fail(task, what, "it switched off the grader's call tracing")
         if tripped:
             self.result.note("", f"{task.function}() calls the package's own {', '.join(tripped)}: 0 points")
-            return _fail(task, f"{task.function}() is your own code", f"it calls {', '.join(tripped)}, the "
-                         "package's implementation of this task; write the function yourself")
+            return _fail(task, what, f"it calls {', '.join(tripped)}, the package's implementation of this task; "
+                         "write the function yourself")
         return evaluate(task, cases, outs)
 
     def grade_task(self, task: Task, cases: list[Case], k: int, n_left: int) -> TaskResult:
