@@ -32,12 +32,14 @@ from .stopping import StoppingTest, remaining_decrease
 Array = NDArray[np.float64]
 
 __all__ = [
+    "GaussNewtonTrials",
     "IterationRecord",
     "Objective",
     "SolverResult",
     "damped_step",
     "damping_diagonal",
     "gauss_newton",
+    "gauss_newton_lookahead",
     "levenberg_marquardt",
     "remaining_decrease",
     "resolve_problem",
@@ -52,7 +54,8 @@ class IterationRecord:
     ----------
     iteration : int
     cost : float
-        F at the start of the iteration (the lesson's printed ``chi2``), priors included.
+        F at the point the step was taken from (the lesson's printed ``chi2``), priors included: the
+        solver's current estimate, or a Gauss-Newton lookahead point (see :func:`gauss_newton_lookahead`).
     step_norm : float
         ``||dx||`` of the step solved for.
     new_cost : float
@@ -87,7 +90,7 @@ class SolverResult:
     initial_cost : float
         F at the initial guess.
     iterations : int
-        Number of iterations run (linear solves).
+        Number of iterations run (records in ``history``).
     stop_reason : str
         ``"step"`` (||dx|| < step_tol), ``"cost"`` (relative decrease < cost_tol), ``"rate"`` (the
         decrease still to come, estimated from two Gauss-Newton steps, < rate_tol), ``"max_iterations"``,
@@ -102,6 +105,9 @@ class SolverResult:
     gradient_norm : float
         ``max |g|`` at ``poses``, with ``g = J^T Omega e`` (half the gradient of F, priors included,
         anchored poses left out): near zero at a minimum (nan when the run diverged).
+    solves : int
+        Number of linear solves (factorizations of H): ``iterations`` for Gauss-Newton and LM;
+        dogleg tries a smaller step after a rejected one without a new factorization.
     time : float
         Wall time in seconds (for display; never asserted).
     """
@@ -115,7 +121,12 @@ class SolverResult:
     method: str = ""
     problem: Problem | None = None
     gradient_norm: float = float("nan")
+    solves: int = -1
     time: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.solves < 0:
+            self.solves = self.iterations
 
     @property
     def init(self) -> str:
@@ -128,15 +139,26 @@ class SolverResult:
         return self.stop_reason in ("step", "cost", "rate")
 
     def costs(self) -> Array:
-        """F at the start of each iteration followed by the final F, shape (iterations + 1,)."""
-        return np.array([h.cost for h in self.history] + [self.cost_with_priors])
+        """F of the estimate held at the start of each iteration, then the final F, shape (iterations + 1,).
+
+        For Gauss-Newton every step is kept, so this is each record's ``cost``; for the descent
+        methods it is the F of the last accepted point (non-increasing), priors included.
+        """
+        return np.array(self._held_costs())
+
+    def _held_costs(self) -> list[float]:
+        held = self.history[0].cost if self.history else self.initial_cost
+        out = []
+        for h in self.history:
+            out.append(held)
+            if h.accepted:
+                held = h.new_cost
+        return out + [held]
 
     @property
     def cost_with_priors(self) -> float:
         """F at ``poses`` with the prior terms (equals :attr:`cost` for an anchored problem)."""
-        return self.history[-1].new_cost if self.history and self.history[-1].accepted else (
-            self.history[-1].cost if self.history else self.initial_cost
-        )
+        return self._held_costs()[-1]
 
     def summary(self) -> str:
         return (
@@ -379,12 +401,78 @@ def gauss_newton(
         reason = stop.after_accepted(step, F_old, F_new, float(rho), undamped=True) or reason
         if reason != "max_iterations":
             break
-    return SolverResult(
-        poses=x, cost=obj.edge_cost(x, F_new if history else F), initial_cost=F0, iterations=len(history),
-        stop_reason=reason, history=history, method="gauss_newton", problem=problem,
-        gradient_norm=float(np.max(np.abs(g), initial=0.0)) if reason != "diverged" else float("nan"),
-        time=time.perf_counter() - t0,
-    )
+    if reason == "diverged":
+        g = np.full_like(g, np.nan)
+    return _result(obj, x, F_new if history else F, F0, reason, history, "gauss_newton", None, g, t0)
+
+
+@dataclass
+class GaussNewtonTrials:
+    """When a damped or trust-region solver tries the undamped Gauss-Newton step.
+
+    A trial is due after every accepted step (and at the start); after a failed trial the solver
+    waits 1, 2, 4, ... accepted steps of its own before the next one, so that where Gauss-Newton
+    fails the trials cost few solves, and where it works every step is one.
+    """
+
+    enabled: bool = True
+    wait: int = 0
+    backoff: int = 0
+
+    def due(self) -> bool:
+        """True when the next step should be the Gauss-Newton step."""
+        return self.enabled and self.wait <= 0
+
+    def succeeded(self) -> None:
+        self.wait = self.backoff = 0
+
+    def failed(self) -> None:
+        self.backoff = max(1, 2 * self.backoff)
+        self.wait = self.backoff
+
+    def own_step_accepted(self) -> None:
+        self.wait -= 1
+
+
+def gauss_newton_lookahead(
+    obj: Objective, y: Array, F_ref: float, depth: int, history: list[IterationRecord], max_solves: int,
+    verbose: bool = False,
+) -> tuple[Array, float, float, float] | None:
+    """Continue Gauss-Newton from a rejected trial point ``y`` for up to ``depth`` steps (a watchdog).
+
+    A Gauss-Newton step that raises F is often the first of a few that end far below where they
+    started (a rotation of a whole trajectory, linearized, overshoots its positions; the next step
+    puts them back). The solver holds its iterate meanwhile and accepts the first point below
+    ``F_ref`` (the F it holds), so its accepted iterates still decrease monotonically; if none is
+    found the excursion is dropped. Each step is one record in ``history`` (accepted only for the
+    point that is taken).
+
+    Returns
+    -------
+    (poses, F, step_norm, gain_ratio) of the accepted point, or None.
+    """
+    for _ in range(depth):
+        if len(history) >= max_solves:
+            return None
+        H, g, F = obj.assemble(y)
+        try:
+            dx = obj.solve(H, g, "H")
+        except ValueError:
+            return None
+        step = float(np.linalg.norm(dx))
+        _log(verbose, len(history), F, step, 0.0)
+        y = obj.retract(y, dx)
+        F_new = obj.cost(y)
+        predicted = -float(g @ dx)
+        rho = (F - F_new) / predicted if predicted > 0 else -np.inf
+        found = bool(np.isfinite(F_new) and F_new < F_ref)
+        history.append(IterationRecord(iteration=len(history), cost=F, step_norm=step, new_cost=F_new,
+                                       gain_ratio=float(rho), lam=0.0, accepted=found))
+        if found:
+            return y, F_new, step, float(rho)
+        if not np.isfinite(F_new):
+            return None
+    return None
 
 
 def levenberg_marquardt(
@@ -406,6 +494,7 @@ def levenberg_marquardt(
     linear_solver: str = "auto",
     verbose: bool = False,
     try_gauss_newton: bool = True,
+    lookahead: int = 2,
     problem: Problem | None = None,
 ) -> SolverResult:
     """Levenberg-Marquardt: solve ``(H + lambda D) dx = -g``, keep the step only if F decreases.
@@ -414,12 +503,15 @@ def levenberg_marquardt(
     predicted decrease, with ``L(dx) = F + 2 g^T dx + dx^T H dx`` (Nielsen's rule): on success
     ``lambda *= max(1/3, 1 - (2 rho - 1)^3)``; on failure ``lambda *= nu`` and ``nu`` doubles.
 
-    With ``try_gauss_newton`` (the default), the first solve after each accepted step tries the
-    undamped Gauss-Newton step (``lambda = 0``, recorded with ``lam=0``) and keeps it if it lowers F;
-    otherwise the damped system is solved at the same point. Every kept step still lowers F, so this
-    is still a monotone (descent) LM, but near the optimum it takes Gauss-Newton's quadratically
-    convergent steps instead of waiting for lambda to shrink. ``try_gauss_newton=False`` is classic
-    LM. The GN trial is skipped with ``gauge="none"`` (H is singular then).
+    With ``try_gauss_newton`` (the default), the first solve, and the first after each accepted
+    step, tries the undamped Gauss-Newton step (``lambda = 0``, recorded with ``lam=0``) and keeps
+    it if it lowers F; if it raises F, up to ``lookahead`` further Gauss-Newton steps are taken from
+    there and the first point below the current F is kept (:func:`gauss_newton_lookahead`);
+    otherwise the damped system is solved at the same point, and the next trial waits
+    (:class:`GaussNewtonTrials`). Every kept point has a lower F than the one before, so this is
+    still a monotone (descent) method, and where Gauss-Newton converges it takes Gauss-Newton's
+    steps. ``try_gauss_newton=False`` is classic LM; ``lookahead=0`` keeps only trials that lower F
+    at once. The trials are skipped with ``gauge="none"`` (H is singular then).
 
     Parameters
     ----------
@@ -428,15 +520,17 @@ def levenberg_marquardt(
         ``H + lambda I``), which suits maps whose information matrices span many orders of
         magnitude less well.
     lambda_init : float
-        Starting damping (GTSAM's default, 1e-5); the first solve always uses it.
+        Damping of the first damped solve (GTSAM's default, 1e-5).
     lambda_max : float
         Give up (stop reason ``"lambda"``) when lambda exceeds this.
     gauge : {"anchor", "prior", "none"}
         ``"none"`` is allowed here: the damping makes the system solvable, but the gauge drifts.
     max_iterations : int
-        Cap on the number of linear solves (history records), GN trials included.
+        Cap on the number of linear solves (history records), Gauss-Newton trials included.
     try_gauss_newton : bool
-        Try the undamped step first after each accepted step (see above).
+        Try the undamped step first (see above).
+    lookahead : int
+        Gauss-Newton steps to try beyond a trial that raised F (0: none).
     rate_tol : float
         As for :func:`gauss_newton`, from consecutive accepted Gauss-Newton trials only: damped
         steps say nothing about how far the minimum is.
@@ -446,7 +540,7 @@ def levenberg_marquardt(
     Returns
     -------
     SolverResult
-        Its history has one record per linear solve, rejected steps (and GN trials) included.
+        Its history has one record per linear solve, rejected steps (and Gauss-Newton trials) included.
     """
     t0 = time.perf_counter()
     problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
@@ -454,61 +548,55 @@ def levenberg_marquardt(
     damping_diagonal(np.zeros(0), damping)  # reject an unknown damping before any work
     obj = Objective(problem, linear_solver, require_gauge=problem.gauge != "none")
     stop = StoppingTest(step_tol, cost_tol, rate_tol)
+    trials = GaussNewtonTrials(enabled=try_gauss_newton and problem.gauge != "none")
     x = problem.initial.copy()
     H, g, F = obj.assemble(x)
-    F_x, F0 = F, obj.edge_cost(x)  # F at x, priors included; the edges' F at the start
+    F0 = obj.edge_cost(x)
     lam, nu = float(lambda_init), 2.0
     history: list[IterationRecord] = []
-    reason = "max_iterations"
-    gn_trial = False  # the first solve is damped; after accepted steps GN is tried first
-    allow_gn = try_gauss_newton and problem.gauge != "none"
-    gn_wait, gn_backoff = 0, 0  # accepted damped steps to wait before the next GN trial, and its growth
-    fresh = True  # g is the gradient at x (no stop between the last accepted step and its assembly)
-    for k in range(max_iterations):
-        if gn_trial:
-            lam_k, d, A = 0.0, None, H
-        else:
-            d = damping_diagonal(obj.diagonal(H), damping)
-            lam_k, A = lam, obj.plus_diagonal(H, lam * d)
+    reason, fresh = "max_iterations", True  # fresh: g is the gradient at x
+    while len(history) < max_iterations:
+        gn = trials.due()
+        d = None if gn else damping_diagonal(obj.diagonal(H), damping)
         try:
-            dx = obj.solve(A, g, "H + lambda D")
+            dx = obj.solve(H if gn else obj.plus_diagonal(H, lam * d), g, "H" if gn else "H + lambda D")
         except ValueError:
-            if not gn_trial:
+            if not gn:
                 raise
-            allow_gn = gn_trial = False  # H itself is singular here: damp from now on
+            trials.enabled = False  # H itself is singular here: damp from now on
             continue
         step = float(np.linalg.norm(dx))
-        _log(verbose, k, F, step, lam_k)
+        _log(verbose, len(history), F, step, 0.0 if gn else lam)
         x_new = obj.retract(x, dx)
         F_new = obj.cost(x_new)
         # F - L(dx) = -(2 g^T dx + dx^T H dx) = -g^T dx + lambda dx^T D dx, since (H + lambda D) dx = -g.
-        predicted = -float(g @ dx) + (lam_k * float(dx @ (d * dx)) if lam_k else 0.0)
+        predicted = -float(g @ dx) + (0.0 if gn else lam * float(dx @ (d * dx)))
         rho = (F - F_new) / predicted if predicted > 0 else -np.inf
         accepted = bool(np.isfinite(F_new) and F_new < F)
-        history.append(IterationRecord(iteration=k, cost=F, step_norm=step, new_cost=F_new, gain_ratio=float(rho),
-                                       lam=lam_k, accepted=accepted))
+        history.append(IterationRecord(iteration=len(history), cost=F, step_norm=step, new_cost=F_new,
+                                       gain_ratio=float(rho), lam=0.0 if gn else lam, accepted=accepted))
+        undamped = gn
+        if gn and not accepted and lookahead > 0 and np.isfinite(F_new):
+            found = gauss_newton_lookahead(obj, x_new, F, lookahead, history, max_iterations, verbose)
+            if found is not None:
+                (x_new, F_new, step, rho), accepted, undamped = found, True, False
         if accepted:
-            F_old, x, F_x = F, x_new, F_new
             # The stopping test comes before the assembly at the new point: a last H is not needed.
-            found = stop.after_accepted(step, F_old, F_new, float(rho), undamped=gn_trial)
-            if found:
-                reason, fresh = found, False
+            found_reason = stop.after_accepted(step, F, F_new, float(rho), undamped=undamped)
+            x, F = x_new, F_new
+            if found_reason:
+                reason, fresh = found_reason, False
                 break
-            H, g, F = obj.assemble(x)
-            if gn_trial:
-                gn_backoff = 0  # GN works here: try it again after the next step too
+            H, g, _ = obj.assemble(x)
+            if gn:
+                trials.succeeded()
             else:
                 r = min(max(rho, 0.0), 1.0)  # a kept step whose model predicted no decrease: r = 0
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * r - 1.0) ** 3)
                 nu = 2.0
-                gn_wait -= 1
-            gn_trial = allow_gn and gn_wait <= 0
-        elif gn_trial:
-            # The GN step failed: solve the damped system at the same point, and wait longer
-            # (1, 2, 4, ... accepted steps) before the next trial, so failing trials cost few solves.
-            gn_trial = False
-            gn_backoff = max(1, 2 * gn_backoff)
-            gn_wait = gn_backoff
+                trials.own_step_accepted()
+        elif gn:
+            trials.failed()  # solve the damped system at the same point next
         else:
             if stop.small_step(step):
                 reason = "step"
@@ -518,9 +606,15 @@ def levenberg_marquardt(
             if lam > lambda_max:
                 reason = "lambda"
                 break
-    grad = float(np.max(np.abs(g), initial=0.0)) if fresh else obj.gradient_norm(x)
+    return _result(obj, x, F, F0, reason, history, "levenberg_marquardt", None, g if fresh else None, t0)
+
+
+def _result(obj: Objective, x: Array, F: float, F0: float, reason: str, history: list[IterationRecord],
+            method: str, solves: int | None, g: Array | None, t0: float) -> SolverResult:
+    """The SolverResult of a run that ended at x with F (priors included); g: the gradient at x if at hand."""
+    grad = float(np.max(np.abs(g), initial=0.0)) if g is not None else obj.gradient_norm(x)
     return SolverResult(
-        poses=x, cost=obj.edge_cost(x, F_x), initial_cost=F0, iterations=len(history), stop_reason=reason,
-        history=history, method="levenberg_marquardt", problem=problem, gradient_norm=grad,
-        time=time.perf_counter() - t0,
+        poses=x, cost=obj.edge_cost(x, F), initial_cost=F0, iterations=len(history), stop_reason=reason,
+        history=history, method=method, problem=obj.problem, gradient_norm=grad,
+        solves=len(history) if solves is None else solves, time=time.perf_counter() - t0,
     )

@@ -39,14 +39,19 @@ def two_arcs() -> PoseGraph:
 
 
 def assert_lm_monotone(result: SolverResult) -> None:
-    """LM keeps a step only if F falls: the start-of-iteration costs never rise."""
-    starts = np.array([h.cost for h in result.history])
-    assert np.all(np.diff(starts) <= 0.0)
+    """A descent method keeps a point only if F falls: the held estimate's F never rises.
+
+    Records of a Gauss-Newton lookahead start from points above the held F (that is what a
+    lookahead is); every kept point is below the one kept before it.
+    """
+    held = result.costs()
+    assert np.all(np.diff(held) <= 0.0)
+    accepted = [result.history[0].cost] + [h.new_cost for h in result.history if h.accepted]
+    assert np.all(np.diff(accepted) < 0.0)
+    assert held[-1] == accepted[-1]
     for h in result.history:
         if h.accepted:
             assert h.new_cost < h.cost
-    accepted = [h.new_cost for h in result.history if h.accepted]
-    assert np.all(np.diff(accepted) <= 0.0)
 
 
 def assert_valid_result(result: SolverResult, graph: PoseGraph) -> None:
@@ -344,7 +349,8 @@ def test_result_summary_and_history_fields(arc):
     assert result.method == "levenberg_marquardt"
     assert "levenberg_marquardt" in result.summary() and result.stop_reason in result.summary()
     h = result.history[0]
-    assert h.iteration == 0 and h.lam == 1e-5 and h.step_norm > 0 and np.isfinite(h.gain_ratio)
+    assert h.iteration == 0 and h.lam == 0.0 and h.step_norm > 0 and np.isfinite(h.gain_ratio)  # GN tried first
+    assert levenberg_marquardt(arc[0], try_gauss_newton=False).history[0].lam == 1e-5  # classic LM: lambda_init
     assert gauss_newton(arc[0]).history[0].lam == 0.0
 
 
