@@ -8,7 +8,7 @@ import time
 from collections.abc import Sequence
 
 #: The names of posegraph_lesson.initial.INITS (spelled out: importing the package is slow for --help).
-INIT_CHOICES = ("file", "odometry", "spanning_tree", "orientation_first")
+INIT_CHOICES = ("file", "odometry", "spanning_tree", "orientation_first", "chordal")
 
 
 def _solve(args: argparse.Namespace) -> int:

@@ -1,7 +1,7 @@
 """Initial guesses for pose-graph optimization, behind one interface: :func:`initial_guess`.
 
 Gauss-Newton and Levenberg-Marquardt only find the minimum of the basin they start in (lesson,
-section 4). Four guesses, by name:
+section 4). Five guesses, by name:
 
 ``"file"``
     The poses as read (for the public maps: odometry composed by whoever wrote the file).
@@ -18,6 +18,12 @@ section 4). Four guesses, by name:
     ``2 pi`` ambiguity of each edge resolved along a spanning tree; then all positions by linear
     least squares given those headings (the lesson's error is affine in the positions once the
     headings are fixed).
+``"chordal"``
+    Rotation synchronization on the unit circle: each heading a unit vector, all of them by one
+    linear least-squares solve of the relaxed problem (the connection Laplacian), projected back
+    to unit length; then the positions as for ``"orientation_first"``. No ``2 pi`` unwrapping
+    and no spanning tree, so heading drift along a tree path cannot give an edge the wrong turn
+    count (Carlone et al., "Initialization techniques for 3D SLAM", ICRA 2015, in the plane).
 
 Conventions shared by all builders:
 
@@ -50,6 +56,8 @@ __all__ = [
     "TREES",
     "InitialGuessWarning",
     "SpanningTree",
+    "chordal",
+    "chordal_headings",
     "compose_along_tree",
     "estimate_headings",
     "estimate_positions",
@@ -65,7 +73,7 @@ Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 #: Names accepted by :func:`initial_guess` (and the solvers' ``init=``, the CLI's ``--init``).
-INITS = ("file", "odometry", "spanning_tree", "orientation_first")
+INITS = ("file", "odometry", "spanning_tree", "orientation_first", "chordal")
 #: Trees accepted by :func:`spanning_tree`.
 TREES = ("bfs", "dfs", "odometry")
 
@@ -375,6 +383,18 @@ def estimate_headings(graph: PoseGraph, tree: SpanningTree) -> Array:
     return _solve_anchored(H, A.T @ (w * d), theta_tree, fixed)
 
 
+def _block_normal_matrix(graph: PoseGraph, Bii: Array, Bjj: Array, Bij: Array) -> sp.csc_matrix:
+    """Sum over the edges of 2x2 blocks, (2N, 2N) sparse: Bii at (i, i), Bjj at (j, j), Bij at (i, j) and (j, i)^T."""
+    n = graph.n_poses
+    ii, jj = 2 * graph.i[:, None] + np.arange(2), 2 * graph.j[:, None] + np.arange(2)
+    r_idx, c_idx, vals = [], [], []
+    for p, q, B in ((ii, ii, Bii), (jj, jj, Bjj), (ii, jj, Bij), (jj, ii, np.swapaxes(Bij, 1, 2))):
+        r_idx.append(np.broadcast_to(p[:, :, None], B.shape).ravel())
+        c_idx.append(np.broadcast_to(q[:, None, :], B.shape).ravel())
+        vals.append(np.asarray(B).ravel())
+    return sp.csc_matrix((np.concatenate(vals), (np.concatenate(r_idx), np.concatenate(c_idx))), shape=(2 * n, 2 * n))
+
+
 def estimate_positions(graph: PoseGraph, headings: Array, *, anchors: IntArray | None = None) -> Array:
     """Poses (N, 3): the given headings and the positions that minimise F for them (step 2).
 
@@ -417,13 +437,8 @@ def estimate_positions(graph: PoseGraph, headings: Array, *, anchors: IntArray |
     b = np.einsum("mab,mb->ma", Ri, c)  # t_j - t_i should equal b
     Qb = np.einsum("mab,mb->ma", Q, b)
     # Block Laplacian: +Q on (i,i) and (j,j), -Q on (i,j) and (j,i); rhs -Qb at i, +Qb at j.
+    H = _block_normal_matrix(graph, Q, Q, -Q)
     ii, jj = 2 * i[:, None] + np.arange(2), 2 * j[:, None] + np.arange(2)
-    r_idx, c_idx, vals = [], [], []
-    for p, q, sgn in ((ii, ii, 1.0), (jj, jj, 1.0), (ii, jj, -1.0), (jj, ii, -1.0)):
-        r_idx.append(np.broadcast_to(p[:, :, None], Q.shape).ravel())
-        c_idx.append(np.broadcast_to(q[:, None, :], Q.shape).ravel())
-        vals.append(sgn * Q.ravel())
-    H = sp.csc_matrix((np.concatenate(vals), (np.concatenate(r_idx), np.concatenate(c_idx))), shape=(2 * n, 2 * n))
     rhs = np.zeros(2 * n)
     np.add.at(rhs, ii.ravel(), -Qb.ravel())
     np.add.at(rhs, jj.ravel(), Qb.ravel())
@@ -451,6 +466,53 @@ def orientation_first(graph: PoseGraph, *, tree: str = "bfs", root: int | None =
     return estimate_positions(graph, estimate_headings(graph, t), anchors=t.roots)
 
 
+def chordal_headings(graph: PoseGraph, *, roots: IntArray | None = None) -> Array:
+    """Headings (N,) by rotation synchronization on the unit circle (a chordal relaxation).
+
+    Each heading is a unit vector ``r_k = (cos theta_k, sin theta_k)`` (a unit complex number), and
+    each edge asks ``r_j = R(dtheta_ij) r_i``. The relaxed problem drops ``|r_k| = 1`` and minimises
+    ``sum w_ij ||r_j - R(dtheta_ij) r_i||^2`` (``w_ij`` from :func:`heading_weights`), a linear
+    least-squares problem whose normal matrix is the graph's connection Laplacian (2x2 blocks:
+    ``w I`` on the diagonal, ``-w R^T`` off it); the roots hold ``r = (cos, sin)`` of their
+    headings. One sparse solve, then ``theta_k = atan2(r_k)``: no ``2 pi`` ambiguity to resolve and
+    no spanning tree. On consistent (noise-free) measurements it recovers the headings exactly.
+
+    Parameters
+    ----------
+    graph : PoseGraph
+    roots : array of int, optional
+        Rows that keep their heading (``graph.poses[roots, 2]``); default the roots of the
+        breadth-first spanning forest (the first ``FIX`` pose, else row 0, and one per further piece).
+
+    Returns
+    -------
+    ndarray, shape (N,)
+        In (-pi, pi]; a root's heading as given (wrapped).
+    """
+    roots = spanning_tree(graph).roots if roots is None else np.atleast_1d(np.asarray(roots, dtype=np.int64))
+    w = heading_weights(graph)[:, None, None]
+    R = se2.rot(graph.z[:, 2])
+    eye = np.broadcast_to(np.eye(2), R.shape)
+    H = _block_normal_matrix(graph, w * eye, w * eye, -w * np.swapaxes(R, 1, 2))
+    n = graph.n_poses
+    th0 = graph.poses[:, 2]
+    fixed = np.zeros((n, 2), bool)
+    fixed[roots] = True
+    r = _solve_anchored(H, np.zeros(2 * n), np.column_stack([np.cos(th0), np.sin(th0)]).ravel(), fixed.ravel())
+    r = r.reshape(n, 2)
+    th = np.arctan2(r[:, 1], r[:, 0])
+    th[roots] = se2.wrap(th0[roots])  # exactly as given, not through cos and sin
+    return th
+
+
+def chordal(graph: PoseGraph, *, root: int | None = None) -> Array:
+    """The chordal initial guess, poses (N, 3): :func:`chordal_headings`, then the positions that
+    minimise F for them (:func:`estimate_positions`), both anchored at the spanning forest's roots."""
+    t = spanning_tree(graph, root=root)
+    _warn_pieces(graph, t)
+    return estimate_positions(graph, chordal_headings(graph, roots=t.roots), anchors=t.roots)
+
+
 def _warn_pieces(graph: PoseGraph, tree: SpanningTree) -> None:
     if tree.n_pieces > 1:
         firsts = ", ".join(str(int(r)) for r in tree.roots[1:6]) + (", ..." if tree.n_pieces > 6 else "")
@@ -469,7 +531,7 @@ def initial_guess(graph: PoseGraph, init: str = "file", *, tree: str = "bfs", ro
     Parameters
     ----------
     graph : PoseGraph
-    init : {"file", "odometry", "spanning_tree", "orientation_first"}
+    init : {"file", "odometry", "spanning_tree", "orientation_first", "chordal"}
         See the module docstring.
     tree : {"bfs", "dfs", "odometry"}
         The tree ``"spanning_tree"`` composes along and ``"orientation_first"`` unwraps the angles
@@ -496,6 +558,8 @@ def initial_guess(graph: PoseGraph, init: str = "file", *, tree: str = "bfs", ro
         x = graph.poses.copy()
     elif init == "orientation_first":
         x = orientation_first(graph, tree=tree, root=root)
+    elif init == "chordal":
+        x = chordal(graph, root=root)
     else:
         t = spanning_tree(graph, tree="odometry" if init == "odometry" else tree, root=root)
         _warn_pieces(graph, t)
