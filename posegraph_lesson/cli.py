@@ -1,4 +1,9 @@
-"""Command line: ``python -m posegraph_lesson solve FILE ...`` (and ``grade`` for instructors)."""
+"""Command line: ``python -m posegraph_lesson solve FILE ...`` (and ``grade`` for instructors).
+
+``solve FILE`` with no options runs Levenberg-Marquardt from the ``auto`` initial guesses
+(:mod:`posegraph_lesson.auto`: the chordal and orientation-first guesses, and the file's poses
+when they start lower) and keeps the lowest optimum; ``--init file`` is the lesson's own start.
+"""
 
 from __future__ import annotations
 
@@ -7,34 +12,37 @@ import sys
 import time
 from collections.abc import Sequence
 
-#: The names of posegraph_lesson.initial.INITS (spelled out: importing the package is slow for --help).
-INIT_CHOICES = ("file", "odometry", "spanning_tree", "orientation_first", "chordal")
+#: The names of posegraph_lesson.initial.INITS and "auto" (spelled out: importing the package is slow for --help).
+INIT_CHOICES = ("auto", "file", "odometry", "spanning_tree", "orientation_first", "chordal")
+#: --method choices and how the first line names them.
+METHOD_NAMES = {"gn": "Gauss-Newton", "lm": "Levenberg-Marquardt", "dogleg": "Powell's dogleg"}
 
 
 def _solve(args: argparse.Namespace) -> int:
-    from . import io, linearize, solvers
-    from .problem import Problem
+    from . import auto, io, solvers
 
     try:
         graph = io.read_graph(args.file, skip_unknown=args.skip_unknown)
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    fn = solvers.gauss_newton if args.method == "gn" else solvers.levenberg_marquardt
-    name = "Gauss-Newton" if args.method == "gn" else "Levenberg-Marquardt"
-    print(f"{args.file}: {graph.n_poses} poses, {graph.n_edges} edges; {name}, initial guess: {args.init}")
+    print(f"{args.file}: {graph.n_poses} poses, {graph.n_edges} edges; {METHOD_NAMES[args.method]}, "
+          f"initial guess: {args.init}")
     t0 = time.perf_counter()
     try:
-        # Built here (not inside the solver) so that its cost can be reported and the plot can draw it.
-        problem = Problem.build(graph, init=args.init, error=args.error)
-        x0 = problem.initial
-        print(f"initial guess {args.init}: F = {linearize.cost(graph, x0, error=args.error):.6f}")
-        result = fn(problem=problem, max_iterations=args.max_iterations, linear_solver=args.linear_solver,
-                    verbose=True)
+        runs = auto.solve_from_each(graph, init=args.init, method=args.method, error=args.error,
+                                    max_iterations=args.max_iterations, linear_solver=args.linear_solver)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     elapsed = time.perf_counter() - t0
+    for r in runs:
+        print(f"initial guess {r.init}: F = {r.initial_cost:.6f}" + (
+            f" -> {r.cost:.6f} in {r.iterations} iterations ({r.stop_reason})" if len(runs) > 1 else ""))
+    result = min(runs, key=lambda r: r.cost if r.cost == r.cost else float("inf"))
+    if len(runs) > 1:
+        print(f"kept: the run from {result.init} (lowest final F); its iterations:")
+    print("\n".join(solvers.history_lines(result)))
     print(
         f"summary: poses {graph.n_poses}, edges {graph.n_edges}, init {result.init}, "
         f"initial F {result.initial_cost:.6f}, final F {result.cost:.6f}, iterations {result.iterations}, "
@@ -50,7 +58,7 @@ def _solve(args: argparse.Namespace) -> int:
             matplotlib.use("Agg")
             from . import plotting
 
-            fig = plotting.plot_before_after(graph, x0, result)
+            fig = plotting.plot_before_after(graph, result.problem.initial, result)
             fig.savefig(args.plot, dpi=120)
             print(f"wrote {args.plot}")
     except (OSError, ValueError) as exc:
@@ -66,12 +74,14 @@ def _grade(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m posegraph_lesson", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m posegraph_lesson", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("solve", help="optimize a g2o/TORO pose graph file")
     s.add_argument("file")
-    s.add_argument("--method", choices=("gn", "lm"), default="lm")
-    s.add_argument("--init", choices=INIT_CHOICES, default="file", help="initial guess (default: the file's poses)")
+    s.add_argument("--method", choices=tuple(METHOD_NAMES), default="lm")
+    s.add_argument("--init", choices=INIT_CHOICES, default="auto",
+                   help="initial guess (default auto: the best of the chordal and orientation-first guesses, "
+                        "and the file's poses when they start lower; 'file': the poses as read)")
     s.add_argument("--error", choices=("lesson", "logmap"), default="lesson")
     s.add_argument("--linear-solver", default="auto")
     s.add_argument("--max-iterations", type=int, default=None)

@@ -39,6 +39,8 @@ __all__ = [
     "damping_diagonal",
     "gauss_newton",
     "gauss_newton_lookahead",
+    "history_lines",
+    "log_line",
     "levenberg_marquardt",
     "remaining_decrease",
     "resolve_problem",
@@ -166,10 +168,21 @@ class SolverResult:
         )
 
 
+def log_line(k: int, F: float, step: float, lam: float | None, name: str = "lambda") -> str:
+    """The lesson's per-iteration line ``iter=00 chi2=... |dx|=...`` (with the damping or radius if given)."""
+    extra = f" {name}={lam:.3e}" if lam is not None else ""
+    return f"iter={k:02d} chi2={F:.6f} |dx|={step:.3e}{extra}"
+
+
+def history_lines(result: SolverResult) -> list[str]:
+    """The lines a ``verbose=True`` run printed, rebuilt from ``result.history``."""
+    name, lam = ("radius", True) if result.method == "dogleg" else ("lambda", result.method != "gauss_newton")
+    return [log_line(h.iteration, h.cost, h.step_norm, h.lam if lam else None, name) for h in result.history]
+
+
 def _log(verbose: bool, k: int, F: float, step: float, lam: float | None, name: str = "lambda") -> None:
     if verbose:
-        extra = f" {name}={lam:.3e}" if lam is not None else ""
-        print(f"iter={k:02d} chi2={F:.6f} |dx|={step:.3e}{extra}")
+        print(log_line(k, F, step, lam, name))
 
 
 def damping_diagonal(diag_H: ArrayLike, damping: str) -> Array:

@@ -51,7 +51,8 @@ def solved(tmp_path_factory):
                 extra = ["--out", str(out / f"{name}_{method}.g2o")]
             if (name, method) == ("ring", "gn"):
                 extra += ["--plot", str(out / "ring.png")]
-            runs[name, method] = run_cli("solve", str(Path(DATA) / FILES[name]), "--method", method, *extra)
+            runs[name, method] = run_cli("solve", str(Path(DATA) / FILES[name]), "--init", "file", "--method", method,
+                                         *extra)
     return runs, out
 
 
@@ -164,3 +165,22 @@ def test_unwritable_output_one_line_error(tmp_path):
     proc = run_cli("solve", str(f), "--method", "gn", "--out", str(target))
     assert_one_line_error(proc, r"^error: cannot write the output: .*no_such_dir")
     assert "summary:" in proc.stdout  # the solve itself ran
+
+
+@needs_data
+@pytest.mark.parametrize("method", ["lm", "dogleg"])
+def test_default_solve_keeps_the_best_start(method):
+    """No options: LM (or --method dogleg) from the auto starts, each reported, the lowest final F kept."""
+    proc = run_cli("solve", str(Path(DATA) / "m3500a.g2o"), *(["--method", method] if method != "lm" else []))
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0].endswith("initial guess: auto")
+    starts = dict(re.match(r"^initial guess (\w+): F = \S+ -> (\S+) in", s).groups() for s in lines
+                  if s.startswith("initial guess "))
+    assert set(starts) >= {"chordal", "orientation_first"}
+    s = next(m for m in map(SUMMARY.match, lines) if m)
+    assert float(s["final"]) == min(float(v) for v in starts.values())
+    assert float(s["final"]) <= 912.2 and s["init"] in starts
+    assert len([x for x in lines if ITER_LINE.match(x)]) == int(s["iterations"])
+    if method == "dogleg":
+        assert all("radius=" in x for x in lines if ITER_LINE.match(x))
