@@ -162,10 +162,15 @@ class SolverResult:
         return self._held_costs()[-1]
 
     def summary(self) -> str:
-        return (
-            f"{self.method}: F {self.initial_cost:.6f} -> {self.cost:.6f} in {self.iterations} "
-            f"iterations (stopped: {self.stop_reason})"
-        )
+        """One line: method, F at the start and the end (6 significant digits), iterations, stop reason.
+
+        The count is exact up to 20 iterations (or at the cap); a longer run says "more than 20",
+        since its exact length moves with rounding.
+        """
+        its = (str(self.iterations) if self.iterations <= 20 or self.stop_reason == "max_iterations"
+               else "more than 20")
+        return (f"{self.method}: F {self.initial_cost:.6g} -> {self.cost:.6g} in {its} iterations "
+                f"(stopped: {self.stop_reason})")
 
 
 def log_line(k: int, F: float, step: float, lam: float | None, name: str = "lambda") -> str:

@@ -62,7 +62,7 @@ def tree_residuals(graph: PoseGraph, poses, tree: initial.SpanningTree):
 
 def test_names_and_bad_input():
     g, _ = synthetic.lesson_arc()
-    assert initial.INITS == ("file", "odometry", "spanning_tree", "orientation_first")
+    assert initial.INITS == ("file", "odometry", "spanning_tree", "orientation_first", "chordal")
     with pytest.raises(ValueError, match="unknown initial guess 'lago'.*orientation_first"):
         initial.initial_guess(g, "lago")
     with pytest.raises(ValueError, match="unknown tree 'random'.*bfs, dfs, odometry"):
@@ -390,3 +390,75 @@ def test_cli_solve_every_file_with_every_init(name, tmp_path):
     no_vertices = _edges_only(src, tmp_path / f"edges_only{src.suffix}")
     for init in initial.INITS:
         _check_cli_output(_cli(str(no_vertices), "--init", init, "--max-iterations", "3"), init)
+
+
+# --------------------------------------------------------------------------------------------
+# Chordal (rotation synchronization on the unit circle)
+# --------------------------------------------------------------------------------------------
+
+
+def _dense_synchronization(g: PoseGraph, root: int = 0) -> np.ndarray:
+    """An independent oracle: the relaxed problem as a dense complex least-squares solve.
+
+    Unknowns r_k in C (r_root = e^{i theta_root}); one row per edge, sqrt(w) (r_j - e^{i dtheta} r_i).
+    """
+    w = np.sqrt(initial.heading_weights(g))
+    n, m = g.n_poses, g.n_edges
+    A = np.zeros((m, n), complex)
+    A[np.arange(m), g.j] = w
+    A[np.arange(m), g.i] = -w * np.exp(1j * g.z[:, 2])
+    free = np.arange(n) != root
+    r_root = np.exp(1j * g.poses[root, 2])
+    sol = np.linalg.lstsq(A[:, free], -A[:, root] * r_root, rcond=None)[0]
+    r = np.empty(n, complex)
+    r[free], r[root] = sol, r_root
+    return np.angle(r)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_chordal_headings_match_a_dense_complex_least_squares(seed):
+    g, _ = synthetic.manhattan_world(150 + 40 * seed, seed=seed, noise_xy=0.05, noise_theta=0.1)
+    rng = np.random.default_rng(seed)
+    L = rng.normal(size=(g.n_edges, 3, 3)) * 0.3
+    g = PoseGraph(g.poses, g.i, g.j, g.z, g.info + L @ np.swapaxes(L, 1, 2))  # coupled Omegas: Schur weights
+    th = initial.chordal_headings(g)
+    np.testing.assert_allclose(se2.wrap(th - _dense_synchronization(g)), 0.0, atol=1e-9)
+    assert th[0] == g.poses[0, 2]
+
+
+def test_chordal_is_exact_on_noise_free_graphs():
+    cases = [synthetic.lesson_arc(noise_xy=0, noise_theta=0), synthetic.manhattan_world(500, seed=9, noise_xy=0,
+                                                                                         noise_theta=0)]
+    g, truth, _ = spiral(turns=4)  # headings that wind four times: nothing to unwrap for chordal
+    cases.append((g, truth))
+    rng = np.random.default_rng(2)
+    for g, truth in cases:
+        start = rng.normal(size=g.poses.shape) * 3
+        start[:, 2] = se2.wrap(start[:, 2])
+        h = g.with_poses(start)  # only the root's pose is used
+        x = initial.initial_guess(h, "chordal")
+        np.testing.assert_array_equal(x[0], h.poses[0])
+        assert_same_poses(aligned(x, truth), truth, 1e-9)
+        assert linearize.cost(h, x) < 1e-16
+
+
+@needs_data
+def test_chordal_is_exact_on_ring_groundtruth():
+    g = datasets.load("ring_groundtruth")
+    h = g.with_poses(gauge.apply_global_transform(g.poses, [3.0, -1.0, 2.0]))
+    x = initial.initial_guess(h, "chordal")
+    assert_same_poses(aligned(x, g.poses), g.poses, 1e-4)  # the file's 6 printed decimals
+
+
+def test_chordal_survives_a_wrong_turn_count_that_misleads_the_tree():
+    """Heading noise that drifts a long tree path past pi: the tree unwraps some closure wrong, chordal does not."""
+    g, truth, _ = spiral(turns=6, per_turn=40, noise_xy=0.01, noise_theta=0.2, seed=0)
+    g = g.with_poses(truth)
+    best = solvers.levenberg_marquardt(g).cost  # from the truth
+    ch = solvers.levenberg_marquardt(g, init="chordal")
+    assert ch.cost <= best * (1 + 1e-9)
+    tree = initial.spanning_tree(g, tree="odometry")
+    wrong = initial.unwrap_edge_angles(g, initial.tree_headings(g, tree)) != (g.j - g.i) // 40
+    assert wrong.any()  # the odometry tree has drifted past pi on some closure
+    of = solvers.levenberg_marquardt(g, poses=initial.initial_guess(g, "orientation_first", tree="odometry"))
+    assert of.cost > 1.5 * ch.cost
