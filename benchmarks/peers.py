@@ -57,7 +57,8 @@ def optimize(graph: PoseGraph, built=None, method: str = "lm") -> GtsamRun:
             raise ValueError(f"unknown GTSAM method {method!r}")
         result = opt.optimize()
     except RuntimeError as exc:  # e.g. "Indeterminant linear system"
-        return GtsamRun(None, 0, time.perf_counter() - t0, str(exc).splitlines()[0][:80])
+        first = next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
+        return GtsamRun(None, 0, time.perf_counter() - t0, first[:80])
     seconds = time.perf_counter() - t0
     return GtsamRun(peers.gtsam_poses(result, graph.n_poses), int(opt.iterations()), seconds)
 

@@ -17,6 +17,9 @@ What is timed
   (median time per iteration) x (GN's iteration count), and marked so.
 * GTSAM 4.x LM with its default parameters (``peers.py``): the optimizer's construction and
   ``optimize()`` only (building the factor graph in Python is not timed). Skipped when not installed.
+* the convergence matrix (``convergence.py``): GN, LM and dogleg from the file's guess, orientation-first
+  and chordal on every map (and seeded M3500 heading-noise variants), beside GTSAM's LM and Dogleg from
+  the same poses; the default ``solve`` (init auto); and a table of LM candidates. Single runs.
 
 The final cost of every solver is the lesson's F (``linearize.cost``) of the poses it returns.
 """
@@ -40,6 +43,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
+import convergence  # noqa: E402
 import lesson_loop  # noqa: E402
 import peers  # noqa: E402
 import profile_iteration  # noqa: E402
@@ -47,7 +51,7 @@ from profile_iteration import median_time  # noqa: E402
 
 from posegraph_lesson import datasets, linalg, linearize, solvers, synthetic  # noqa: E402
 
-#: Issue 2's optima (tests/conftest.py OPTIMA) for the real maps.
+#: The best known optima of the real maps (confirmed by GTSAM where it reaches them).
 OPTIMA = {"m3500": 137.912951, "intel": 215.830235, "city10000": 511.985164}
 WORLD = 100_000
 WORLD_POSES = [WORLD]  # --world-poses overrides (for a quick check of the script)
@@ -106,6 +110,22 @@ def fmt_rel(F: float, ref: float | None) -> str:
     return f"{(F - ref) / ref:+.1e}"
 
 
+def lesson_listing_row(graph, ours: dict, huge: bool, args, repeats: int) -> tuple:
+    """The lesson's listing: a full run on small maps, a few iterations and extrapolation on big ones."""
+    edges = lesson_loop.edges_of(graph)
+    first = next(iter(ours))
+    gn_its = ours[first][1].iterations
+    if graph.n_edges > 2000:
+        its = 1 if huge else args.loop_iterations
+        t, run = median_time(lambda: lesson_loop.gauss_newton(graph.poses, edges, iters=its), repeats)
+        per = t / run.iterations
+        return (f"lesson listing (loop, lil, spsolve): {its} it. run, x {gn_its}", float("nan"), gn_its,
+                per * gn_its, f"extrapolated: {per:.2f} s/iteration x {gn_its} ({first})")
+    t, run = median_time(lambda: lesson_loop.gauss_newton(graph.poses, edges, iters=50, stop_cost_tol=1e-12), repeats)
+    return ("lesson listing (loop, lil, spsolve)", linearize.cost(graph, run.poses), run.iterations, t,
+            "converged" if run.converged else "not converged")
+
+
 def bench_map(name: str, args, out: list[str]) -> dict:
     graph = load_problem(name)
     ref = OPTIMA.get(name)
@@ -154,25 +174,8 @@ def bench_map(name: str, args, out: list[str]) -> dict:
     if ref is None:  # synthetic world: the best cost found stands in for the optimum
         ref = min(r[1] for r in rows if np.isfinite(r[1]))
 
-    # The lesson's listing: full run on small maps, a few iterations and extrapolation on big ones.
     if not args.no_loop and not (huge and args.no_big_loop):
-        edges = lesson_loop.edges_of(graph)
-        first = next(iter(ours))
-        gn_its = ours[first][1].iterations
-        if graph.n_edges > 2000:
-            its = 1 if huge else args.loop_iterations
-            t, run = median_time(lambda: lesson_loop.gauss_newton(graph.poses, edges, iters=its), repeats)
-            per = t / run.iterations
-            rows.append((
-                f"lesson listing (loop, lil, spsolve): {its} it. run, x {gn_its}",
-                float("nan"), gn_its, per * gn_its, f"extrapolated: {per:.2f} s/iteration x {gn_its} ({first})",
-            ))
-        else:
-            t, run = median_time(
-                lambda: lesson_loop.gauss_newton(graph.poses, edges, iters=50, stop_cost_tol=1e-12), repeats
-            )
-            rows.append(("lesson listing (loop, lil, spsolve)", linearize.cost(graph, run.poses), run.iterations, t,
-                         "converged" if run.converged else "not converged"))
+        rows.append(lesson_listing_row(graph, ours, huge, args, repeats))
 
     out.append(f"\n### {name}: {graph.n_poses} poses, {graph.n_edges} edges" + (
         f" (optimum F = {OPTIMA[name]})" if name in OPTIMA else " (seeded manhattan_world; best F found as reference)"))
@@ -287,6 +290,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-big-loop", action="store_true", help="skip the lesson's listing on the 100k world (~10 min)")
     ap.add_argument("--no-scaling", action="store_true")
     ap.add_argument("--no-memory", action="store_true")
+    ap.add_argument("--no-matrix", action="store_true", help="skip the convergence matrix")
+    ap.add_argument("--matrix-maps", default="", help="maps of the convergence matrix (default: all)")
+    ap.add_argument("--no-candidates", action="store_true", help="skip the LM candidates table")
     ap.add_argument("--out", default=str(HERE / "RESULTS.md"), help="Markdown file to write ('' for none)")
     ap.add_argument("--world-poses", type=int, default=WORLD, help="size of the 'world100k' problem")
     ap.add_argument("--memory-child", type=int, help=argparse.SUPPRESS)
@@ -310,10 +316,12 @@ def main(argv: list[str] | None = None) -> int:
                "GTSAM LM's time in this run.")
     results = [bench_map(name, args, out) for name in args.maps.split(",") if name]
 
+    if not args.no_matrix:
+        convergence.convergence(args, out)
     slope = scaling(args, out) if not args.no_scaling else None
     mem = memory(args, out) if not args.no_memory else None
 
-    out.append("\n## Issue 5 'Done when', as measured in this run\n")
+    out.append("\n## Targets, as measured in this run\n")
     done_at = len(out) - 1
     for r in results:
         if r["name"] in ("m3500", "city10000") and r["gtsam"]:
