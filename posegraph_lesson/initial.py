@@ -458,8 +458,8 @@ def orientation_first(graph: PoseGraph, *, tree: str = "bfs", root: int | None =
 
     The tree matters only through step 2: heading error accumulates along a tree path, and a
     loop closure whose path has drifted by more than ``pi`` gets the wrong ``k``. A breadth-first
-    tree keeps the paths short; on m3500a LM then ends at F = 912.2, against F = 8779 with the
-    odometry chain as the tree.
+    tree keeps the paths short (notebook 09 compares it with the odometry chain on m3500a);
+    :func:`chordal` needs no tree at all.
     """
     t = spanning_tree(graph, tree=tree, root=root)
     _warn_pieces(graph, t)
