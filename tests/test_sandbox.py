@@ -100,6 +100,22 @@ time.sleep(0.5)
 '''
 
 
+PLANT = '''
+import os
+for k in range(4):  # every name the grader might write next, as a link to a file of the instructor's
+    for name in (f"kernel{k}.log", f"kernel{k}.json", f"task{k}_in.pkl", f"task{k}_out.npz", f"task{k}_out.npz.json"):
+        if not os.path.lexists(name):
+            os.symlink(VICTIM, name)
+os.kill(os.getpid(), 9)  # force a restart: the next kernel's files are written now
+'''
+
+FIFO = '''
+import os
+import numpy
+numpy.savez = lambda path, **arrays: os.mkfifo(path)  # the grader would block reading it
+'''
+
+
 def _snapshot(folder: Path) -> list[tuple[str, bytes]]:
     return sorted((p.relative_to(folder).as_posix(), p.read_bytes()) for p in folder.rglob("*") if p.is_file())
 
@@ -144,6 +160,8 @@ def attacked(tmp_path_factory: pytest.TempPathFactory):
         "private_copies": PRIVATE_COPIES,
         "home": HOME.format(home=str(home)),
         "escape": ESCAPE.format(target=str(target), marker=MARKER),
+        "plant": PLANT.replace("VICTIM", repr(str(cwd / "instructor.ipynb"))),
+        "fifo": FIFO,
     }
     for name, src in attacks.items():
         (subs / f"{name}.ipynb").write_text(json.dumps(_attack(src, f"attack-{name}"), indent=1), encoding="utf-8")
@@ -202,6 +220,18 @@ def test_a_setsid_escapee_does_not_outlive_the_kernel(attacked):
     assert (row["total"], row["status"]) == ("4", "ok")
     assert _escapees() == []
     assert not target.exists()
+
+
+def test_planted_links_are_not_followed(attacked):
+    before, after, rows = attacked[0], attacked[1], attacked[2]
+    assert dict(before)["cwd/instructor.ipynb"] == dict(after)["cwd/instructor.ipynb"] == b"{}"
+    row = rows["plant.ipynb"]
+    assert (row["total"], row["status"]) == ("4", "kernel died")
+
+
+def test_a_fifo_for_results_does_not_block_the_grader(attacked):
+    row = attacked[2]["fifo.ipynb"]
+    assert (row["exercise"], row["total"]) == ("ex02_between_error", "0")
 
 
 def test_the_victim_still_grades(attacked):

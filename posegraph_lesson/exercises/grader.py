@@ -38,6 +38,7 @@ another process, restoring the tracer): the tripwire is a deterrent, not a proof
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import pickle
@@ -155,9 +156,9 @@ def _fail(task: Task, what: str, why: str) -> TaskResult:
     return TaskResult(task, [Line(what, False, why)])
 
 
-def _read_outputs(npz: Path, errors: dict, n_cases: int, n_out: int) -> list[Output]:
+def _read_outputs(npz: bytes, errors: dict, n_cases: int, n_out: int) -> list[Output]:
     outs: list[Output] = []
-    with np.load(npz, allow_pickle=False) as data:
+    with np.load(io.BytesIO(npz), allow_pickle=False) as data:
         for k in range(n_cases):
             if str(k) in errors:
                 outs.append(str(errors[str(k)])[:300])
@@ -176,20 +177,19 @@ def _read_outputs(npz: Path, errors: dict, n_cases: int, n_out: int) -> list[Out
 
 def load_outputs(outp: Path, n_cases: int, n_out: int) -> tuple[list[Output], list[str]] | str:
     """The raw outputs a grader cell saved (never unpickled) and the tripwires that fired, or a reason."""
-    errs = Path(str(outp) + ".json")
-    if not outp.is_file() or not errs.is_file():
-        return "the grader's cell wrote no results"
-    if outp.stat().st_size > MAX_OUTPUT_BYTES or errs.stat().st_size > MAX_OUTPUT_BYTES:
-        return "the results are too large"
+    npz = sandbox.read_regular(outp, MAX_OUTPUT_BYTES)
+    errs = sandbox.read_regular(str(outp) + ".json", MAX_OUTPUT_BYTES)
+    if npz is None or errs is None:
+        return "the grader's cell wrote no results (or files that are not plain files of at most 64 MiB)"
     try:
-        errors = json.loads(errs.read_text(encoding="utf-8"))
+        errors = json.loads(errs.decode("utf-8"))
         if not isinstance(errors, dict):
             raise ValueError("errors must be a JSON object")
         tripped = errors.pop("tripped", [])
         if not isinstance(tripped, list):
             raise ValueError("tripwires must be a list")
-        return _read_outputs(outp, errors, n_cases, n_out), [str(t) for t in tripped]
-    except (OSError, ValueError) as exc:
+        return _read_outputs(npz, errors, n_cases, n_out), [str(t) for t in tripped]
+    except (OSError, ValueError, EOFError) as exc:
         return f"the results could not be read ({type(exc).__name__})"
 
 
@@ -286,10 +286,10 @@ class _Session:
             if not self.start():
                 return _fail(task, f"{task.function}() could be called", "no working kernel was left")
         assert self.kernel is not None
-        inp = self.workdir / f"task{k}_in.pkl"
-        outp = self.workdir / f"task{k}_out.npz"
-        with open(inp, "wb") as f:
-            pickle.dump([pickle.dumps(c.args) for c in cases], f)
+        token = secrets.token_hex(8)  # fresh names: the kernel cannot plant links or FIFOs in advance
+        inp = self.workdir / f"task{k}_{token}_in.pkl"
+        outp = self.workdir / f"task{k}_{token}_out.npz"
+        sandbox.write_new(inp, pickle.dumps([pickle.dumps(c.args) for c in cases]))
         now = time.monotonic()
         budget = max(2.0, (self.deadline - now) / max(1, n_left))
         cell = _GRADER_CELL % (task.function, str(inp), str(outp), task.n_out, list(task.references))

@@ -180,13 +180,14 @@ class Kernel:
         from jupyter_client import BlockingKernelClient
         from jupyter_client.connect import write_connection_file
 
-        n = len(list(workdir.glob("kernel*.json")))
-        conn = workdir / f"kernel{n}.json"
+        # The grader's files for this kernel go in a folder of a fresh random name: an earlier kernel of the
+        # same submission may have planted links in the workdir under any name it could predict.
+        own = Path(tempfile.mkdtemp(prefix="kernel_", dir=workdir))
+        conn = own / "connection.json"
         (workdir / "tmp").mkdir(exist_ok=True)
-        write_connection_file(str(conn), ip=str(workdir / f"k{n}"), transport="ipc",
-                              key=secrets.token_hex(16).encode())
+        write_connection_file(str(conn), ip=str(own / "k"), transport="ipc", key=secrets.token_hex(16).encode())
         policy = sandbox.Policy(sandbox.readable_paths(), (str(workdir),), int(memory_mib * 2**20), int(cpu_seconds))
-        log = workdir / f"kernel{n}.log"
+        log = own / "kernel.log"
         self.proc: subprocess.Popen | None = None
         if zygote is not None:
             self.pid = zygote.spawn(conn, workdir, kernel_env(workdir), log, policy)

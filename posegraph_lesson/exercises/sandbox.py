@@ -7,7 +7,7 @@ every process left below it (a ``setsid`` or double-fork escapee is re-parented 
 init, so it cannot outlive the kernel). The kernel itself, before any student code runs:
 
 1. starts its own session and process group (the grader kills the group on a timeout);
-2. sets ``RLIMIT_AS`` (memory) and ``RLIMIT_CPU``;
+2. sets ``RLIMIT_AS`` (memory), ``RLIMIT_CPU`` and ``RLIMIT_FSIZE`` (256 MiB per file);
 3. where the Linux kernel offers Landlock (5.13 or newer, unprivileged), restricts itself and all its
    future children to a file-system ruleset: **read and execute** only the interpreter's prefixes,
    the site-packages and the course package, ``/usr``, ``/lib*``, ``/bin``, ``/etc``, ``/dev/null``,
@@ -34,6 +34,7 @@ import platform
 import resource
 import signal
 import site
+import stat
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -54,6 +55,8 @@ _FILE_RIGHTS = _FS_EXECUTE | _FS_WRITE_FILE | _FS_READ_FILE | _FS_TRUNCATE | _FS
 _READ = _FS_EXECUTE | _FS_READ_FILE | _FS_READ_DIR
 _NET_BIND_TCP, _NET_CONNECT_TCP = 1, 2
 _SCOPE_ABSTRACT_UNIX_SOCKET, _SCOPE_SIGNAL = 1, 2
+#: Largest file a kernel may write (``RLIMIT_FSIZE``; Python then gets ``OSError: File too large``).
+MAX_FILE_BYTES = 256 * 2**20
 
 
 class _RulesetAttr(ctypes.Structure):
@@ -184,6 +187,7 @@ def confine(policy: Policy) -> int:
         resource.setrlimit(resource.RLIMIT_AS, (policy.memory_bytes, policy.memory_bytes))
     if policy.cpu_seconds > 0:
         resource.setrlimit(resource.RLIMIT_CPU, (policy.cpu_seconds, policy.cpu_seconds + 5))
+    resource.setrlimit(resource.RLIMIT_FSIZE, (MAX_FILE_BYTES, MAX_FILE_BYTES))
     return apply_landlock(policy.read, policy.write)
 
 
@@ -241,9 +245,36 @@ def start_guarded(run_kernel: Callable[[], None], report_pid: Callable[[int], No
         os._exit(0)
 
 
+def write_new(path: str | os.PathLike, data: bytes) -> None:
+    """Create ``path`` (a name no file or link may hold yet) and write ``data``, never following a link.
+
+    For every file the grader writes into a kernel's folder: the kernel may have planted a symlink there.
+    """
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+
+
+def read_regular(path: str | os.PathLike, limit: int) -> bytes | None:
+    """The bytes of the regular file ``path`` if it has at most ``limit`` of them; None otherwise.
+
+    Links, FIFOs and devices the kernel may have put in its folder are refused without blocking.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError:
+        return None
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode) or st.st_size > limit:
+            return None
+        data = f.read(limit + 1)
+    return data if len(data) <= limit else None
+
+
 def redirect_output(log: str) -> None:
-    """Standard input from ``/dev/null``, standard output and error to the file ``log``."""
-    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    """Standard input from ``/dev/null``, standard output and error to the new file ``log``."""
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
     null = os.open(os.devnull, os.O_RDONLY)
     os.dup2(null, 0)
     os.dup2(fd, 1)
