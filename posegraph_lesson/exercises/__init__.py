@@ -11,7 +11,7 @@ Layout (one role per module)::
     kernel         a confined IPython kernel driven over ZMQ; its fork server
     submissions    which files, which exercise, which cells
     report         the CSV and the feedback files
-    grader         grading one submission and a folder (tripwires, judging out of the kernel's reach)
+    grader         grading one submission and a folder (tripwires on the references, judging out of the kernel's reach)
     cli            ``python -m posegraph_lesson grade``
 
 Adding an exercise is one module ``exNN_<name>.py`` here plus ``solutions/exNN_<name>.ipynb``;

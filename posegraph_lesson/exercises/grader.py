@@ -13,31 +13,33 @@ How one submission is graded
    :mod:`posegraph_lesson.exercises.sandbox` (its own session, memory and CPU limits, Landlock where
    the system has it, a guard that reaps escaped processes), forked from one fork server per run
    (:mod:`posegraph_lesson.exercises.kernel`).
-4. A grader cell first replaces the package functions that compute what the tasks ask for by
-   tripwires (:attr:`Task.references`); then the student's code cells run in order, **without** the
-   check cells; a cell that raises is noted (status ``error``) and the run goes on. A cell that runs
-   past the time budget is interrupted (SIGINT); if the kernel does not answer, or dies (``os._exit``,
-   a signal, the memory limit), the process group is killed and a new kernel re-runs the cells
-   without the culprit.
+4. The student's code cells run in order, **without** the check cells; a cell that raises is noted
+   (status ``error``) and the run goes on. A cell that runs past the time budget is interrupted
+   (SIGINT); if the kernel does not answer, or dies (``os._exit``, a signal, the memory limit), the
+   process group is killed and a new kernel re-runs the cells without the culprit.
 5. For each task the grader draws fresh test cases from a secret seed, writes them to the kernel's
    folder and runs one grader cell that calls the student's function on them and saves the raw
-   return values (``numpy.savez``, loaded here with ``allow_pickle=False``) and the tripwires that
-   fired. The values are judged **in the grader's process**: redefining the checks, ``numpy.allclose``
-   or ``showtraceback`` inside the kernel changes nothing. A task earns its points only if its cell
-   ran, no tripwire of the task fired and every check holds.
+   return values (``numpy.savez``, loaded here with ``allow_pickle=False``). While it calls the
+   function it traces every Python call (``sys.setprofile``) and records any entry into the code of
+   the package functions that compute the task's answer (:attr:`Task.references`): a tripwire. The
+   values are judged **in the grader's process**: redefining the checks, ``numpy.allclose`` or
+   ``showtraceback`` inside the kernel changes nothing. A task earns its points only if its cell ran,
+   no tripwire fired and every check holds.
 6. The whole submission has a wall-clock budget (``--timeout``); on expiry the group is killed
    (status ``timeout``) and the tasks not yet judged score 0.
 
 What the tripwires catch: a function that calls the package's implementation of its own task
 (``def wrap(a): return se2.wrap(a)``, through any import path or alias), that *is* it, that runs a
-reloaded or rebuilt copy of it (the grader traces calls into the reference's code while it calls the
-task's function), or that switches that tracing off. What they cannot catch: code copied from the
+reloaded or rebuilt copy of it (same file, same qualified name), or that switches the tracing off.
+What they cannot catch: code copied from the
 package's source, or a kernel that deliberately defeats the bookkeeping (running the reference in
-another process, restoring the tracer): the tripwire is a deterrent, not a proof of authorship.
+another process or in a thread started earlier, putting the tracer back): the tripwire is a
+deterrent, not a proof of authorship.
 """
 
 from __future__ import annotations
 
+import importlib
 import io
 import json
 import os
@@ -63,42 +65,6 @@ MAX_RESTARTS = 2
 #: Largest output file of one grader cell that is loaded (bytes).
 MAX_OUTPUT_BYTES = 64 * 2**20
 
-# The grader's first cell in every kernel: tripwires in place of the package's reference functions.
-_TRIPWIRE_CELL = r'''
-def _pgl_install_tripwires(names):
-    import functools, importlib, sys, types
-    reg = sys.modules.setdefault("_pgl_tripwires", types.ModuleType("_pgl_tripwires"))
-    reg.fired, reg.codes = set(), {}
-
-    def wire(orig, dotted):
-        @functools.wraps(orig)
-        def tripwire(*args, **kwargs):
-            reg.fired.add(dotted)
-            return orig(*args, **kwargs)
-        del tripwire.__wrapped__
-        return tripwire
-
-    for dotted in names:
-        mod_name, _, attr = dotted.rpartition(".")
-        try:
-            orig = getattr(importlib.import_module(mod_name), attr)
-        except (ImportError, AttributeError):
-            continue
-        code = getattr(orig, "__code__", None)
-        if code is not None:  # a reloaded or rebuilt copy of the function runs the same file and name
-            reg.codes[(code.co_filename, code.co_qualname)] = dotted
-        new = wire(orig, dotted)
-        for mod in list(sys.modules.values()):
-            if str(getattr(mod, "__name__", "")).startswith("posegraph_lesson"):
-                for key, val in list(vars(mod).items()):
-                    if val is orig:
-                        setattr(mod, key, new)
-
-
-_pgl_install_tripwires(%r)
-del _pgl_install_tripwires
-'''
-
 # The grader's cell of one task: calls the student's function on pickled cases, saves the raw outputs.
 _GRADER_CELL = RUNNER_SRC + r'''
 
@@ -107,10 +73,8 @@ def _pgl_run(name, inp, outp, n_out, refs):
     import numpy as _np
     with open(inp, "rb") as f:
         blobs = pickle.load(f)
-    reg = sys.modules.get("_pgl_tripwires")
-    fired = getattr(reg, "fired", set())
-    fired.clear()
-    wanted = {key: ref for key, ref in getattr(reg, "codes", {}).items() if ref in refs}
+    fired = set()
+    wanted = {(filename, qualname): ref for filename, qualname, ref in refs}
 
     def _pgl_trace(frame, event, arg):  # any entry into a reference's code, however it was reached
         if event == "call":
@@ -135,7 +99,7 @@ def _pgl_run(name, inp, outp, n_out, refs):
         untraced = bool(wanted) and sys.getprofile() is not _pgl_trace
         sys.setprofile(None)
         threading.setprofile(None)
-    errors["tripped"] = sorted(set(fired) & set(refs)) + ([_UNTRACED] if untraced else [])
+    errors["tripped"] = sorted(fired) + ([_UNTRACED] if untraced else [])
     _np.savez(outp, **arrays)
     with open(outp + ".json", "w") as f:
         json.dump(errors, f)
@@ -145,6 +109,21 @@ _UNTRACED = "untraced"
 _pgl_run(%r, %r, %r, %d, %r)
 '''
 _UNTRACED = "untraced"  # the tripwire list's entry for a function that switched off the call tracing
+
+
+def reference_codes(task: Task) -> list[tuple[str, str, str]]:
+    """(file, qualified name, dotted name) of the code of each package function in ``task.references``.
+
+    The grader's cell traces calls into exactly these code objects: the function however it is reached
+    (an alias, a wrapper, a reloaded module, a rebuilt function share its file and name).
+    """
+    out = []
+    for dotted in task.references:
+        module, _, name = dotted.rpartition(".")
+        code = getattr(getattr(importlib.import_module(module), name, None), "__code__", None)
+        if code is not None:
+            out.append((code.co_filename, code.co_qualname, dotted))
+    return out
 
 
 # --------------------------------------------------------------------------------------------------
@@ -208,19 +187,16 @@ class _Session:
         self.skip: set[int] = set()
         self.kernel: Kernel | None = None
         self.restarts = 0
-        self.references = sorted({r for t in EXERCISES[result.exercise] for r in t.references})
         self.confined = sandbox.landlock_abi() > 0
 
     def start(self) -> bool:
-        """A kernel with the tripwires in place and the student's cells run; False when none is left."""
+        """A kernel with the student's cells run; False when none is left."""
         while self.restarts <= MAX_RESTARTS:
             if time.monotonic() >= self.deadline:
                 self.result.note("timeout", "the time limit ran out")
                 return False
             self.kernel = Kernel(self.workdir, self.memory_mib, self.cpu, self.zygote)
             ready = self.kernel.wait_ready(min(self.deadline, time.monotonic() + 60.0))
-            if ready.status == "ok":
-                ready = self.kernel.run(_TRIPWIRE_CELL % (self.references,), min(self.deadline, time.monotonic() + 30))
             if ready.status != "ok":
                 self.result.note("kernel died", f"the kernel did not start ({ready.status} {ready.evalue})".strip())
                 self.stop()
@@ -292,7 +268,7 @@ class _Session:
         sandbox.write_new(inp, pickle.dumps([pickle.dumps(c.args) for c in cases]))
         now = time.monotonic()
         budget = max(2.0, (self.deadline - now) / max(1, n_left))
-        cell = _GRADER_CELL % (task.function, str(inp), str(outp), task.n_out, list(task.references))
+        cell = _GRADER_CELL % (task.function, str(inp), str(outp), task.n_out, reference_codes(task))
         reply = self.kernel.run(cell, min(self.deadline, now + budget) if self.deadline > now else now + 1.0)
         if reply.status == "ok":
             return self._judge(task, cases, outp)

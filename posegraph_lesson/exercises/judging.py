@@ -111,8 +111,8 @@ class Task:
         The function the student writes (default: ``name``).
     references : tuple of str
         Dotted names of the package functions that compute what the task asks for
-        (``"posegraph_lesson.se2.wrap"``): the grader's kernel replaces them by tripwires, and a
-        task whose function calls one earns nothing.
+        (``"posegraph_lesson.se2.wrap"``): the grader traces calls into their code while it calls
+        the task's function, and a task whose function reached one earns nothing.
     exercise : str
         Filled in by :class:`Exercise`.
     """
