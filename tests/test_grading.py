@@ -375,3 +375,15 @@ def test_hand_graded_questions_are_reported_as_manual(graded):
     assert int(row["total"]) == exercises.get_exercise("ex04_normal_equations").auto_points
     assert "answer cell ex04_normal_equations-problem2-answer (1 point): graded by hand" in _feedback(
         graded, "solutions/ex04_normal_equations.ipynb")
+
+
+@pytest.mark.parametrize("cells", [
+    [7, None, "text", {"cell_type": "code"}],
+    [{"cell_type": "code", "metadata": [], "source": 5, "id": 3}],
+    [{"cell_type": "code", "metadata": {"posegraph_lesson": "x"}, "source": ["def wrap(a):\n", "  return a"]}],
+])
+def test_odd_cell_structures_are_read_without_crashing(cells):
+    nb = {"nbformat": 4, "nbformat_minor": 5, "metadata": [], "cells": cells}
+    exercise = submissions.identify(nb) or submissions.identify_by_functions(nb)[0]
+    for k, cid, src in submissions.student_cells(nb, exercise or "ex02_between_error"):
+        assert isinstance(k, int) and isinstance(cid, str) and isinstance(src, str)

@@ -423,8 +423,12 @@ def grade_folder(folder: str | Path, out_csv: str | Path, *, timeout: float = 30
         zygote = Zygote() if fork and hasattr(os, "fork") else None
 
         def one(item: tuple[str, Path]) -> GradeResult:
-            r = grade_notebook(item[1], name=item[0], timeout=timeout, memory_mib=memory_mib, seed=seed,
-                               zygote=zygote, work=work)
+            try:
+                r = grade_notebook(item[1], name=item[0], timeout=timeout, memory_mib=memory_mib, seed=seed,
+                                   zygote=zygote, work=work)
+            except Exception as exc:  # noqa: BLE001 - one submission must never stop the run
+                r = GradeResult(item[0], sandbox=sandbox.sandbox_status())
+                r.note("invalid", f"the grader could not read this submission ({type(exc).__name__}: {exc})")
             if progress:
                 print(f"{r.submission}: {r.exercise or '-'} {r.total}/{r.max} {r.status} ({r.seconds:.1f} s)",
                       flush=True)

@@ -88,7 +88,8 @@ def identify_by_functions(nb: dict) -> tuple[str | None, str]:
 
 
 def _is_check_cell(cell: dict, exercise: str) -> bool:
-    meta = cell.get("metadata", {}).get("posegraph_lesson", {})
+    meta = cell.get("metadata")
+    meta = meta.get("posegraph_lesson") if isinstance(meta, dict) else None
     if isinstance(meta, dict) and meta.get("role") == "check":
         return True
     cid = cell.get("id", "")
