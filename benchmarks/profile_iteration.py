@@ -40,14 +40,12 @@ def profile(graph: PoseGraph, repeats: int = 3, linear_solver: str = "auto") -> 
     x = graph.poses
     setup, ne = median_time(lambda: linearize.NormalEquations(graph, (0,)), 1)
     solver = linalg.make_solver(linear_solver)
-    upper = bool(getattr(solver, "prefers_upper", False))
-    assemble = ne.assemble_upper if upper else ne.assemble
     t_lin, _ = median_time(lambda: ne.linearize(x), repeats)
-    t_asm, (H, g, _) = median_time(lambda: assemble(x), repeats)
+    t_asm, (H, g, _) = median_time(lambda: ne.assemble(x, upper=True), repeats)
     t0 = time.perf_counter()
-    solver.factor(H, upper=upper)
+    solver.factor(H, upper=True)
     first = time.perf_counter() - t0
-    t_fac, _ = median_time(lambda: solver.factor(H, upper=upper), repeats)
+    t_fac, _ = median_time(lambda: solver.factor(H, upper=True), repeats)
     t_sol, dx = median_time(lambda: solver.solve(g), repeats)
     x_new = linearize.apply_increment(x, -dx, (0,))
     t_cost, _ = median_time(lambda: ne.cost(x_new), repeats)

@@ -6,8 +6,8 @@ ordering, the symbolic factorization) do so: the pattern of H never changes duri
 
 ``H`` is symmetric positive (semi-)definite, shape (n, n). ``factor(H)`` takes it whole (both
 triangles, the default) or, with ``upper=True``, as its upper triangle with the diagonal (what a
-Cholesky or LDL^T factorization reads; :meth:`posegraph_lesson.linearize.NormalEquations.assemble_upper`
-builds it directly).
+Cholesky or LDL^T factorization reads; :meth:`posegraph_lesson.linearize.NormalEquations.assemble` builds it
+directly with ``upper=True``, which is what the solvers pass).
 
 Solvers
 -------
@@ -50,8 +50,6 @@ class SingularSystemError(ValueError):
 
 class LinearSolver(Protocol):
     name: str
-    #: True when the solver reads only the upper triangle (so callers can skip building the lower one).
-    prefers_upper: bool
 
     def factor(self, H: sp.spmatrix, upper: bool = False) -> None: ...
 
@@ -86,7 +84,6 @@ class SuperLUSolver:
     """
 
     name = "splu"
-    prefers_upper = False
 
     def factor(self, H: sp.spmatrix, upper: bool = False) -> None:
         _check_square(H)
@@ -107,7 +104,6 @@ class SpsolveSolver:
     """``scipy.sparse.linalg.spsolve``, exactly what the lesson's listing calls."""
 
     name = "spsolve"
-    prefers_upper = False
 
     def factor(self, H: sp.spmatrix, upper: bool = False) -> None:
         _check_square(H)
@@ -126,7 +122,6 @@ class DenseCholeskySolver:
     """Dense Cholesky (``scipy.linalg.cho_factor``): for small graphs and for the dense-vs-sparse plot."""
 
     name = "dense"
-    prefers_upper = False
 
     def factor(self, H: sp.spmatrix, upper: bool = False) -> None:
         import scipy.linalg as sla
@@ -246,7 +241,6 @@ class _ReusedAnalysisSolver:
     the upper triangle as CSC.
     """
 
-    prefers_upper = True
     #: Residual check: ``||H x - b||_inf <= tol * (max|H| ||x||_inf + ||b||_inf)``; loose, it only catches garbage.
     residual_tol = 1e-6
 

@@ -15,8 +15,10 @@ sparsity pattern of H computed once per graph and reused at every iteration.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -191,16 +193,102 @@ def normal_equations_loop(
     return H.tocsr(), g, F
 
 
-class NormalEquations:
-    """Vectorized assembly of H and g with the sparsity pattern computed once.
+class UpperPattern(NamedTuple):
+    """Where H's upper triangle (with the diagonal) stores its entries, as CSC arrays.
 
-    The graph's structure (which poses each edge joins, which poses are anchored, which carry a
-    prior) fixes where H has nonzeros; only the values change between iterations. The constructor
-    builds the CSC pattern of H (full and upper triangle; the diagonal is always stored) and, for
-    each of the 36 entries of every edge's 6x6 block ``J^T Omega J`` (``J = [A B]``, shape 3x6), the
-    slot of H's data array it adds into. :meth:`assemble` then fills H with one ``np.bincount`` and
-    no Python loop over edges; entries that belong to an anchored pose (or, for the upper triangle,
-    to the lower one) go to a spare slot past the end that is cut off.
+    H is made of dense 3x3 blocks: one on the diagonal per free pose, and one above the diagonal per
+    pair of free poses joined by at least one edge. Block column ``Q`` (the pose of rank ``Q``) holds
+    its ``above[Q]`` off-diagonal blocks first, by row, then the upper part of its diagonal block, so
+    scalar column ``3 Q + b`` stores ``3 above[Q] + b + 1`` entries.
+
+    Attributes
+    ----------
+    indptr : ndarray of int32, shape (n + 1,)
+    indices : ndarray of int32, shape (nnz,)
+        Row of each stored entry.
+    block_slots : ndarray of int64, shape (K, 3, 3)
+        Data position of entry ``(a, b)`` of each of the K off-diagonal blocks.
+    diagonal_block_slots : ndarray of int64, shape (N_free, 3, 3)
+        Data position of entry ``(a, b)`` of each diagonal block; ``nnz`` (a spare slot) for ``a > b``.
+    """
+
+    indptr: NDArray[np.int32]
+    indices: NDArray[np.int32]
+    block_slots: NDArray[np.int64]
+    diagonal_block_slots: NDArray[np.int64]
+
+
+def _off_diagonal_blocks(rank_i: NDArray[np.int64], rank_j: NDArray[np.int64], n_free: int):
+    """The distinct blocks above H's diagonal that the edges fill, and each edge's block.
+
+    Parameters
+    ----------
+    rank_i, rank_j : ndarray of int, shape (M,)
+        Rank of each edge's end among the free poses, -1 for an anchored one.
+
+    Returns
+    -------
+    block_row, block_col : ndarray of int, shape (K,)
+        Pose ranks of each block (``block_row < block_col``), sorted by column, then row.
+    edge_block : ndarray of int, shape (M,)
+        Index of each edge's block, -1 when an end is anchored.
+    """
+    both_free = (rank_i >= 0) & (rank_j >= 0)
+    lo, hi = np.minimum(rank_i, rank_j), np.maximum(rank_i, rank_j)
+    keys = hi[both_free] * max(n_free, 1) + lo[both_free]  # column-major order of the blocks
+    unique_keys, which = np.unique(keys, return_inverse=True)
+    edge_block = np.full(len(rank_i), -1, np.int64)
+    edge_block[both_free] = which.reshape(-1)
+    return unique_keys % max(n_free, 1), unique_keys // max(n_free, 1), edge_block
+
+
+def _upper_pattern(block_row: NDArray[np.int64], block_col: NDArray[np.int64], n_free: int) -> UpperPattern:
+    """The CSC layout of H's upper triangle from its off-diagonal blocks (see :class:`UpperPattern`)."""
+    a, b = np.arange(3)[:, None], np.arange(3)[None, :]  # entry (a, b) of a block
+    above = np.bincount(block_col, minlength=n_free)  # off-diagonal blocks per block column
+    column_nnz = 3 * above[:, None] + np.arange(1, 4)  # (N_free, 3): entries of scalar columns 3Q + b
+    indptr = np.concatenate([[0], np.cumsum(column_nnz.reshape(-1))]).astype(np.int32)
+    column_start = indptr[:-1].astype(np.int64).reshape(n_free, 3)  # (N_free, 3): start of column 3Q + b
+    first_of_column = np.concatenate([[0], np.cumsum(above)])[:-1]
+    rank_in_column = np.arange(len(block_col)) - first_of_column[block_col]
+    block_slots = column_start[block_col][:, None, :] + 3 * rank_in_column[:, None, None] + a
+    nnz = int(indptr[-1])
+    diagonal = column_start[:, None, :] + 3 * above[:, None, None] + a
+    diagonal_block_slots = np.where(a <= b, diagonal, nnz)
+    indices = np.empty(nnz, np.int32)
+    indices[block_slots.reshape(-1)] = np.broadcast_to(3 * block_row[:, None, None] + a, block_slots.shape).reshape(-1)
+    upper = a <= b
+    rows_of_diagonal = np.broadcast_to(3 * np.arange(n_free)[:, None, None] + a, diagonal.shape)
+    indices[diagonal[:, upper].reshape(-1)] = rows_of_diagonal[:, upper].reshape(-1)
+    return UpperPattern(indptr, indices, block_slots.astype(np.int64), diagonal_block_slots.astype(np.int64))
+
+
+def _edge_entry_slots(pattern: UpperPattern, rank_i, rank_j, edge_block, nnz: int) -> NDArray[np.int64]:
+    """Data slot of each of the 36 entries of every edge's ``J^T Omega J``, shape (M * 36,).
+
+    The edge block ``[[Hii, Hij], [Hji, Hjj]]`` is taken row-major, ``(s_r, a, s_c, b)`` with
+    ``s in {i, j}``. Entries that H's upper triangle does not store (the lower triangle, anchored
+    poses) go to the spare slot ``nnz``, which the assembly cuts off.
+    """
+    spare = np.full((1, 3, 3), nnz, np.int64)
+    diagonal = np.concatenate([pattern.diagonal_block_slots, spare])  # row -1 -> spare
+    off = np.concatenate([pattern.block_slots, spare])[edge_block]  # edge_block -1 -> spare
+    ii, jj = diagonal[rank_i], diagonal[rank_j]
+    ij = np.where((rank_i < rank_j)[:, None, None], off, nnz)  # rows of pose i above columns of pose j
+    ji = np.where((rank_j < rank_i)[:, None, None], off, nnz)
+    blocks = np.stack([np.stack([ii, ij], 1), np.stack([ji, jj], 1)], 1)  # (M, s_r, s_c, a, b)
+    return blocks.transpose(0, 1, 3, 2, 4).reshape(-1)
+
+
+class NormalEquations:
+    """Vectorized assembly of H and g, with the sparsity pattern of H computed once per graph.
+
+    The graph's structure (which poses each edge joins, which are anchored, which carry a prior)
+    fixes where H has nonzeros; only the values change between iterations. The constructor lays
+    out H's upper triangle (:class:`UpperPattern`) and, for each of the 36 entries of every edge's
+    6x6 block ``J^T Omega J`` (``J = [A B]``, 3x6), the slot of the data array it adds into.
+    :meth:`assemble` then fills the upper triangle with one ``np.bincount`` and no Python loop over
+    edges; the full symmetric H is a gather from it.
 
     Parameters
     ----------
@@ -214,10 +302,12 @@ class NormalEquations:
     ----------
     n : int
         Size of the state vector (3 * free poses).
-    pattern : csc_matrix, shape (n, n)
-        The sparsity pattern of H (values are ones), both triangles.
+    var : ndarray of int, shape (N,)
+        First state index of each pose, -1 if anchored (:func:`variable_index`).
     upper_pattern : csc_matrix, shape (n, n)
-        The pattern of the upper triangle with the diagonal (what a Cholesky/LDL^T factorization reads).
+        The pattern of the upper triangle with the diagonal (values are ones).
+    diagonal_slots : ndarray of int, shape (n,)
+        Positions of H's diagonal in the data of the upper triangle.
     """
 
     def __init__(
@@ -232,219 +322,143 @@ class NormalEquations:
         self.priors = list(priors)
         self.error = error
         self._fun, self._jac = error_model(error)
-        idx = variable_index(graph.n_poses, self.fixed)
-        self.var = idx
-        self.n = n = 3 * int((idx >= 0).sum())
-        self._build_pattern(graph, idx)
-        # g entries: per edge 3 rows for i and 3 for j, (M, 6); anchored rows go to a spare slot n.
-        vij = np.stack([idx[graph.i], idx[graph.j]], axis=1)[:, :, None]  # (M, 2, 1)
-        self._g_rows = np.where(vij >= 0, vij + np.arange(3), n).reshape(-1)
-        self._cache: tuple[Array, Array] | None = None  # (poses, residuals) of the last cost() call
+        self.var = variable_index(graph.n_poses, self.fixed)
+        self.n = n = 3 * int((self.var >= 0).sum())
+        rank = np.where(self.var >= 0, self.var // 3, -1)  # rank of each pose among the free ones
+        rank_i, rank_j = rank[graph.i], rank[graph.j]
+        block_row, block_col, edge_block = _off_diagonal_blocks(rank_i, rank_j, n // 3)
+        self._upper = _upper_pattern(block_row, block_col, n // 3)
+        self._nnz = nnz = int(self._upper.indptr[-1])
+        self.upper_pattern = sp.csc_matrix((np.ones(nnz), self._upper.indices, self._upper.indptr), shape=(n, n))
+        self.diagonal_slots = self._upper.indptr[1:].astype(np.int64) - 1  # the last entry of each column
+        self._prior_rows = [int(self.var[pr.pose]) for pr in self.priors]
+        prior_slots = [self._upper.diagonal_block_slots[rank[pr.pose]].reshape(-1)
+                       for pr in self.priors if rank[pr.pose] >= 0]
+        self._slots = np.concatenate([_edge_entry_slots(self._upper, rank_i, rank_j, edge_block, nnz)] + prior_slots)
+        # g: 3 rows for pose i and 3 for pose j per edge, (M * 6,); anchored rows go to a spare row n.
+        ends = np.stack([self.var[graph.i], self.var[graph.j]], axis=1)[:, :, None]
+        self._g_rows = np.where(ends >= 0, ends + np.arange(3), n).reshape(-1)
 
-    def _build_pattern(self, graph: PoseGraph, idx: NDArray[np.int64]) -> None:
-        """CSC patterns of H (full and upper) and the slot of every edge/prior entry, from the pose graph.
+    @property
+    def upper_diagonal_slots(self) -> NDArray[np.int64]:
+        """Alias of :attr:`diagonal_slots` (the diagonal's positions in the upper triangle's data)."""
+        return self.diagonal_slots
 
-        H is made of dense 3x3 blocks, one per pair of free poses joined by an edge (and one on the
-        diagonal per free pose), so the pattern is found at the pose level (one sort of ~4M block
-        keys, not 36M entry keys) and expanded: block column Q with ``nb`` blocks gives scalar columns
-        ``3Q + b`` with ``3 nb`` rows each; in the upper triangle, ``3 (nb_up - 1)`` rows from the blocks
-        above the diagonal plus ``b + 1`` from the diagonal block.
-        """
-        nf = self.n // 3
-        a3 = np.arange(3)
-        pose = np.where(idx >= 0, idx // 3, -1)  # free rank of each pose, -1 if anchored
-        pi, pj = pose[graph.i], pose[graph.j]
-        # The 4 blocks of each edge, (s_r, s_c) in {i, j}^2: block row P and block column Q, (M, 2, 2).
-        P = np.stack([np.stack([pi, pi], 1), np.stack([pj, pj], 1)], 1)
-        Q = np.stack([np.stack([pi, pj], 1), np.stack([pi, pj], 1)], 1)
-        ok = (P >= 0) & (Q >= 0)
-        prior_pose = np.array([pose[pr.pose] for pr in self.priors], dtype=np.int64)
-        self._prior_rows = [int(idx[pr.pose]) for pr in self.priors]
-        diag = np.arange(nf, dtype=np.int64)
-        bkeys = np.where(ok, Q.astype(np.int64) * nf + P, -1).reshape(-1)
-        ub, binv = np.unique(np.concatenate([bkeys, diag * (nf + 1)]), return_inverse=True)
-        binv = binv.reshape(-1)[: bkeys.size]
-        if bkeys.size and not ok.all():  # key -1 (blocks of anchored poses) sorts first: drop it
-            ub, binv = ub[1:], binv - 1
-        bP, bQ = (ub % nf, ub // nf) if nf else (ub, ub)
-        nb = np.bincount(bQ, minlength=nf)  # blocks per block column
-        bstart = np.concatenate([[0], np.cumsum(nb)])[:-1]
-        rank = np.arange(len(ub)) - bstart[bQ]  # position of each block within its column
+    @functools.cached_property
+    def _full_layout(self) -> tuple[NDArray[np.int64], NDArray[np.int32], NDArray[np.int32]]:
+        """The full H's CSC arrays: for each entry, its source in the upper data; indices; indptr."""
+        position = sp.csc_matrix((np.arange(1.0, self._nnz + 1), self._upper.indices, self._upper.indptr),
+                                 shape=(self.n, self.n))
+        full = sp.csc_matrix(position + sp.triu(position, k=1).T)  # disjoint supports: nothing adds up
+        full.sort_indices()
+        return full.data.astype(np.int64) - 1, full.indices, full.indptr
 
-        # Per block k: entry (3P + a, 3Q + b) sits at fbase[k] + a + fstride[k] b in the full data.
-        K = len(ub)
-        fbase = 9 * bstart[bQ] + 3 * rank
-        fstride = 3 * nb[bQ]
-        nnz = 9 * K
-        a_, b_ = a3[None, :, None], a3[None, None, :]
-        self._nnz = nnz
-        self._indptr = np.concatenate([[0], np.cumsum(np.repeat(3 * nb, 3))]).astype(np.int32)
+    @property
+    def pattern(self) -> sp.csc_matrix:
+        """The sparsity pattern of the full H (values are ones), shape (n, n)."""
+        source, indices, indptr = self._full_layout
+        return sp.csc_matrix((np.ones(len(source)), indices, indptr), shape=(self.n, self.n))
 
-        def full_positions() -> NDArray[np.int64]:
-            return (fbase[:, None, None] + a_ + fstride[:, None, None] * b_).reshape(-1)  # (K*9,), (a, b) order
-
-        def full_indices() -> NDArray[np.int32]:
-            indices = np.empty(nnz, np.int32)
-            indices[self._fpos] = np.broadcast_to(3 * bP[:, None, None] + a_, (K, 3, 3)).reshape(-1)
-            return indices
-
-        def full_pattern() -> sp.csc_matrix:
-            return sp.csc_matrix((np.ones(nnz), self._indices, self._indptr), shape=(self.n, self.n))
-
-        # Upper pattern. In block column Q the off = nbu - 1 blocks above the diagonal come first (rows
-        # sorted), then the diagonal block's rows a <= b: column 3Q + b starts at
-        # ubase[Q] + 3 off b + b (b + 1) / 2, and entry (3P + a, 3Q + b) sits at
-        # ustart[k] + a + 3 off b + b (b + 1) / 2 with ustart = column start + 3 rank (P < Q) or + 3 off (P = Q).
-        nbu = np.bincount(bQ[bP <= bQ], minlength=nf)
-        off = nbu - 1
-        col0 = np.concatenate([[0], np.cumsum(9 * off + 6)])[:-1]
-        kind = np.sign(bQ - bP)  # 1 above the diagonal, 0 on it, -1 below
-        ustart = col0[bQ] + np.where(kind > 0, 3 * rank, 3 * off[bQ])
-        ustride = 3 * off[bQ]
-        tri = b_ * (b_ + 1) // 2
-        upos = ustart[:, None, None] + a_ + ustride[:, None, None] * b_ + tri  # (K, 3, 3)
-        uok = (kind[:, None, None] > 0) | ((kind[:, None, None] == 0) & (a_ <= b_))
-        nnz_up = int((9 * off + 6).sum())
-        up_indices = np.empty(nnz_up, np.int32)
-        up_indices[upos[uok]] = np.broadcast_to(3 * bP[:, None, None] + a_, (K, 3, 3))[uok]
-        self._nnz_up, self._up_indices = nnz_up, up_indices
-        up_counts = np.stack([3 * off + 1, 3 * off + 2, 3 * off + 3], 1).reshape(-1)
-        self._up_indptr = np.concatenate([[0], np.cumsum(up_counts)]).astype(np.int32)
-        self.upper_pattern = sp.csc_matrix((np.ones(nnz_up), up_indices, self._up_indptr), shape=(self.n, self.n))
-
-        #: Positions of the diagonal in the data arrays of :meth:`assemble` / :meth:`assemble_upper` output.
-        kd = np.searchsorted(ub, diag * (nf + 1))
-        self.diagonal_slots = (fbase[kd][:, None] + a3 + fstride[kd][:, None] * a3).reshape(-1)
-        self.upper_diagonal_slots = self._up_indptr[1:].astype(np.int64) - 1  # last entry of each upper column
-
-        # Slots of the 36 entries of every edge's 6x6 block (row-major: (s_r, a, s_c, b)), (M*36,), in
-        # the upper data; entries of anchored poses and of the lower triangle go to the spare slot.
-        # An edge's block (s_r, s_c) is block kb of H (K, a spare all-cut-off block, for anchored poses):
-        # its 9 slots are that block's, gathered in one go, (M, 2, 2, 3, 3) -> (M, s_r, a, s_c, b).
-        M = graph.n_edges
-        kb = np.where(ok, binv.reshape(M, 2, 2), K)
-        spare = np.full((1, 3, 3), nnz_up, np.int64)
-        up_blocks = np.concatenate([np.where(uok, upos, nnz_up), spare])  # (K + 1, 3, 3)
-        e_up = up_blocks[kb].transpose(0, 1, 3, 2, 4).reshape(-1)
-        # Priors: a 3x3 block on their pose's diagonal (9 values each, row-major (a, b)).
-        pk = np.searchsorted(ub, prior_pose[prior_pose >= 0] * (nf + 1))
-        self._up_slot = np.concatenate([e_up] + [up_blocks[k].reshape(-1) for k in pk]).astype(np.int64)
-
-        def full_slots() -> NDArray[np.int64]:
-            # The same for the full data (both triangles): built on first use, the fast path never needs it.
-            full_blocks = np.concatenate([self._fpos.reshape(K, 3, 3), np.full((1, 3, 3), nnz, np.int64)])
-            fslot = full_blocks[kb].transpose(0, 1, 3, 2, 4).reshape(-1)
-            return np.concatenate([fslot] + [full_blocks[k].reshape(-1) for k in pk]).astype(np.int64)
-
-        def full_from_up() -> NDArray[np.int64]:
-            # Where each full entry reads its value in the upper data: itself above the diagonal, the
-            # entry (b, a) below the diagonal of a diagonal block, entry (b, a) of the mirror block (Q, P)
-            # below the diagonal.
-            mirror = np.searchsorted(ub, np.maximum(bP, bQ) * nf + np.minimum(bP, bQ)) if nf else ub
-            src = np.where(uok, upos, 0)
-            lo = np.broadcast_to(kind[:, None, None] < 0, (K, 3, 3))
-            src = np.where(lo, np.swapaxes(upos[mirror], 1, 2), src)
-            dg = np.broadcast_to((kind == 0)[:, None, None], (K, 3, 3)) & ~uok
-            src = np.where(dg, np.swapaxes(upos, 1, 2), src)
-            out = np.empty(nnz, np.int64)
-            out[self._fpos] = src.reshape(-1)
-            return out
-
-        # The full H's index arrays are built on first use: the fast (upper-triangle) path never needs them.
-        self._lazy = {
-            "_fpos": full_positions, "_indices": full_indices, "pattern": full_pattern,
-            "_slot": full_slots, "_full_from_up": full_from_up,
-        }
-
-    def __getattr__(self, name: str):
-        # Lazily built index arrays of the full H (see _build_pattern); called only for missing attributes.
-        lazy = self.__dict__.get("_lazy")
-        if lazy is not None and name in lazy:
-            value = lazy.pop(name)()
-            setattr(self, name, value)
-            return value
-        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
-
-    def linearize(self, poses: ArrayLike) -> tuple[Array, Array, Array]:
-        """Residuals e (M, 3) and Jacobian blocks A, B (M, 3, 3) at ``poses`` (N, 3)."""
+    def residuals(self, poses: ArrayLike) -> Array:
+        """Edge residuals ``e_ij``, shape (M, 3), at ``poses`` (N, 3)."""
         x = np.asarray(poses, dtype=float)
-        xi, xj, z = x[self.graph.i], x[self.graph.j], self.graph.z
-        c = self._cache
-        if c is not None and c[0].shape == x.shape and np.array_equal(c[0], x):
-            e = c[1]  # residuals already computed by cost() at these very poses
-            self._cache = None  # used once: the caller owns e now
-        else:
-            e = self._fun(xi, xj, z)
-        A, B = self._jac(xi, xj, z)
+        return self._fun(x[self.graph.i], x[self.graph.j], self.graph.z)
+
+    def _checked_residuals(self, poses: Array, residuals: ArrayLike | None) -> Array:
+        if residuals is None:
+            return self.residuals(poses)
+        e = np.asarray(residuals, dtype=float)
+        if e.shape != (self.graph.n_edges, 3):
+            raise ValueError(f"residuals must have shape ({self.graph.n_edges}, 3), got {e.shape}")
+        return e
+
+    def _information(self, weights: ArrayLike | None) -> Array:
+        """Each edge's Omega, scaled by its weight when weights (M,) are given (IRLS)."""
+        if weights is None:
+            return self.graph.info
+        w = np.asarray(weights, dtype=float)
+        if w.shape != (self.graph.n_edges,) or not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise ValueError(f"weights must be {self.graph.n_edges} finite values >= 0, got shape {w.shape}")
+        return self.graph.info * w[:, None, None]
+
+    def linearize(self, poses: ArrayLike, residuals: ArrayLike | None = None) -> tuple[Array, Array, Array]:
+        """Residuals e (M, 3) and Jacobian blocks A, B (M, 3, 3) at ``poses`` (N, 3).
+
+        ``residuals``, when given, are the ones at these poses (from :meth:`residuals`) and are not
+        computed again.
+        """
+        x = np.asarray(poses, dtype=float)
+        e = self._checked_residuals(x, residuals)
+        A, B = self._jac(x[self.graph.i], x[self.graph.j], self.graph.z)
         return e, A, B
 
-    def _values(self, poses: ArrayLike, symmetrize: bool = True) -> tuple[Array, Array, float]:
-        """Per-entry values (36 M + 9 P,) of H in slot order, g (n,) and F, priors included.
-
-        ``symmetrize=False`` leaves each edge block ``J^T Omega J`` as computed (symmetric up to
-        rounding): enough when only one triangle of it is read, as :meth:`assemble_upper` does.
-        """
+    def cost(self, poses: ArrayLike, residuals: ArrayLike | None = None, *,
+             weights: ArrayLike | None = None) -> float:
+        """F at ``poses`` with the priors, without assembling H (``residuals``, ``weights``: see :meth:`assemble`)."""
         x = np.asarray(poses, dtype=float)
-        e, A, B = self.linearize(x)
-        Om = self.graph.info
-        J = np.concatenate([A, B], axis=2)  # (M, 3, 6)
-        JtO = np.swapaxes(J, 1, 2) @ Om  # J^T Omega, (M, 6, 3)
-        blocks = JtO @ J  # J^T Omega J = [[Hii, Hij], [Hji, Hjj]], (M, 6, 6)
-        if symmetrize:
-            # Symmetric to the last bit, so H == H^T exactly (SuperLU's pivoting and fill follow those bits).
-            blocks = 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
-        Oe = np.einsum("mij,mj->mi", Om, e)
-        F = float(np.einsum("mi,mi->", e, Oe))
-        gvals = np.einsum("mki,mk->mi", J, Oe)  # J^T Omega e, (M, 6)
-        g = np.bincount(self._g_rows, weights=gvals.reshape(-1), minlength=self.n + 1)[: self.n]
-        vals = blocks.reshape(-1)
-        if self.priors:
-            pvals = []
-            for pr, v in zip(self.priors, self._prior_rows, strict=True):
-                r = pr.residual(x)
-                F += float(r @ pr.info @ r)
-                if v >= 0:
-                    pvals.append(np.asarray(pr.info, dtype=float).reshape(-1))
-                    g[v : v + 3] += pr.info @ r
-            if pvals:
-                vals = np.concatenate([vals] + pvals)
-        return vals, g, F
-
-    def assemble(self, poses: ArrayLike) -> tuple[sp.csc_matrix, Array, float]:
-        """H (csc, full symmetric), g (n,) and the cost F (priors included) at ``poses`` (N, 3)."""
-        vals, g, F = self._values(poses)
-        data = np.bincount(self._slot, weights=vals, minlength=self._nnz + 1)[: self._nnz]
-        H = sp.csc_matrix((data, self._indices, self._indptr), shape=(self.n, self.n))
-        return H, g, F
-
-    def assemble_upper(self, poses: ArrayLike) -> tuple[sp.csc_matrix, Array, float]:
-        """Like :meth:`assemble`, but H as its upper triangle with the diagonal (csc, pattern :attr:`upper_pattern`).
-
-        Half the scatter work of the full H; what the Cholesky and LDL^T solvers of :mod:`posegraph_lesson.linalg` read.
-        """
-        vals, g, F = self._values(poses, symmetrize=False)
-        data = np.bincount(self._up_slot, weights=vals, minlength=self._nnz_up + 1)[: self._nnz_up]
-        U = sp.csc_matrix((data, self._up_indices, self._up_indptr), shape=(self.n, self.n))
-        return U, g, F
-
-    def full_from_upper(self, U: sp.csc_matrix) -> sp.csc_matrix:
-        """The full symmetric H from :meth:`assemble_upper`'s U (one gather, same pattern as :attr:`pattern`)."""
-        data = np.asarray(U.data)[self._full_from_up]
-        return sp.csc_matrix((data, self._indices, self._indptr), shape=(self.n, self.n))
-
-    def cost(self, poses: ArrayLike) -> float:
-        """F at ``poses`` with the priors, without assembling H."""
-        x = np.asarray(poses, dtype=float)
-        e = self._fun(x[self.graph.i], x[self.graph.j], self.graph.z)
-        self._cache = (x.copy(), e)  # LM assembles at this point next if the step is kept
-        Oe = np.einsum("mij,mj->mi", self.graph.info, e)
+        e = self._checked_residuals(x, residuals)
+        Oe = np.einsum("mij,mj->mi", self._information(weights), e)
         return float(np.einsum("mi,mi->", e, Oe)) + prior_cost(self.priors, x)
 
+    def assemble(self, poses: ArrayLike, residuals: ArrayLike | None = None, *, weights: ArrayLike | None = None,
+                 upper: bool = False) -> tuple[sp.csc_matrix, Array, float]:
+        """H, g and the cost F (priors included) at ``poses`` (N, 3).
 
-def _indptr(col_of_entry: NDArray[np.int64], n: int) -> NDArray[np.int32]:
-    """CSC column pointer (n + 1,) from the (sorted) column of each stored entry."""
-    counts = np.bincount(col_of_entry, minlength=n) if n else np.zeros(0, np.int64)
-    return np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+        Parameters
+        ----------
+        poses : array_like, shape (N, 3)
+            The linearization point.
+        residuals : array_like, shape (M, 3), optional
+            The residuals at ``poses`` when already computed (:meth:`residuals`), e.g. by the cost of
+            a trial step that is then accepted.
+        weights : array_like, shape (M,), optional
+            Per-edge factors ``w_ij >= 0``: each ``Omega_ij`` is replaced by ``w_ij Omega_ij`` in H, g
+            and F (iteratively reweighted least squares). None (the default) costs nothing.
+        upper : bool
+            Return H as its upper triangle with the diagonal (pattern :attr:`upper_pattern`), which is
+            what the Cholesky and LDL^T solvers read; by default the full symmetric matrix.
+
+        Returns
+        -------
+        H : csc_matrix, shape (n, n)
+        g : ndarray, shape (n,)
+        F : float
+        """
+        x = np.asarray(poses, dtype=float)
+        e, A, B = self.linearize(x, residuals)
+        Om = self._information(weights)
+        J = np.concatenate([A, B], axis=2)  # (M, 3, 6)
+        JtO = np.swapaxes(J, 1, 2) @ Om  # J^T Omega, (M, 6, 3)
+        values = [(JtO @ J).reshape(-1)]  # J^T Omega J = [[Hii, Hij], [Hji, Hjj]], one triangle is read
+        Oe = np.einsum("mij,mj->mi", Om, e)
+        F = float(np.einsum("mi,mi->", e, Oe))
+        g_values = np.einsum("mki,mk->mi", J, Oe)  # J^T Omega e, (M, 6)
+        g = np.bincount(self._g_rows, weights=g_values.reshape(-1), minlength=self.n + 1)[: self.n]
+        for pr, v in zip(self.priors, self._prior_rows, strict=True):
+            r = pr.residual(x)
+            F += float(r @ pr.info @ r)
+            if v >= 0:
+                values.append(np.asarray(pr.info, dtype=float).reshape(-1))
+                g[v : v + 3] += pr.info @ r
+        vals = values[0] if len(values) == 1 else np.concatenate(values)
+        data = np.bincount(self._slots, weights=vals, minlength=self._nnz + 1)[: self._nnz]
+        if upper:
+            return sp.csc_matrix((data, self._upper.indices, self._upper.indptr), shape=(self.n, self.n)), g, F
+        return self._full(data), g, F
+
+    def _full(self, upper_data: Array) -> sp.csc_matrix:
+        """The full symmetric H from the data of its upper triangle (one gather; H == H^T bit for bit)."""
+        source, indices, indptr = self._full_layout
+        return sp.csc_matrix((upper_data[source], indices, indptr), shape=(self.n, self.n))
+
+    def assemble_upper(self, poses: ArrayLike, residuals: ArrayLike | None = None, *,
+                       weights: ArrayLike | None = None) -> tuple[sp.csc_matrix, Array, float]:
+        """``assemble(poses, ..., upper=True)``: H as its upper triangle with the diagonal."""
+        return self.assemble(poses, residuals, weights=weights, upper=True)
+
+    def full_from_upper(self, U: sp.csc_matrix) -> sp.csc_matrix:
+        """The full symmetric H from :meth:`assemble`'s upper triangle ``U`` (pattern :attr:`pattern`)."""
+        return self._full(np.asarray(U.data))
 
 
 def normal_equations(
@@ -455,6 +469,6 @@ def normal_equations(
     priors: Sequence[Prior] = (),
     error: str = "lesson",
 ) -> tuple[sp.csc_matrix, Array, float]:
-    """Vectorized H, g and F in one call (see :class:`NormalEquations`; same results as the loop)."""
+    """Vectorized H (full), g and F in one call (see :class:`NormalEquations`; same results as the loop)."""
     x = graph.poses if poses is None else poses
     return NormalEquations(graph, fixed, priors, error).assemble(x)

@@ -54,6 +54,7 @@ def assert_assemblies_agree(graph, poses=None, fixed=(0,), priors=(), error="les
     H1, g1, F1 = L.normal_equations_loop(graph, poses, fixed=fixed, priors=priors, error=error)
     H2, g2, F2 = L.normal_equations(graph, poses, fixed=fixed, priors=priors, error=error)
     assert H1.shape == H2.shape == (len(g1), len(g1))
+    assert (H2 != H2.T).nnz == 0, "the full H is mirrored from its upper triangle: symmetric bit for bit"
     assert rel_err(H1, H2) <= RTOL
     # Entry-wise too, so that small entries next to huge ones are checked as well.
     np.testing.assert_allclose(H2.toarray(), H1.toarray(), rtol=RTOL, atol=RTOL * abs(H1).max())
@@ -116,6 +117,55 @@ def test_normal_equations_object_reuses_its_pattern():
         assert abs(ne.cost(x) - F1) <= RTOL * F1
         assert ne.pattern.shape == H2.shape
         assert sp.isspmatrix_csc(H2) or isinstance(H2, sp.csc_array)
+
+
+@pytest.mark.parametrize("fixed", [(), (0,), (3, 8)], ids=["none", "first", "two"])
+@pytest.mark.parametrize("with_priors", [False, True], ids=["no_prior", "priors"])
+def test_edge_weights_scale_each_information_matrix(fixed, with_priors):
+    """``weights=w`` equals the loop assembly of a graph whose Omega_ij are w_ij Omega_ij (zeros included)."""
+    graph = random_graph(11)
+    priors = priors_for(graph) if with_priors else ()
+    rng = np.random.default_rng(3)
+    w = rng.uniform(0.0, 3.0, graph.n_edges)
+    w[[2, 5]] = 0.0  # an edge switched off entirely (an outlier with zero weight)
+    scaled = PoseGraph(graph.poses, graph.i, graph.j, graph.z, graph.info * w[:, None, None])
+    H1, g1, F1 = L.normal_equations_loop(scaled, fixed=fixed, priors=priors)
+    ne = L.NormalEquations(graph, fixed, priors)
+    for upper in (False, True):
+        H2, g2, F2 = ne.assemble(graph.poses, weights=w, upper=upper)
+        ref = np.triu(H1.toarray()) if upper else H1.toarray()
+        np.testing.assert_allclose(H2.toarray(), ref, rtol=RTOL, atol=RTOL * abs(H1).max())
+        assert rel_err(g1, g2) <= RTOL and abs(F1 - F2) <= RTOL * F1
+    assert abs(ne.cost(graph.poses, weights=w) - F1) <= RTOL * F1
+    H0, g0, F0 = ne.assemble(graph.poses)
+    assert rel_err(H0, ne.assemble(graph.poses, weights=np.ones(graph.n_edges))[0]) == 0.0
+    assert rel_err(H0, H1) > 1e-3  # the weights changed something
+
+
+@pytest.mark.parametrize("weights", [np.ones(3), -np.ones(21), np.full(21, np.nan)], ids=["short", "negative", "nan"])
+def test_bad_edge_weights_are_refused(weights):
+    graph = random_graph(11)
+    with pytest.raises(ValueError, match="weights"):
+        L.NormalEquations(graph).assemble(graph.poses, weights=weights)
+
+
+def test_residuals_are_passed_explicitly():
+    """Residuals computed once (e.g. for a trial step's cost) give the same assembly; nothing is cached."""
+    graph = random_graph(12)
+    ne = L.NormalEquations(graph, (0,), priors_for(graph))
+    x = graph.poses + np.random.default_rng(1).normal(0, 0.2, graph.poses.shape)
+    e = ne.residuals(x)
+    np.testing.assert_array_equal(e, L.residuals(graph, x))
+    assert ne.cost(x, e) == ne.cost(x)
+    H1, g1, F1 = ne.assemble(x, e, upper=True)
+    H2, g2, F2 = ne.assemble(x, upper=True)
+    assert (H1 != H2).nnz == 0 and np.array_equal(g1, g2) and F1 == F2
+    # Residuals of other poses are used as given: the caller owns them, the object keeps no state.
+    _, g3, _ = ne.assemble(graph.poses, e)
+    _, g4, _ = ne.assemble(graph.poses)
+    assert not np.allclose(g3, g4)
+    with pytest.raises(ValueError, match="residuals must have shape"):
+        ne.assemble(x, e[:-1])
 
 
 @needs_data
