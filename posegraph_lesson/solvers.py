@@ -146,10 +146,9 @@ def _edge_cost(ne: NormalEquations, x: Array, F: float) -> float:
     return F if not ne.priors else cost(ne.graph, x, error=ne.error)
 
 
-def _solve(solver: linalg.LinearSolver, U, g: Array, what: str) -> Array:
-    """The step ``dx`` solving ``H dx = -g``, H given as its upper triangle ``U``."""
+def _solve(solver: linalg.LinearSolver, H, g: Array, what: str, upper: bool = False) -> Array:
     try:
-        solver.factor(U, upper=True)
+        solver.factor(H, upper=upper)
         dx = -solver.solve(g)
     except linalg.SingularSystemError as exc:
         raise ValueError(f"{what} is singular ({exc}); check the gauge fix and that every pose has an edge") from None
@@ -246,17 +245,19 @@ def gauss_newton(
     """
     t0 = time.perf_counter()
     x, fixed, ne, solver = _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, True)
-    H, g, F = ne.assemble(x, upper=True)
+    upper = bool(getattr(solver, "prefers_upper", False))
+    assemble = ne.assemble_upper if upper else ne.assemble
+    H, g, F = assemble(x)
     F0 = _edge_cost(ne, x, F)
     history: list[IterationRecord] = []
     reason = "max_iterations"
     last_decrease = np.inf  # relative decrease of the previous well-modelled step
     for k in range(max_iterations):
-        dx = _solve(solver, H, g, "H")
+        dx = _solve(solver, H, g, "H", upper)
         step = float(np.linalg.norm(dx))
         _log(verbose, k, F, step, None)
         x = apply_increment(x, dx, fixed)
-        H_new, g_new, F_new = ne.assemble(x, upper=True)
+        H_new, g_new, F_new = assemble(x)
         # Model decrease F - L(dx) = -(2 g^T dx + dx^T H dx) = -g^T dx, since H dx = -g.
         predicted = -float(g @ dx)
         rho = (F - F_new) / predicted if predicted > 0 else np.nan
@@ -352,8 +353,10 @@ def levenberg_marquardt(
         graph, poses, init, gauge, anchor, prior_info, error, linear_solver, gauge != "none"
     )
     damping_diagonal(np.zeros(0), damping)  # reject an unknown damping before any work
-    dslots = ne.diagonal_slots
-    H, g, F = ne.assemble(x, upper=True)
+    upper = bool(getattr(solver, "prefers_upper", False))
+    assemble = ne.assemble_upper if upper else ne.assemble
+    dslots = ne.upper_diagonal_slots if upper else ne.diagonal_slots
+    H, g, F = assemble(x)
     F_x = F  # F at x, priors included
     F0 = _edge_cost(ne, x, F)
     lam = float(lambda_init)
@@ -375,7 +378,7 @@ def levenberg_marquardt(
             data[dslots] += lam * d
             lam_k, A = lam, type(H)((data, H.indices, H.indptr), shape=H.shape)
         try:
-            dx = _solve(solver, A, g, "H + lambda D")
+            dx = _solve(solver, A, g, "H + lambda D", upper)
         except ValueError:
             if not gn_trial:
                 raise
@@ -384,8 +387,7 @@ def levenberg_marquardt(
         step = float(np.linalg.norm(dx))
         _log(verbose, k, F, step, lam_k)
         x_new = apply_increment(x, dx, fixed)
-        e_new = ne.residuals(x_new)
-        F_new = ne.cost(x_new, e_new)
+        F_new = ne.cost(x_new)
         # F - L(dx) = -(2 g^T dx + dx^T H dx) = -g^T dx + lambda dx^T D dx, since (H + lambda D) dx = -g.
         predicted = -float(g @ dx) + (lam_k * float(dx @ (d * dx)) if lam_k else 0.0)
         rho = (F - F_new) / predicted if predicted > 0 else -np.inf
@@ -405,7 +407,7 @@ def levenberg_marquardt(
                 reason = "rate"
                 break
             last_decrease = decrease
-            H, g, F = ne.assemble(x, e_new, upper=True)
+            H, g, F = assemble(x)
             if gn_trial:
                 gn_backoff = 0  # GN works here: try it again after the next step too
             else:
