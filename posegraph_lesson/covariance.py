@@ -16,7 +16,7 @@ Conventions
 
       d(global) = M(theta) d(xi),   M(theta) = [[R(theta), 0], [0, 1]]      (exact to first order)
 
-  (:func:`retract_jacobian`). The two retractions differ only at second order, which a covariance
+  (:func:`posegraph_lesson.se2.retract_jacobian`). The two retractions differ only at second order, which a covariance
   (a first-order object) does not see. Hence ``Cov_pose = M^T Cov_global M``: the x, y block rotated
   by ``R(theta)^T``, theta untouched (:func:`to_pose_frame`).
 * An anchored pose is known exactly: its covariance is zero, and every other covariance is relative
@@ -36,21 +36,16 @@ from . import linalg, se2
 from .gauge import gauge_directions, gauge_fix
 from .graph import PoseGraph
 from .linearize import NormalEquations
+from .problem import Problem
+from .solvers import SolverResult, gauss_newton
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+#: What the covariance functions take: a solver's result, a Problem (with the poses), or a graph (with keywords).
+Source = SolverResult | Problem | PoseGraph
 
 #: Right-hand sides per batched solve (3 per pose): bounds the dense workspace to n x BATCH floats.
 BATCH = 768
-
-
-def _as_poses(graph: PoseGraph, poses: ArrayLike | None) -> Array:
-    x = graph.poses if poses is None else np.asarray(poses, dtype=float)
-    if x.shape != (graph.n_poses, 3):
-        raise ValueError(f"poses must have shape {(graph.n_poses, 3)}, got {x.shape}")
-    if not np.all(np.isfinite(x)):
-        raise ValueError("poses contain NaN or inf")
-    return x
 
 
 def _rows(graph: PoseGraph, poses_wanted: int | Sequence[int] | ArrayLike | None) -> IntArray:
@@ -66,30 +61,83 @@ def _rows(graph: PoseGraph, poses_wanted: int | Sequence[int] | ArrayLike | None
     return rows
 
 
+def problem_at(source: Source, poses: ArrayLike | None = None, **options) -> tuple[Problem, Array]:
+    """The problem whose posterior is wanted and the poses to linearize at.
+
+    Parameters
+    ----------
+    source : SolverResult, Problem or PoseGraph
+        A result carries its problem and its optimum (``result.poses``, unless ``poses`` is given). A
+        Problem needs ``poses``. A graph takes the solvers' keywords ``gauge, anchor, prior_info,
+        error`` (their defaults when None) and ``poses`` (default ``graph.poses``).
+    poses : array_like, shape (N, 3), optional
+    **options
+        ``gauge``, ``anchor``, ``prior_info``, ``error``: only with a graph; a result or a Problem
+        already holds them (change them with ``problem.with_options(...)``).
+
+    Returns
+    -------
+    problem : Problem
+    poses : ndarray, shape (N, 3)
+    """
+    given = {k: v for k, v in options.items() if v is not None}
+    if isinstance(source, PoseGraph):
+        x = source.checked_poses(poses)
+        return Problem.build(source, poses=x, **given), x
+    problem = source if isinstance(source, Problem) else getattr(source, "problem", None)
+    if not isinstance(problem, Problem):
+        raise TypeError(f"expected a SolverResult, a Problem or a PoseGraph, got {type(source).__name__}")
+    if given:
+        raise ValueError(
+            f"{', '.join(sorted(given))}: the options come from the {type(source).__name__}'s problem; "
+            "pass a problem.with_options(...) instead of repeating them"
+        )
+    if poses is None:
+        if source is problem:
+            raise ValueError("with a Problem, give the poses to linearize at (normally the optimum)")
+        poses = source.poses
+    return problem, problem.graph.checked_poses(poses)
+
+
+def _normal_equations(problem: Problem, x: Array) -> NormalEquations:
+    if problem.gauge == "none":
+        raise ValueError(
+            "gauge='none' leaves H singular (a 3-dimensional null space per connected piece): the "
+            "covariances are infinite along the global x, y, yaw directions; use 'anchor' or 'prior'"
+        )
+    fixed, priors = gauge_fix(problem, x, require=True)
+    return NormalEquations(problem.graph, fixed, priors, problem.error)
+
+
 def posterior_information(
-    graph: PoseGraph,
+    source: Source,
     poses: ArrayLike | None = None,
     *,
-    gauge: str = "anchor",
+    gauge: str | None = None,
     anchor: int | Sequence[int] | None = None,
     prior_info: ArrayLike | None = None,
-    error: str = "lesson",
+    error: str | None = None,
 ) -> tuple[sp.csc_matrix, IntArray]:
     """The information matrix H of the (Laplace-approximated) posterior at ``poses``.
 
     Parameters
     ----------
-    graph : PoseGraph
+    source : SolverResult, Problem or PoseGraph
+        What was solved (see :func:`problem_at`): ``posterior_information(result)`` uses the
+        result's error model and gauge at its optimum.
     poses : array_like, shape (N, 3), optional
-        Linearization point, normally the optimum (default ``graph.poses``).
-    gauge : {"anchor", "prior"}
-        How the global frame is fixed (:func:`posegraph_lesson.gauge.gauge_fix`); ``"none"`` is refused
-        (H is singular: the covariance of an unanchored map is infinite along the gauge directions).
+        Linearization point, normally the optimum (a result's own poses by default).
+    gauge : {"anchor", "prior"}, optional
+        With a graph only (default "anchor"). How the global frame is fixed
+        (:func:`posegraph_lesson.gauge.gauge_fix`); ``"none"`` is refused (H is singular: the
+        covariance of an unanchored map is infinite along the gauge directions).
     anchor : int or sequence of int, optional
-        Anchored / prior poses (default the file's FIX poses, else pose 0).
+        With a graph only. Anchored / prior poses (default the file's FIX poses, else pose 0).
     prior_info : array_like (3, 3), optional
-        Information of the prior for ``gauge="prior"`` (default identity), in global coordinates.
-    error : {"lesson", "logmap"}
+        With a graph only. Information of the prior for ``gauge="prior"`` (default identity), in
+        global coordinates.
+    error : {"lesson", "logmap"}, optional
+        With a graph only (default "lesson").
 
     Returns
     -------
@@ -98,14 +146,8 @@ def posterior_information(
     index : ndarray of int, shape (N,)
         First state-vector index of each pose, -1 for anchored poses.
     """
-    x = _as_poses(graph, poses)
-    if gauge == "none":
-        raise ValueError(
-            "gauge='none' leaves H singular (a 3-dimensional null space per connected piece): the "
-            "covariances are infinite along the global x, y, yaw directions; use 'anchor' or 'prior'"
-        )
-    fixed, priors = gauge_fix(graph, x, gauge, anchor, prior_info, require=True)
-    ne = NormalEquations(graph, fixed, priors, error)
+    problem, x = problem_at(source, poses, gauge=gauge, anchor=anchor, prior_info=prior_info, error=error)
+    ne = _normal_equations(problem, x)
     H, _, _ = ne.assemble(x)
     return H, ne.var
 
@@ -122,15 +164,15 @@ def _solve_many(solver: linalg.LinearSolver, B: Array) -> Array:
 
 
 def marginal_covariances(
-    graph: PoseGraph,
+    source: Source,
     poses: ArrayLike | None = None,
     *,
     poses_wanted: int | Sequence[int] | ArrayLike | None = None,
-    gauge: str = "anchor",
+    gauge: str | None = None,
     anchor: int | Sequence[int] | None = None,
     prior_info: ArrayLike | None = None,
-    error: str = "lesson",
-    linear_solver: str = "splu",
+    error: str | None = None,
+    linear_solver: str = "auto",
 ) -> Array:
     """The 3x3 marginal covariance blocks of ``H^-1`` for some poses, without forming ``H^-1``.
 
@@ -138,17 +180,22 @@ def marginal_covariances(
     batches of :data:`BATCH` right-hand sides, and the pose's diagonal block of X is kept. The cost is
     one factorization plus ``3 K`` triangular solves for ``K`` poses; memory stays ``O(n * BATCH)``.
 
+    ``marginal_covariances(result)`` takes the error model and gauge of the run that produced
+    ``result``; with a graph, the keywords say them (as for the solvers).
+
     Parameters
     ----------
-    graph : PoseGraph
+    source : SolverResult, Problem or PoseGraph
+        See :func:`problem_at`.
     poses : array_like, shape (N, 3), optional
-        The optimum (default ``graph.poses``). The covariance is the Laplace approximation there.
+        The optimum (default: the result's poses, or ``graph.poses``). The covariance is the Laplace
+        approximation there.
     poses_wanted : int or sequence of int, optional
         Pose rows to return (default all, in row order).
     gauge, anchor, prior_info, error
-        As for :func:`posterior_information`.
+        With a graph only, as for :func:`posterior_information`.
     linear_solver : str
-        A name for :func:`posegraph_lesson.linalg.make_solver`.
+        A name for :func:`posegraph_lesson.linalg.make_solver` (default the fastest installed).
 
     Returns
     -------
@@ -160,15 +207,18 @@ def marginal_covariances(
     ValueError
         Bad shapes or rows, ``gauge="none"``, a disconnected piece without an anchor, or a singular H.
     """
-    rows = _rows(graph, poses_wanted)
-    H, index = posterior_information(graph, poses, gauge=gauge, anchor=anchor, prior_info=prior_info, error=error)
+    problem, x = problem_at(source, poses, gauge=gauge, anchor=anchor, prior_info=prior_info, error=error)
+    rows = _rows(problem.graph, poses_wanted)
+    ne = _normal_equations(problem, x)
+    index = ne.var
     out = np.zeros((len(rows), 3, 3))
     free = np.flatnonzero(index[rows] >= 0)
     if free.size == 0:
         return out
+    U, _, _ = ne.assemble(x, upper=True)
     solver = linalg.make_solver(linear_solver)
     try:
-        solver.factor(H)
+        solver.factor(U, upper=True)
     except linalg.SingularSystemError as exc:
         raise ValueError(f"H is singular ({exc}); is every pose connected to an anchored one?") from None
     per = max(1, BATCH // 3)
@@ -176,9 +226,9 @@ def marginal_covariances(
     for start in range(0, free.size, per):
         chunk = free[start : start + per]
         cols = index[rows[chunk]]  # first state index of each pose in this batch
-        B = np.zeros((H.shape[0], 3 * chunk.size))
+        B = np.zeros((ne.n, 3 * chunk.size))
         B[(cols[:, None] + a3).ravel(), np.arange(3 * chunk.size)] = 1.0
-        X = _solve_many(solver, B).reshape(H.shape[0], chunk.size, 3)
+        X = _solve_many(solver, B).reshape(ne.n, chunk.size, 3)
         # block t: rows cols[t] .. cols[t]+2 of the 3 columns of pose t
         out[chunk] = X[cols[:, None] + a3, np.arange(chunk.size)[:, None], :]
     if not np.all(np.isfinite(out)):
@@ -186,25 +236,8 @@ def marginal_covariances(
     return 0.5 * (out + np.swapaxes(out, 1, 2))
 
 
-def retract_jacobian(theta: ArrayLike) -> Array:
-    """``M(theta) = d(global [x, y, theta]) / d(xi)`` at ``xi = 0`` for a right perturbation.
-
-    ``x * Retract(xi)`` with ``Retract = Exp`` (GTSAM 4.3) or the ``(x, y, theta)`` chart (g2o): both have
-    the derivative ``[[R(theta), 0], [0, 1]]`` at ``xi = 0`` (``dExp(0) = I``).
-
-    Parameters
-    ----------
-    theta : array_like, shape (...)
-
-    Returns
-    -------
-    ndarray, shape (..., 3, 3)
-    """
-    th = np.asarray(theta, dtype=float)
-    M = np.zeros(th.shape + (3, 3))
-    M[..., :2, :2] = se2.rot(th)
-    M[..., 2, 2] = 1.0
-    return M
+#: The derivative of the right perturbation at zero; lives in :mod:`posegraph_lesson.se2` (alias kept).
+retract_jacobian = se2.retract_jacobian
 
 
 def to_pose_frame(cov: ArrayLike, theta: ArrayLike) -> Array:
@@ -224,7 +257,7 @@ def to_pose_frame(cov: ArrayLike, theta: ArrayLike) -> Array:
     ndarray, shape (..., 3, 3)
     """
     C = np.asarray(cov, dtype=float)
-    M = retract_jacobian(theta)
+    M = se2.retract_jacobian(theta)
     if C.shape[-2:] != (3, 3) or M.shape[:-2] != C.shape[:-2]:
         raise ValueError(f"cov must have shape (..., 3, 3) matching theta {np.shape(theta)}, got {C.shape}")
     return np.swapaxes(M, -1, -2) @ C @ M
@@ -233,7 +266,7 @@ def to_pose_frame(cov: ArrayLike, theta: ArrayLike) -> Array:
 def to_global_frame(cov: ArrayLike, theta: ArrayLike) -> Array:
     """The inverse of :func:`to_pose_frame`: ``M C M^T``, shapes as there."""
     C = np.asarray(cov, dtype=float)
-    M = retract_jacobian(theta)
+    M = se2.retract_jacobian(theta)
     if C.shape[-2:] != (3, 3) or M.shape[:-2] != C.shape[:-2]:
         raise ValueError(f"cov must have shape (..., 3, 3) matching theta {np.shape(theta)}, got {C.shape}")
     return M @ C @ np.swapaxes(M, -1, -2)
@@ -279,28 +312,8 @@ def anchor_to_prior(cov_anchor: ArrayLike, poses: ArrayLike, anchor: int, prior_
 
 
 def without_edges(graph: PoseGraph, edges: int | Sequence[int] | ArrayLike) -> PoseGraph:
-    """A copy of ``graph`` with some edges removed (e.g. the loop closure, to see what it buys).
-
-    Parameters
-    ----------
-    edges : int, sequence of int or boolean mask (M,)
-        Edges to drop.
-    """
-    keep = np.ones(graph.n_edges, dtype=bool)
-    e = np.asarray(edges)
-    if e.dtype == bool:
-        if e.shape != (graph.n_edges,):
-            raise ValueError(f"edge mask must have shape ({graph.n_edges},), got {e.shape}")
-        keep &= ~e
-    else:
-        e = np.atleast_1d(e).astype(np.int64)
-        if e.size and (e.min() < -graph.n_edges or e.max() >= graph.n_edges):
-            raise ValueError(f"edges {e.tolist()[:5]} are outside the {graph.n_edges} edges")
-        keep[e] = False
-    return PoseGraph(
-        graph.poses.copy(), graph.i[keep], graph.j[keep], graph.z[keep], graph.info[keep],
-        graph.vertex_ids.copy(), graph.fixed.copy(), graph.name,
-    )
+    """Alias of :meth:`PoseGraph.without_edges <posegraph_lesson.graph.PoseGraph.without_edges>`."""
+    return graph.without_edges(edges)
 
 
 def sample_covariance(samples: ArrayLike) -> Array:
@@ -348,8 +361,6 @@ def monte_carlo_estimates(
     ValueError
         When a sample's solve does not converge (the statistics would be wrong).
     """
-    from .solvers import gauss_newton  # solvers imports gauge and linearize; avoid a cycle at import
-
     out = []
     for s in seeds:
         g = make_graph(int(s))

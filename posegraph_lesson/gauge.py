@@ -16,6 +16,8 @@ from scipy.sparse.csgraph import connected_components
 
 from .graph import PoseGraph
 from .linearize import Prior
+from .problem import Problem, default_anchors
+from .se2 import compose
 
 Array = NDArray[np.float64]
 
@@ -29,26 +31,34 @@ def connected_pieces(graph: PoseGraph) -> tuple[int, NDArray[np.int64]]:
 
 
 def gauge_fix(
-    graph: PoseGraph,
-    poses: ArrayLike,
-    gauge: str = "anchor",
+    graph: PoseGraph | Problem,
+    poses: ArrayLike | None = None,
+    gauge: str | None = None,
     anchor: int | Sequence[int] | None = None,
     prior_info: ArrayLike | None = None,
     require: bool = True,
 ) -> tuple[NDArray[np.int64], list[Prior]]:
     """The anchored poses and priors that fix the global frame.
 
+    ``gauge_fix(problem)`` takes everything from a :class:`~posegraph_lesson.problem.Problem`
+    (priors centred on ``poses``, default the problem's initial guess); the keyword form
+    ``gauge_fix(graph, poses, gauge, anchor, prior_info)`` says it all explicitly.
+
     Parameters
     ----------
-    graph : PoseGraph
-    poses : array_like, shape (N, 3)
-        The initial guess (a prior is centred on it).
-    gauge : {"anchor", "prior", "none"}
-        ``"anchor"`` holds poses fixed (left out of the state vector); ``"prior"`` adds a Gaussian
-        prior with information ``prior_info`` (default the identity) on each of those poses;
-        ``"none"`` fixes nothing (H is then singular; only LM's damping makes it solvable).
+    graph : PoseGraph or Problem
+    poses : array_like, shape (N, 3), optional
+        Where a prior is centred (the initial guess; default ``graph.poses`` or ``problem.initial``).
+    gauge : {"anchor", "prior", "none"}, optional
+        With a graph (default "anchor"). ``"anchor"`` holds poses fixed (left out of the state vector);
+        ``"prior"`` adds a Gaussian prior with information ``prior_info`` (default the identity) on
+        each of those poses; ``"none"`` fixes nothing (H is then singular; only LM's damping makes it
+        solvable).
     anchor : int or sequence of int, optional
-        Row indices to anchor. Default: the file's ``FIX`` poses, else pose 0.
+        With a graph: row indices to anchor. Default :func:`~posegraph_lesson.problem.default_anchors`
+        (the file's ``FIX`` poses, else pose 0).
+    prior_info : array_like (3, 3), optional
+        With a graph: the prior's information.
     require : bool
         Raise when some connected piece of the graph is left without an anchor or prior.
 
@@ -61,26 +71,30 @@ def gauge_fix(
     Raises
     ------
     ValueError
-        With ``require``, when the system would be singular, saying why.
+        With ``require``, when the system would be singular, saying why; options given with a Problem.
     """
-    x = np.asarray(poses, dtype=float)
-    if anchor is None:
-        anchors = graph.fixed if len(graph.fixed) else np.array([0])
-    else:
-        anchors = np.atleast_1d(np.asarray(anchor, dtype=np.int64))
-    if anchors.size and (anchors.min() < 0 or anchors.max() >= graph.n_poses):
-        raise ValueError(f"anchor {anchors.tolist()} is outside the {graph.n_poses} poses")
+    if isinstance(graph, Problem):
+        if gauge is not None or anchor is not None or prior_info is not None:
+            raise ValueError("gauge_fix(problem): the gauge, anchor and prior_info come from the problem")
+        problem = graph
+        x = problem.graph.checked_poses(problem.initial if poses is None else poses)
+        return _gauge_fix(problem.graph, x, problem.gauge, problem.anchors, problem.prior_info, require)
+    x = graph.checked_poses(poses)
+    return _gauge_fix(graph, x, gauge or "anchor", default_anchors(graph, anchor), prior_info, require)
+
+
+def _gauge_fix(graph: PoseGraph, x: Array, gauge: str, anchors: NDArray[np.int64], prior_info: ArrayLike | None,
+               require: bool) -> tuple[NDArray[np.int64], list[Prior]]:
     if gauge == "anchor" and len(np.unique(anchors)) >= graph.n_poses:
         raise ValueError(f"all {graph.n_poses} poses are anchored: nothing is left to optimize")
     if gauge == "none":
-        fixed, priors = np.zeros(0, np.int64), []
         if require:
             raise ValueError(
                 "no gauge fix: relative measurements leave a global x, y and yaw free, so H has a "
                 "3-dimensional null space (per connected piece) and H dx = -g has no unique solution; "
                 "anchor a pose (gauge='anchor') or add a prior (gauge='prior')"
             )
-        return fixed, priors
+        return np.zeros(0, np.int64), []
     if gauge == "anchor":
         fixed, priors = np.unique(anchors), []
     elif gauge == "prior":
@@ -89,18 +103,23 @@ def gauge_fix(
     else:
         raise ValueError(f"unknown gauge {gauge!r}; use 'anchor', 'prior' or 'none'")
     if require:
-        k, labels = connected_pieces(graph)
-        held = set(labels[anchors].tolist())
-        loose = [p for p in range(k) if p not in held]
-        if loose:
-            first = [int(np.flatnonzero(labels == p)[0]) for p in loose[:5]]
-            raise ValueError(
-                f"H is singular: the graph falls into {k} disconnected pieces and {len(loose)} of them "
-                f"have no anchor or prior (each leaves a 3-dimensional null space); pieces without one "
-                f"start at pose rows {first}{' ...' if len(loose) > 5 else ''}. Join them with edges or "
-                f"anchor one pose in each (anchor=[...])"
-            )
+        _check_every_piece_held(graph, anchors)
     return fixed, priors
+
+
+def _check_every_piece_held(graph: PoseGraph, anchors: NDArray[np.int64]) -> None:
+    """A ValueError naming the connected pieces of the graph that no anchor or prior holds."""
+    k, labels = connected_pieces(graph)
+    held = set(labels[anchors].tolist())
+    loose = [p for p in range(k) if p not in held]
+    if loose:
+        first = [int(np.flatnonzero(labels == p)[0]) for p in loose[:5]]
+        raise ValueError(
+            f"H is singular: the graph falls into {k} disconnected pieces and {len(loose)} of them "
+            f"have no anchor or prior (each leaves a 3-dimensional null space); pieces without one "
+            f"start at pose rows {first}{' ...' if len(loose) > 5 else ''}. Join them with edges or "
+            f"anchor one pose in each (anchor=[...])"
+        )
 
 
 def _prior_information(prior_info: ArrayLike) -> Array:
@@ -157,8 +176,6 @@ def null_space(H: sp.spmatrix | ArrayLike, tol: float = 1e-8) -> tuple[Array, Ar
 
 def apply_global_transform(poses: ArrayLike, transform: ArrayLike) -> Array:
     """Left-multiply every pose by one SE(2) transform ``[tx, ty, phi]``: ``T (+) x_k`` for all k."""
-    from .se2 import compose
-
     x = _pose_rows(poses)
     T = np.asarray(transform, dtype=float)
     if T.shape != (3,):

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 IntArray = NDArray[np.int64]
 Array = NDArray[np.float64]
@@ -114,12 +115,55 @@ class PoseGraph:
             raise KeyError(f"no vertex with id {vertex_id}")
         return int(hits[0])
 
-    def with_poses(self, poses: Array) -> PoseGraph:
+    def checked_poses(self, poses: ArrayLike | None = None) -> Array:
+        """An estimate of this graph's poses as a float array (N, 3); ``graph.poses`` when None.
+
+        The one check of a pose array given with a graph (solvers, covariances, writers, peers).
+
+        Raises
+        ------
+        ValueError
+            When the shape is not (N, 3) or an entry is NaN or inf.
+        """
+        x = self.poses if poses is None else np.asarray(poses, dtype=float)
+        if x.shape != self.poses.shape:
+            raise ValueError(f"poses must have shape {self.poses.shape}, got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"poses contain NaN or inf (pose row {int(np.argwhere(~np.isfinite(x))[0, 0])})")
+        return x
+
+    def with_poses(self, poses: ArrayLike) -> PoseGraph:
         """A copy of the graph whose estimate is ``poses`` (N, 3); edges shared, not copied."""
-        p = np.array(poses, dtype=float)
-        if p.shape != self.poses.shape:
-            raise ValueError(f"poses must have shape {self.poses.shape}, got {p.shape}")
-        return replace(self, poses=p)
+        return replace(self, poses=np.array(self.checked_poses(poses)))
+
+    @property
+    def is_loop_closure(self) -> NDArray[np.bool_]:
+        """Boolean mask (M,) of the edges that are not odometry (odometry joins consecutive rows, i -> i+1)."""
+        return np.abs(self.j - self.i) != 1
+
+    def without_edges(self, edges: int | Sequence[int] | ArrayLike) -> PoseGraph:
+        """A copy with some edges removed (e.g. a loop closure, to see what it buys).
+
+        Parameters
+        ----------
+        edges : int, sequence of int or boolean mask (M,)
+            Edges to drop (negative indices count from the end).
+        """
+        keep = np.ones(self.n_edges, dtype=bool)
+        e = np.asarray(edges)
+        if e.dtype == bool:
+            if e.shape != (self.n_edges,):
+                raise ValueError(f"edge mask must have shape ({self.n_edges},), got {e.shape}")
+            keep &= ~e
+        else:
+            e = np.atleast_1d(e).astype(np.int64)
+            if e.size and (e.min() < -self.n_edges or e.max() >= self.n_edges):
+                raise ValueError(f"edges {e.tolist()[:5]} are outside the {self.n_edges} edges")
+            keep[e] = False
+        return PoseGraph(
+            self.poses.copy(), self.i[keep], self.j[keep], self.z[keep], self.info[keep],
+            self.vertex_ids.copy(), self.fixed.copy(), self.name,
+        )
 
     def copy(self) -> PoseGraph:
         """A deep copy."""

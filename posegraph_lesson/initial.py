@@ -258,9 +258,7 @@ def spanning_tree(graph: PoseGraph, *, tree: str = "bfs", root: int | None = Non
 
 def _wrap_in_range(a: Array) -> Array:
     """Headings wrapped to (-pi, pi], those already inside left bit-for-bit (so a root keeps its pose)."""
-    from .io import _wrap_out_of_range  # the reader's rule, in one place (io imports this module)
-
-    return _wrap_out_of_range(a)
+    return se2.wrap(a)
 
 
 def _wrap_scalar(a: float) -> float:

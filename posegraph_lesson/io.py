@@ -171,20 +171,6 @@ def _slow_fields(toks: list[str], tag: str) -> tuple[list[int], list[float]]:
     return ids, vals
 
 
-def _wrap_out_of_range(a: Array) -> Array:
-    """Wrap angles to (-pi, pi], leaving those already inside bit-for-bit unchanged.
-
-    (``se2.wrap`` is not exactly idempotent in floating point; keeping in-range values as read
-    makes a write/read round trip exact.)
-    """
-    a = np.array(a, dtype=float)
-    out = (a > np.pi) | (a <= -np.pi)
-    if out.any():
-        a[out] = se2.wrap(a[out])
-        a[a <= -np.pi] = np.pi  # rounding can land exactly on -pi, which belongs to +pi
-    return a
-
-
 # --------------------------------------------------------------------------------------------
 # Reading graphs
 # --------------------------------------------------------------------------------------------
@@ -324,7 +310,7 @@ def read_graph(path: PathLike, *, skip_unknown: bool = False) -> PoseGraph:
     ei = np.array(e_i, dtype=np.int64)
     ej = np.array(e_j, dtype=np.int64)
     z = np.array(e_z, dtype=float).reshape(-1, 3)
-    z[:, 2] = _wrap_out_of_range(z[:, 2])
+    z[:, 2] = se2.wrap(z[:, 2])
     info = _info_matrices(np.array(e_info, dtype=float).reshape(-1, 6))
     _check_positive_definite(info, e_line, path)
 
@@ -333,7 +319,7 @@ def read_graph(path: PathLike, *, skip_unknown: bool = False) -> PoseGraph:
         order = np.argsort(ids, kind="stable")
         vertex_ids = ids[order]
         poses = np.array(v_vals, dtype=float).reshape(-1, 3)[order]
-        poses[:, 2] = _wrap_out_of_range(poses[:, 2])
+        poses[:, 2] = se2.wrap(poses[:, 2])
         ri = _rows_of(vertex_ids, ei, e_line, path, "edge refers to vertex {}, which no VERTEX line declares")
         rj = _rows_of(vertex_ids, ej, e_line, path, "edge refers to vertex {}, which no VERTEX line declares")
         fix_problem = "FIX of vertex {}, which the file never declares"
@@ -462,11 +448,7 @@ def write_g2o(graph: PoseGraph, path: PathLike, poses: Array | None = None) -> P
     others). Only the upper triangle of each information matrix is written, in g2o order
     ``I11 I12 I13 I22 I23 I33``; FIX lines follow the vertices.
     """
-    p = graph.poses if poses is None else np.asarray(poses, dtype=float)
-    if p.shape != (graph.n_poses, 3):
-        raise ValueError(f"poses must have shape {(graph.n_poses, 3)}, got {p.shape}")
-    if not np.isfinite(p).all():
-        raise ValueError("poses contain NaN or inf; a g2o file cannot hold them")
+    p = graph.checked_poses(poses)  # a g2o file cannot hold NaN or inf
     ids = graph.vertex_ids.tolist()
     out = [f"VERTEX_SE2 {v} {x!r} {y!r} {t!r}" for v, (x, y, t) in zip(ids, p.tolist(), strict=True)]
     out += [f"FIX {ids[r]}" for r in graph.fixed.tolist()]
@@ -516,5 +498,5 @@ def read_poses(path: PathLike) -> Array:
     if not vals:
         raise GraphFileError(path, None, "no poses (the file has no data lines)")
     poses = np.array(vals, dtype=float).reshape(-1, 3)
-    poses[:, 2] = _wrap_out_of_range(poses[:, 2])
+    poses[:, 2] = se2.wrap(poses[:, 2])
     return poses

@@ -37,6 +37,7 @@ import warnings
 from typing import Protocol
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
@@ -53,7 +54,9 @@ class LinearSolver(Protocol):
 
     def factor(self, H: sp.spmatrix, upper: bool = False) -> None: ...
 
-    def solve(self, b: Array) -> Array: ...
+    def solve(self, b: Array) -> Array:
+        """``H^-1 b`` for b of shape (n,) or (n, k) (several right-hand sides, one factorization)."""
+        ...
 
 
 def symmetric_from_upper(U: sp.spmatrix) -> sp.csc_matrix:
@@ -124,8 +127,6 @@ class DenseCholeskySolver:
     name = "dense"
 
     def factor(self, H: sp.spmatrix, upper: bool = False) -> None:
-        import scipy.linalg as sla
-
         _check_square(H)
         Hd = H.toarray() if sp.issparse(H) else np.asarray(H, dtype=float)
         try:
@@ -135,8 +136,6 @@ class DenseCholeskySolver:
             raise SingularSystemError(f"dense Cholesky failed: {exc}") from None
 
     def solve(self, b: Array) -> Array:
-        import scipy.linalg as sla
-
         return sla.cho_solve(self._c, np.asarray(b, dtype=float))
 
 
@@ -281,7 +280,7 @@ class _ReusedAnalysisSolver:
 
     def _residual_ok(self, x: Array, b: Array) -> bool:
         U = self._U
-        Hx = U @ x + U.T @ x - U.diagonal() * x
+        Hx = U @ x + U.T @ x - (U.diagonal() * x.T).T  # x: (n,) or (n, k)
         bound = self.residual_tol * (self._scale * np.abs(x).max(initial=0.0) + np.abs(b).max(initial=0.0))
         return bool(np.all(np.isfinite(x)) and np.abs(Hx - b).max(initial=0.0) <= bound)
 
@@ -382,9 +381,9 @@ class CholmodSolver(_ReusedAnalysisSolver):
         self._numeric()
 
     def _solve(self, b: Array) -> Array:
-        B = self._cvxopt.matrix(b)
+        B = self._cvxopt.matrix(b)  # (n,) -> an n x 1 matrix; (n, k) -> n x k
         self._cvxopt.cholmod.solve(self._F, B)
-        return np.array(B, dtype=float).ravel()
+        return np.array(B, dtype=float).reshape(b.shape)
 
     def factor_nnz(self) -> int:
         """Nonzeros of the strictly lower part of the factor L (the fill)."""
@@ -422,7 +421,9 @@ class QDLDLSolver(_ReusedAnalysisSolver):
         self._solver.update(U, upper=True)
 
     def _solve(self, b: Array) -> Array:
-        return self._solver.solve(b)
+        if b.ndim == 1:
+            return self._solver.solve(b)
+        return np.column_stack([self._solver.solve(np.ascontiguousarray(c)) for c in b.T]).reshape(b.shape)
 
     def factor_nnz(self) -> int:
         """Nonzeros of the strictly lower factor L (the fill; D is the diagonal)."""

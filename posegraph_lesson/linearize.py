@@ -306,8 +306,9 @@ class NormalEquations:
         First state index of each pose, -1 if anchored (:func:`variable_index`).
     upper_pattern : csc_matrix, shape (n, n)
         The pattern of the upper triangle with the diagonal (values are ones).
-    diagonal_slots : ndarray of int, shape (n,)
-        Positions of H's diagonal in the data of the upper triangle.
+    upper_diagonal_slots : ndarray of int, shape (n,)
+        Positions of H's diagonal in the data of the upper triangle (``assemble(..., upper=True)``);
+        :attr:`diagonal_slots` are those in the full H's data.
     """
 
     def __init__(
@@ -330,7 +331,7 @@ class NormalEquations:
         self._upper = _upper_pattern(block_row, block_col, n // 3)
         self._nnz = nnz = int(self._upper.indptr[-1])
         self.upper_pattern = sp.csc_matrix((np.ones(nnz), self._upper.indices, self._upper.indptr), shape=(n, n))
-        self.diagonal_slots = self._upper.indptr[1:].astype(np.int64) - 1  # the last entry of each column
+        self.upper_diagonal_slots = self._upper.indptr[1:].astype(np.int64) - 1  # the last entry of each column
         self._prior_rows = [int(self.var[pr.pose]) for pr in self.priors]
         prior_slots = [self._upper.diagonal_block_slots[rank[pr.pose]].reshape(-1)
                        for pr in self.priors if rank[pr.pose] >= 0]
@@ -339,10 +340,12 @@ class NormalEquations:
         ends = np.stack([self.var[graph.i], self.var[graph.j]], axis=1)[:, :, None]
         self._g_rows = np.where(ends >= 0, ends + np.arange(3), n).reshape(-1)
 
-    @property
-    def upper_diagonal_slots(self) -> NDArray[np.int64]:
-        """Alias of :attr:`diagonal_slots` (the diagonal's positions in the upper triangle's data)."""
-        return self.diagonal_slots
+    @functools.cached_property
+    def diagonal_slots(self) -> NDArray[np.int64]:
+        """Positions of H's diagonal (n,) in the data of the full H (what :meth:`assemble` returns by default)."""
+        _, indices, indptr = self._full_layout
+        column = np.repeat(np.arange(self.n), np.diff(indptr))
+        return np.flatnonzero(indices == column).astype(np.int64)
 
     @functools.cached_property
     def _full_layout(self) -> tuple[NDArray[np.int64], NDArray[np.int32], NDArray[np.int32]]:

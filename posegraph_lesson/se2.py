@@ -138,6 +138,18 @@ def between_error(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> Array:
     ndarray, shape (3,) or (M, 3)
         ``[R(dtheta)^T (R(theta_i)^T (t_j - t_i) - [dx, dy]) ; wrap(theta_j - theta_i - dtheta)]``.
     """
+    e = unwrapped_between_error(xi, xj, z)
+    e[..., 2] = wrap(e[..., 2])
+    return e
+
+
+def unwrapped_between_error(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> Array:
+    """:func:`between_error` with the angle row **not** wrapped: ``theta_j - theta_i - dtheta``.
+
+    What a residual without the wrap sees: across the ``+-pi`` seam of the stored headings its angle
+    row jumps by ``2 pi`` although the poses did not move (the pitfall the lesson's wrap avoids).
+    Shapes as for :func:`between_error`.
+    """
     pi_, pj, pz = _as_poses(xi), _as_poses(xj), _as_poses(z)
     shape = _edge_shape(pi_, pj, pz)
     # Written out entry by entry (no stacks of 2x2 rotations): the solvers call this at every
@@ -150,7 +162,7 @@ def between_error(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> Array:
     e = np.empty(shape + (3,))
     e[..., 0] = cz * ax + sz * ay  # R(dtheta)^T (u - [dx, dy])
     e[..., 1] = -sz * ax + cz * ay
-    e[..., 2] = wrap(pj[..., 2] - pi_[..., 2] - pz[..., 2])
+    e[..., 2] = pj[..., 2] - pi_[..., 2] - pz[..., 2]
     return e
 
 
@@ -185,3 +197,24 @@ def between_jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array
     A[..., 2, 2] = -1.0
     B[..., 2, 2] = 1.0
     return A, B
+
+
+def retract_jacobian(theta: ArrayLike) -> Array:
+    """``M(theta) = d(global [x, y, theta]) / d(xi)`` at ``xi = 0`` for a right perturbation ``x * Retract(xi)``.
+
+    ``Retract = Exp`` (GTSAM) and the ``(x, y, theta)`` chart (g2o) have the same derivative at
+    ``xi = 0`` (``dExp(0) = I``): ``[[R(theta), 0], [0, 1]]``.
+
+    Parameters
+    ----------
+    theta : array_like, shape (...)
+
+    Returns
+    -------
+    ndarray, shape (..., 3, 3)
+    """
+    th = np.asarray(theta, dtype=float)
+    M = np.zeros(th.shape + (3, 3))
+    M[..., :2, :2] = rot(th)
+    M[..., 2, 2] = 1.0
+    return M

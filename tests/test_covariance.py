@@ -8,6 +8,7 @@ import pytest
 from posegraph_lesson import covariance as cv
 from posegraph_lesson import linearize, se2, solvers, symbolic, synthetic
 from posegraph_lesson.graph import PoseGraph
+from posegraph_lesson.problem import Problem
 
 
 def _dense_blocks(graph, poses, *, fixed=(0,), priors=(), error="lesson"):
@@ -278,3 +279,37 @@ def test_without_edges_keeps_everything_else(arc):
     assert g.n_edges == graph.n_edges - 1 and g.n_poses == graph.n_poses
     assert not np.any((g.i == 3) & (g.j == 4))
     assert graph.n_edges == 30  # the original is untouched
+    h = graph.without_edges([3])  # the graph's own method, which the alias forwards to
+    np.testing.assert_array_equal(h.i, g.i)
+    np.testing.assert_array_equal(h.info, g.info)
+
+
+# ----------------------------------------------------------------------------- from a problem or a result
+
+
+@pytest.mark.parametrize(("error", "gauge"), [("logmap", "prior"), ("lesson", "anchor"), ("lesson", "prior")])
+def test_problem_form_equals_the_options_spelled_out(manhattan, error, gauge):
+    graph, x = manhattan
+    info = np.diag([4.0, 2.0, 9.0]) if gauge == "prior" else None
+    problem = Problem.build(graph, error=error, gauge=gauge, anchor=5, prior_info=info)
+    C = cv.marginal_covariances(problem, x)
+    ref = cv.marginal_covariances(graph, x, error=error, gauge=gauge, anchor=5, prior_info=info)
+    np.testing.assert_array_equal(C, ref)
+    H, index = cv.posterior_information(problem, x)
+    H2, index2 = cv.posterior_information(graph, x, error=error, gauge=gauge, anchor=5, prior_info=info)
+    assert (H != H2).nnz == 0 and np.array_equal(index, index2)
+    # The options matter: the defaults give another answer.
+    assert _rel(cv.marginal_covariances(graph, x), C) > 1e-3
+
+
+def test_options_are_not_repeated_with_a_problem(manhattan):
+    graph, x = manhattan
+    problem = Problem.build(graph, gauge="prior")
+    with pytest.raises(ValueError, match="come from"):
+        cv.marginal_covariances(problem, x, gauge="anchor")
+    with pytest.raises(ValueError, match="give the poses"):
+        cv.marginal_covariances(problem)
+    with pytest.raises(TypeError, match="SolverResult, a Problem or a PoseGraph"):
+        cv.marginal_covariances(x)
+    with pytest.raises(ValueError, match="gauge='none'"):
+        cv.marginal_covariances(problem.with_options(gauge="none"), x)
