@@ -198,14 +198,13 @@ class Objective:
         self.has_priors = bool(priors)
         self.equations = NormalEquations(problem.graph, self.fixed, priors, problem.error)
         self.solver = linalg.make_solver(linear_solver)
-        #: True when H is kept as its upper triangle (what the Cholesky solvers read).
-        self.upper = bool(getattr(self.solver, "prefers_upper", False))
-        self._diagonal = self.equations.upper_diagonal_slots if self.upper else self.equations.diagonal_slots
+        #: H is kept as its upper triangle with the diagonal: what every linear solver reads.
+        self.upper = True
+        self._diagonal = self.equations.upper_diagonal_slots
 
     def assemble(self, x: Array) -> tuple[sp.csc_matrix, Array, float]:
-        """H (full or upper triangle, see :attr:`upper`), g (n,) and F (priors included) at x (N, 3)."""
-        ne = self.equations
-        return ne.assemble_upper(x) if self.upper else ne.assemble(x)
+        """H (its upper triangle), g (n,) and F (priors included) at x (N, 3)."""
+        return self.equations.assemble(x, upper=True)
 
     def cost(self, x: Array) -> float:
         """F at x (N, 3), priors included, without assembling H."""

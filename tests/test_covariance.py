@@ -313,3 +313,18 @@ def test_options_are_not_repeated_with_a_problem(manhattan):
         cv.marginal_covariances(x)
     with pytest.raises(ValueError, match="gauge='none'"):
         cv.marginal_covariances(problem.with_options(gauge="none"), x)
+
+
+def test_result_carries_its_options_to_the_covariance(manhattan):
+    """``marginal_covariances(levenberg_marquardt(g, error="logmap", gauge="prior"))`` uses the run's options."""
+    graph, _ = manhattan
+    result = solvers.levenberg_marquardt(graph, error="logmap", gauge="prior")
+    C = cv.marginal_covariances(result)
+    ref = cv.marginal_covariances(graph, result.poses, error="logmap", gauge="prior")
+    np.testing.assert_array_equal(C, ref)
+    assert _rel(cv.marginal_covariances(graph, result.poses), C) > 1e-3  # the defaults would differ
+    H, _ = cv.posterior_information(result)
+    H2, _ = cv.posterior_information(graph, result.poses, error="logmap", gauge="prior")
+    assert (H != H2).nnz == 0
+    with pytest.raises(ValueError, match="come from"):
+        cv.marginal_covariances(result, error="lesson")
