@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import scipy.sparse as sp
 from matplotlib.axes import Axes
+from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from numpy.typing import ArrayLike
 
@@ -56,8 +57,8 @@ def _axes(ax: Axes | None, figsize: tuple[float, float] | None = None) -> Axes:
 
 
 def is_loop_closure(graph: PoseGraph) -> np.ndarray:
-    """Boolean mask (M,) of edges that are not between consecutive rows (odometry is i -> i+1)."""
-    return np.abs(graph.j - graph.i) != 1
+    """Alias of :attr:`PoseGraph.is_loop_closure <posegraph_lesson.graph.PoseGraph.is_loop_closure>`."""
+    return graph.is_loop_closure
 
 
 def plot_trajectory(
@@ -104,11 +105,9 @@ def plot_graph(
     x = graph.poses if poses is None else np.asarray(poses, dtype=float)
     ax = plot_trajectory(x, ax, label=label, color=color or COLORS["optimized"])
     if show_loops:
-        loops = is_loop_closure(graph)
+        loops = graph.is_loop_closure
         if loops.any():
             segs = np.stack([x[graph.i[loops], :2], x[graph.j[loops], :2]], axis=1)
-            from matplotlib.collections import LineCollection
-
             ax.add_collection(LineCollection(segs, colors=COLORS["loop"], linewidths=0.5, alpha=0.5,
                                              label=f"loop closures ({int(loops.sum())})"))
     if title:

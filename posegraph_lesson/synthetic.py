@@ -1,4 +1,4 @@
-"""Synthetic pose graphs: the lesson's arc (section 5) and a seeded M3500-like Manhattan world.
+"""Synthetic pose graphs: the lesson's arc (section 5), a seeded M3500-like Manhattan world, two laps of a circle.
 
 Every generator returns ``(graph, truth)``: a :class:`~posegraph_lesson.graph.PoseGraph` whose
 ``poses`` are the initial guess (odometry chained from the first pose, as in the lesson) and the
@@ -280,4 +280,44 @@ def manhattan_world(
     name = f"manhattan_world(n_poses={n}, seed={seed})"
     graph = make_graph(truth, ei, ej, noise_xy, noise_theta, rng, name=name)
     graph.poses = odometry_chain(graph.z[: n - 1], start=truth[0])
+    return graph, truth
+
+
+def loop_world(n_loops: int, *, n_per_lap: int = 40, radius: float = 5.0,
+               odometry_sigma: tuple[float, float] = (0.05, 0.02),
+               closure_sigma: tuple[float, float] = (0.02, 0.005), seed: int = 4) -> tuple[PoseGraph, Array]:
+    """A robot driving two laps of a circle, with ``n_loops`` loop closures from lap 2 back to lap 1.
+
+    Truth: ``2 n_per_lap`` poses evenly spaced on a circle of ``radius`` metres, heading along the
+    tangent. Odometry edges ``k -> k+1`` (noise ``odometry_sigma`` = (metres, radians)) are measured
+    first, so the odometry and hence the initial guess are the same for every ``n_loops``; then the
+    closures ``k -> k + n_per_lap`` (noise ``closure_sigma``, a scan matcher more precise than the
+    wheels) for ``n_loops`` values of ``k`` spread evenly over the first lap, starting at ``k = 0``.
+    Each edge's information is ``Omega = Sigma^-1`` of its own noise (:func:`information_matrix`).
+
+    Returns
+    -------
+    graph : PoseGraph
+        ``poses`` is the odometry-chained guess from the true first pose.
+    truth : ndarray, shape (2 n_per_lap, 3)
+    """
+    n_loops = int(n_loops)
+    if not 0 <= n_loops <= n_per_lap:
+        raise ValueError(f"n_loops must be between 0 and n_per_lap={n_per_lap}, got {n_loops}")
+    n = 2 * n_per_lap
+    phi = 2.0 * np.pi * np.arange(n) / n_per_lap
+    truth = np.stack([radius * np.sin(phi), radius * (1.0 - np.cos(phi)), se2.wrap(phi)], axis=1)
+    k = np.unique(np.round(np.linspace(0, n_per_lap - 1, n_loops)).astype(np.int64))
+    rng = np.random.default_rng(seed)
+    z_odo = measure(truth, np.arange(n - 1), np.arange(1, n), *odometry_sigma, rng)
+    z_lc = measure(truth, k, k + n_per_lap, *closure_sigma, rng)
+    info = np.concatenate([
+        np.broadcast_to(information_matrix(*odometry_sigma), (n - 1, 3, 3)),
+        np.broadcast_to(information_matrix(*closure_sigma), (len(k), 3, 3)),
+    ])
+    graph = PoseGraph(
+        odometry_chain(z_odo, start=truth[0]),
+        np.concatenate([np.arange(n - 1), k]), np.concatenate([np.arange(1, n), k + n_per_lap]),
+        np.concatenate([z_odo, z_lc]), info, name=f"loop_world(n_loops={n_loops})",
+    )
     return graph, truth

@@ -20,10 +20,11 @@ from typing import Any
 
 import matplotlib.pyplot as plt
 import numpy as np
+from ipywidgets import FloatSlider, IntSlider, fixed, interactive
 from matplotlib.axes import Axes
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
-from . import plotting, se2, solvers, synthetic
+from . import metrics, plotting, solvers, synthetic
 from .graph import PoseGraph
 from .linearize import NormalEquations, apply_increment, cost
 from .solvers import gauss_newton
@@ -45,14 +46,9 @@ __all__ = [
 ]
 
 
-def position_rms(poses: ArrayLike, truth: ArrayLike) -> float:
-    """Root-mean-square position error ``sqrt(mean_k |t_k - t_k^true|^2)`` of poses (N, 3), in metres."""
-    x, t = np.asarray(poses, dtype=float), np.asarray(truth, dtype=float)
-    if x.shape != t.shape:
-        raise ValueError(f"poses {x.shape} and truth {t.shape} differ in shape")
-    return float(np.sqrt(np.mean(np.sum((x[:, :2] - t[:, :2]) ** 2, axis=1))))
-
-
+#: Helpers that live elsewhere, kept under their old names for the notebooks.
+position_rms = metrics.position_rms
+loop_world = synthetic.loop_world
 damped_step = solvers.damped_step  # the LM step lives with the solvers; this name is kept for the notebooks
 
 
@@ -81,8 +77,8 @@ def noise_demo(noise_xy: float = 0.02, noise_theta: float = 0.01, *, n: int = 30
     graph, truth = synthetic.lesson_arc(n=n, noise_xy=noise_xy, noise_theta=noise_theta, seed=seed)
     res = gauss_newton(graph)
     out = {
-        "initial_rms": position_rms(graph.poses, truth),
-        "final_rms": position_rms(res.poses, truth),
+        "initial_rms": metrics.position_rms(graph.poses, truth),
+        "final_rms": metrics.position_rms(res.poses, truth),
         "cost": float(res.cost),
         "iterations": float(res.iterations),
     }
@@ -101,8 +97,6 @@ def noise_demo(noise_xy: float = 0.02, noise_theta: float = 0.01, *, n: int = 30
 
 def noise_widget():
     """``interactive(noise_demo)`` with sliders "noise xy [m]" and "noise theta [rad]"."""
-    from ipywidgets import FloatSlider, fixed, interactive
-
     style = {"description_width": "initial"}
     return interactive(
         noise_demo,
@@ -118,48 +112,8 @@ def noise_widget():
 # Number of loop closures
 
 
-def loop_world(n_loops: int, *, n_per_lap: int = 40, radius: float = 5.0,
-               odometry_sigma: tuple[float, float] = (0.05, 0.02),
-               closure_sigma: tuple[float, float] = (0.02, 0.005), seed: int = 4) -> tuple[PoseGraph, Array]:
-    """A robot driving two laps of a circle, with ``n_loops`` loop closures from lap 2 back to lap 1.
-
-    Truth: ``2 n_per_lap`` poses evenly spaced on a circle of ``radius`` metres, heading along the
-    tangent. Odometry edges ``k -> k+1`` (noise ``odometry_sigma`` = (metres, radians)) are measured
-    first, so the odometry and hence the initial guess are the same for every ``n_loops``; then the
-    closures ``k -> k + n_per_lap`` (noise ``closure_sigma``, a scan matcher more precise than the
-    wheels) for ``n_loops`` values of ``k`` spread evenly over the first lap, starting at ``k = 0``.
-    Each edge's information is ``Omega = Sigma^-1`` of its own noise (:func:`synthetic.information_matrix`).
-
-    Returns
-    -------
-    graph : PoseGraph
-        ``poses`` is the odometry-chained guess from the true first pose.
-    truth : ndarray, shape (2 n_per_lap, 3)
-    """
-    n_loops = int(n_loops)
-    if not 0 <= n_loops <= n_per_lap:
-        raise ValueError(f"n_loops must be between 0 and n_per_lap={n_per_lap}, got {n_loops}")
-    n = 2 * n_per_lap
-    phi = 2.0 * np.pi * np.arange(n) / n_per_lap
-    truth = np.stack([radius * np.sin(phi), radius * (1.0 - np.cos(phi)), se2.wrap(phi)], axis=1)
-    k = np.unique(np.round(np.linspace(0, n_per_lap - 1, n_loops)).astype(np.int64))
-    rng = np.random.default_rng(seed)
-    z_odo = synthetic.measure(truth, np.arange(n - 1), np.arange(1, n), *odometry_sigma, rng)
-    z_lc = synthetic.measure(truth, k, k + n_per_lap, *closure_sigma, rng)
-    info = np.concatenate([
-        np.broadcast_to(synthetic.information_matrix(*odometry_sigma), (n - 1, 3, 3)),
-        np.broadcast_to(synthetic.information_matrix(*closure_sigma), (len(k), 3, 3)),
-    ])
-    graph = PoseGraph(
-        synthetic.odometry_chain(z_odo, start=truth[0]),
-        np.concatenate([np.arange(n - 1), k]), np.concatenate([np.arange(1, n), k + n_per_lap]),
-        np.concatenate([z_odo, z_lc]), info, name=f"loop_world(n_loops={n_loops})",
-    )
-    return graph, truth
-
-
 def loop_closures_demo(n_loops: int = 1, *, ax: Axes | None = None) -> dict[str, float]:
-    """Gauss-Newton on :func:`loop_world` with ``n_loops`` closures: more closures, less drift.
+    """Gauss-Newton on :func:`~posegraph_lesson.synthetic.loop_world` with ``n_loops`` closures: less drift.
 
     Returns
     -------
@@ -167,13 +121,13 @@ def loop_closures_demo(n_loops: int = 1, *, ax: Axes | None = None) -> dict[str,
         ``n_loops``, ``initial_rms`` (odometry drift), ``final_rms`` (after optimization, metres),
         ``max_error`` (largest position error of the optimum), ``cost``.
     """
-    graph, truth = loop_world(int(n_loops))
+    graph, truth = synthetic.loop_world(int(n_loops))
     res = gauss_newton(graph)
     err = np.linalg.norm(res.poses[:, :2] - truth[:, :2], axis=1)
     out = {
         "n_loops": float(n_loops),
-        "initial_rms": position_rms(graph.poses, truth),
-        "final_rms": position_rms(res.poses, truth),
+        "initial_rms": metrics.position_rms(graph.poses, truth),
+        "final_rms": metrics.position_rms(res.poses, truth),
         "max_error": float(err.max()),
         "cost": float(res.cost),
     }
@@ -191,8 +145,6 @@ def loop_closures_demo(n_loops: int = 1, *, ax: Axes | None = None) -> dict[str,
 
 def loop_closures_widget():
     """``interactive(loop_closures_demo)`` with an integer slider "loop closures"."""
-    from ipywidgets import IntSlider, fixed, interactive
-
     return interactive(
         loop_closures_demo,
         n_loops=IntSlider(value=1, min=0, max=40, step=1, description="loop closures", continuous_update=False),
@@ -269,8 +221,6 @@ def lambda_demo(log10_lambda: float = 0.0, *, damping: str = "identity", ax: Axe
 
 def lambda_widget():
     """``interactive(lambda_demo)`` with a slider "log10 lambda" from -4 to 8."""
-    from ipywidgets import FloatSlider, fixed, interactive
-
     return interactive(
         lambda_demo,
         log10_lambda=FloatSlider(value=0.0, min=-4.0, max=8.0, step=0.25, description="log10 lambda",
@@ -306,7 +256,7 @@ def gn_step_demo(iteration: int = 0, *, ax: Axes | None = None) -> dict[str, flo
     out = {
         "iteration": float(k),
         "cost": float(res.cost),
-        "rms": position_rms(res.poses, truth),
+        "rms": metrics.position_rms(res.poses, truth),
         "step_norm": float(res.history[-1].step_norm) if res.history else 0.0,
     }
     ax = ax if ax is not None else plt.subplots(figsize=(6.4, 5.0))[1]
@@ -319,8 +269,6 @@ def gn_step_demo(iteration: int = 0, *, ax: Axes | None = None) -> dict[str, flo
 
 def gn_step_widget():
     """``interactive(gn_step_demo)`` with an integer slider "GN iteration" from 0 to 10."""
-    from ipywidgets import IntSlider, fixed, interactive
-
     return interactive(
         gn_step_demo,
         iteration=IntSlider(value=0, min=0, max=10, step=1, description="GN iteration", continuous_update=False),

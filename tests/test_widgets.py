@@ -69,6 +69,7 @@ def test_more_loop_closures_give_less_drift():
 def test_loop_world_rejects_too_many_closures():
     with pytest.raises(ValueError, match="n_loops"):
         widgets.loop_world(41)
+    assert widgets.loop_world is synthetic.loop_world  # the generator lives in synthetic
 
 
 def test_larger_lambda_gives_a_shorter_step_closer_to_the_gradient():
