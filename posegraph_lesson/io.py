@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -215,20 +216,8 @@ def read_graph(path: PathLike, *, skip_unknown: bool = False) -> PoseGraph:
     ((434, 3), (459, 3, 3))
     """
     lines = _read_lines(path)
-
-    # Lists first, arrays at the end: appending Python floats is much faster than growing arrays.
-    v_ids: list[int] = []
-    v_vals: list[float] = []  # x, y, theta per vertex, flattened
-    v_first_line: dict[int, int] = {}  # id -> line of its VERTEX line (duplicate detection)
-    e_i: list[int] = []
-    e_j: list[int] = []
-    e_z: list[float] = []  # dx, dy, dtheta per edge, flattened
-    e_info: list[float] = []  # I11 I12 I13 I22 I23 I33 per edge (g2o order), flattened
-    e_line: list[int] = []
-    fix_ids: list[int] = []
-    fix_line: list[int] = []
+    records = _Records()
     unknown: dict[str, list[int]] = {}  # tag -> [count, first line]
-
     lineno = 0
     try:
         for lineno, raw in enumerate(lines, 1):
@@ -240,60 +229,19 @@ def read_graph(path: PathLike, *, skip_unknown: bool = False) -> PoseGraph:
             tag = toks[0]
             # Python's float() also takes '1_000' and non-ASCII digits; such lines take the strict path.
             strict = not raw.isascii() or raw.count("_") != tag.count("_")
-
             if tag == "EDGE_SE2" or tag == "EDGE2":
-                if len(toks) != 12:
-                    raise _LineProblem(f"{tag} needs 11 fields after the tag, got {len(toks) - 1}")
-                try:  # fast path; _slow_fields names the bad field when this fails
-                    a, b = int(toks[1]), int(toks[2])
-                    vals = [float(t) for t in toks[3:]]
-                    # (a 19+ character id may not fit in int64: the slow path checks the range)
-                    good = not strict and len(toks[1]) < 19 and len(toks[2]) < 19
-                    good = good and all(map(math.isfinite, vals))
-                except ValueError:
-                    good = False
-                if not good:
-                    (a, b), vals = _slow_fields(toks, tag)
-                if a == b:
-                    raise _LineProblem(f"{tag} from vertex {a} to itself")
-                e_i.append(a)
-                e_j.append(b)
-                e_z.extend(vals[:3])
-                if tag == "EDGE2":
-                    t = vals[3:]
-                    e_info.extend([t[k] for k in _TORO_TO_CANONICAL])
-                else:
-                    e_info.extend(vals[3:])
-                e_line.append(lineno)
+                records.add_edge(toks, strict, lineno)
             elif tag == "VERTEX_SE2" or tag == "VERTEX2":
-                if len(toks) != 5:
-                    raise _LineProblem(f"{tag} needs 4 fields after the tag, got {len(toks) - 1}")
-                try:
-                    vid = int(toks[1])
-                    vals = [float(toks[2]), float(toks[3]), float(toks[4])]
-                    good = not strict and len(toks[1]) < 19 and all(map(math.isfinite, vals))
-                except ValueError:
-                    good = False
-                if not good:
-                    (vid,), vals = _slow_fields(toks, tag)
-                first = v_first_line.setdefault(vid, lineno)
-                if first != lineno:
-                    raise _LineProblem(f"duplicate vertex id {vid} (first declared on line {first})")
-                v_ids.append(vid)
-                v_vals.extend(vals)
+                records.add_vertex(toks, strict, lineno)
             elif tag == "FIX":
-                if len(toks) < 2:
-                    raise _LineProblem("FIX needs at least 1 vertex id after the tag, got 0")
-                for k, tok in enumerate(toks[1:], 1):
-                    fix_ids.append(_parse_id(tok, f"FIX field {k} (vertex id)"))
-                    fix_line.append(lineno)
-            else:
-                if not skip_unknown:
-                    raise _LineProblem(
-                        f"unknown tag {tag!r} (known: {', '.join(_KNOWN_TAGS)}; "
-                        "read_graph(..., skip_unknown=True) skips such lines)"
-                    )
+                records.add_fix(toks, lineno)
+            elif skip_unknown:
                 unknown.setdefault(tag, [0, lineno])[0] += 1
+            else:
+                raise _LineProblem(
+                    f"unknown tag {tag!r} (known: {', '.join(_KNOWN_TAGS)}; "
+                    "read_graph(..., skip_unknown=True) skips such lines)"
+                )
     except _LineProblem as exc:
         raise GraphFileError(path, lineno, str(exc)) from None
 
@@ -304,34 +252,108 @@ def read_graph(path: PathLike, *, skip_unknown: bool = False) -> PoseGraph:
             GraphFileWarning,
             stacklevel=2,
         )
-    if not v_ids and not e_i:
+    if not records.v_ids and not records.e_i:
         raise GraphFileError(path, None, "no vertices and no edges (not a pose-graph file?)")
+    return records.graph(path)
 
-    ei = np.array(e_i, dtype=np.int64)
-    ej = np.array(e_j, dtype=np.int64)
-    z = np.array(e_z, dtype=float).reshape(-1, 3)
-    z[:, 2] = se2.wrap(z[:, 2])
-    info = _info_matrices(np.array(e_info, dtype=float).reshape(-1, 6))
-    _check_positive_definite(info, e_line, path)
 
-    if v_ids:
-        ids = np.array(v_ids, dtype=np.int64)
-        order = np.argsort(ids, kind="stable")
-        vertex_ids = ids[order]
-        poses = np.array(v_vals, dtype=float).reshape(-1, 3)[order]
-        poses[:, 2] = se2.wrap(poses[:, 2])
-        ri = _rows_of(vertex_ids, ei, e_line, path, "edge refers to vertex {}, which no VERTEX line declares")
-        rj = _rows_of(vertex_ids, ej, e_line, path, "edge refers to vertex {}, which no VERTEX line declares")
-        fix_problem = "FIX of vertex {}, which the file never declares"
-    else:
-        vertex_ids = np.unique(np.concatenate([ei, ej]))
-        ri = np.searchsorted(vertex_ids, ei)
-        rj = np.searchsorted(vertex_ids, ej)
-        poses = _spanning_tree_guess(len(vertex_ids), ri, rj, z, vertex_ids, path)
-        fix_problem = "FIX of vertex {}, which the file never declares (no VERTEX lines, and no edge uses it)"
-    fixed = np.unique(_rows_of(vertex_ids, np.array(fix_ids, dtype=np.int64), fix_line, path, fix_problem))
+@dataclass
+class _Records:
+    """What the lines of a graph file hold, gathered in lists (appending Python floats is much faster than
+    growing arrays), and turned into a :class:`PoseGraph` at the end by :meth:`graph`."""
 
-    return PoseGraph(poses, ri, rj, z, info, vertex_ids, fixed, name=Path(path).name)
+    v_ids: list[int] = field(default_factory=list)
+    v_vals: list[float] = field(default_factory=list)  # x, y, theta per vertex, flattened
+    v_first_line: dict[int, int] = field(default_factory=dict)  # id -> line of its VERTEX line
+    e_i: list[int] = field(default_factory=list)
+    e_j: list[int] = field(default_factory=list)
+    e_z: list[float] = field(default_factory=list)  # dx, dy, dtheta per edge, flattened
+    e_info: list[float] = field(default_factory=list)  # I11 I12 I13 I22 I23 I33 per edge (g2o order), flattened
+    e_line: list[int] = field(default_factory=list)
+    fix_ids: list[int] = field(default_factory=list)
+    fix_line: list[int] = field(default_factory=list)
+
+    def add_edge(self, toks: list[str], strict: bool, lineno: int) -> None:
+        """An EDGE_SE2 / EDGE2 line, its information matrix stored in g2o order."""
+        tag = toks[0]
+        if len(toks) != 12:
+            raise _LineProblem(f"{tag} needs 11 fields after the tag, got {len(toks) - 1}")
+        try:  # fast path; _slow_fields names the bad field when this fails
+            a, b = int(toks[1]), int(toks[2])
+            vals = [float(t) for t in toks[3:]]
+            # (a 19+ character id may not fit in int64: the slow path checks the range)
+            good = not strict and len(toks[1]) < 19 and len(toks[2]) < 19
+            good = good and all(map(math.isfinite, vals))
+        except ValueError:
+            good = False
+        if not good:
+            (a, b), vals = _slow_fields(toks, tag)
+        if a == b:
+            raise _LineProblem(f"{tag} from vertex {a} to itself")
+        self.e_i.append(a)
+        self.e_j.append(b)
+        self.e_z.extend(vals[:3])
+        if tag == "EDGE2":
+            t = vals[3:]
+            self.e_info.extend([t[k] for k in _TORO_TO_CANONICAL])
+        else:
+            self.e_info.extend(vals[3:])
+        self.e_line.append(lineno)
+
+    def add_vertex(self, toks: list[str], strict: bool, lineno: int) -> None:
+        """A VERTEX_SE2 / VERTEX2 line; a second line with the same id is refused."""
+        tag = toks[0]
+        if len(toks) != 5:
+            raise _LineProblem(f"{tag} needs 4 fields after the tag, got {len(toks) - 1}")
+        try:
+            vid = int(toks[1])
+            vals = [float(toks[2]), float(toks[3]), float(toks[4])]
+            good = not strict and len(toks[1]) < 19 and all(map(math.isfinite, vals))
+        except ValueError:
+            good = False
+        if not good:
+            (vid,), vals = _slow_fields(toks, tag)
+        first = self.v_first_line.setdefault(vid, lineno)
+        if first != lineno:
+            raise _LineProblem(f"duplicate vertex id {vid} (first declared on line {first})")
+        self.v_ids.append(vid)
+        self.v_vals.extend(vals)
+
+    def add_fix(self, toks: list[str], lineno: int) -> None:
+        """A FIX line: one or more vertex ids."""
+        if len(toks) < 2:
+            raise _LineProblem("FIX needs at least 1 vertex id after the tag, got 0")
+        for k, tok in enumerate(toks[1:], 1):
+            self.fix_ids.append(_parse_id(tok, f"FIX field {k} (vertex id)"))
+            self.fix_line.append(lineno)
+
+    def graph(self, path: PathLike) -> PoseGraph:
+        """The PoseGraph of the records: vertices sorted by id, angles wrapped, every reference checked."""
+        ei = np.array(self.e_i, dtype=np.int64)
+        ej = np.array(self.e_j, dtype=np.int64)
+        z = np.array(self.e_z, dtype=float).reshape(-1, 3)
+        z[:, 2] = se2.wrap(z[:, 2])
+        info = _info_matrices(np.array(self.e_info, dtype=float).reshape(-1, 6))
+        _check_positive_definite(info, self.e_line, path)
+        if self.v_ids:
+            ids = np.array(self.v_ids, dtype=np.int64)
+            order = np.argsort(ids, kind="stable")
+            vertex_ids = ids[order]
+            poses = np.array(self.v_vals, dtype=float).reshape(-1, 3)[order]
+            poses[:, 2] = se2.wrap(poses[:, 2])
+            missing = "edge refers to vertex {}, which no VERTEX line declares"
+            ri = _rows_of(vertex_ids, ei, self.e_line, path, missing)
+            rj = _rows_of(vertex_ids, ej, self.e_line, path, missing)
+            fix_problem = "FIX of vertex {}, which the file never declares"
+        else:
+            vertex_ids = np.unique(np.concatenate([ei, ej]))
+            ri = np.searchsorted(vertex_ids, ei)
+            rj = np.searchsorted(vertex_ids, ej)
+            poses = _spanning_tree_guess(len(vertex_ids), ri, rj, z, vertex_ids, path)
+            fix_problem = "FIX of vertex {}, which the file never declares (no VERTEX lines, and no edge uses it)"
+        fix = np.array(self.fix_ids, dtype=np.int64)
+        fixed = np.unique(_rows_of(vertex_ids, fix, self.fix_line, path, fix_problem))
+        return PoseGraph(poses, ri, rj, z, info, vertex_ids, fixed, name=Path(path).name)
 
 
 def _info_matrices(upper: Array) -> Array:

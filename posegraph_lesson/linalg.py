@@ -18,11 +18,12 @@ Solvers
     the same pattern only redo the numeric factorization. The fast path.
 ``"qdldl"``
     Sparse LDL^T (the QDLDL code of the OSQP project, package ``qdldl``), reusing its AMD ordering
-    and elimination tree the same way. Simplicial (column by column): as fast as CHOLMOD on M3500,
-    2-8x slower on larger maps. The fallback where cvxopt has no wheel.
+    and elimination tree the same way. Simplicial (column by column): as fast as CHOLMOD on small
+    maps, slower once the factor is large (``benchmarks/RESULTS.md``). The fallback where cvxopt has
+    no wheel.
 ``"splu"``
     SciPy's SuperLU with the COLAMD ordering, refactored from scratch each time: the teaching
-    baseline that needs nothing beyond SciPy (MMD_AT_PLUS_A takes minutes on city10000).
+    baseline that needs nothing beyond SciPy.
 ``"spsolve"``
     ``scipy.sparse.linalg.spsolve``, exactly what the lesson's listing calls.
 ``"dense"``
@@ -83,7 +84,7 @@ def _check_square(H: sp.spmatrix | Array) -> None:
 class SuperLUSolver:
     """SciPy's SuperLU (``splu``) with the COLAMD ordering, refactored from scratch each call: the baseline.
 
-    COLAMD, not SuperLU's default MMD_AT_PLUS_A, which takes minutes on city10000.
+    COLAMD, not SuperLU's default MMD_AT_PLUS_A, whose ordering alone is slow on large maps.
     """
 
     name = "splu"
@@ -301,11 +302,11 @@ class CholmodSolver(_ReusedAnalysisSolver):
 
     The fill-reducing ordering and the supernodal symbolic analysis are computed once per pattern;
     each iteration copies the new values into the same matrix and refactors. Dense BLAS kernels on
-    the supernodes make it several times faster than ``"qdldl"`` once the factor is large
-    (city10000: about 2x; a 100k-pose world: about 8x). The ordering is CHOLMOD's AMD, or, from
+    the supernodes make it faster than ``"qdldl"`` once the factor is large, the more so the larger
+    (``benchmarks/RESULTS.md``). The ordering is CHOLMOD's AMD, or, from
     :data:`METIS_MIN_UNKNOWNS` unknowns on and when the package ``pymetis`` is installed, METIS's
     nested dissection of the pose graph (:func:`block_nested_dissection`), whose factor on large 2D
-    maps takes about half the work; :attr:`ordering` says which. Needs H positive definite (gauge
+    maps takes less work; :attr:`ordering` says which. Needs H positive definite (gauge
     fixed, or damped): a zero or negative pivot raises :class:`SingularSystemError`.
     """
 

@@ -24,18 +24,12 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from . import se2
+from . import se2, symbolic
 from .graph import PoseGraph
 
 Array = NDArray[np.float64]
 ErrorFn = Callable[[Array, Array, Array], Array]
 JacobianFn = Callable[[Array, Array, Array], tuple[Array, Array]]
-
-
-def _logmap_model() -> tuple[ErrorFn, JacobianFn]:
-    from . import symbolic
-
-    return symbolic.logmap_error, symbolic.logmap_jacobians
 
 
 def error_model(error: str = "lesson") -> tuple[ErrorFn, JacobianFn]:
@@ -50,7 +44,7 @@ def error_model(error: str = "lesson") -> tuple[ErrorFn, JacobianFn]:
     if error == "lesson":
         return se2.between_error, se2.between_jacobians
     if error == "logmap":
-        return _logmap_model()
+        return symbolic.logmap_error, symbolic.logmap_jacobians
     raise ValueError(f"unknown error definition {error!r}; use 'lesson' or 'logmap'")
 
 

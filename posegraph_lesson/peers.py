@@ -23,12 +23,16 @@ import importlib
 import subprocess
 import sys
 from dataclasses import dataclass
+from importlib.metadata import PackageNotFoundError, version
 from types import ModuleType
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .graph import PoseGraph
+from .problem import default_anchors
+from .se2 import retract_jacobian, wrap
+from .symbolic import logmap_error, logmap_jacobians
 
 Array = NDArray[np.float64]
 
@@ -38,7 +42,7 @@ INSTALL_HINT = "pip install 'posegraph-lesson[peers]'  (or: pip install gtsam g2
 #: Convergence threshold for "tight" runs: relative decrease of the cost per iteration.
 TIGHT_RELATIVE_DECREASE = 1e-12
 #: The same tight rule for this package's solvers (keyword arguments): the relative-decrease test alone,
-#: without the rate rule, which judges F only and may stop while the poses still move by ~1e-3 (ring).
+#: without the rate rule, which judges F only and may stop while the poses still move (ring).
 TIGHT = {"cost_tol": TIGHT_RELATIVE_DECREASE, "step_tol": 0.0, "rate_tol": 0.0}
 
 
@@ -82,8 +86,6 @@ def _g2o() -> tuple[ModuleType | None, str]:
 
 
 def _version(dist: str) -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
     try:
         return version(dist)
     except PackageNotFoundError:
@@ -143,18 +145,9 @@ class PeerResult:
     error: str
 
 
-def _initial(graph: PoseGraph, poses: ArrayLike | None) -> Array:
-    x = graph.poses if poses is None else np.asarray(poses, dtype=float)
-    if x.shape != (graph.n_poses, 3):
-        raise ValueError(f"poses must have shape {(graph.n_poses, 3)}, got {x.shape}")
-    return x
-
-
 def _anchor(graph: PoseGraph, anchor: int | None) -> int:
-    a = (int(graph.fixed[0]) if len(graph.fixed) else 0) if anchor is None else int(anchor)
-    if not 0 <= a < graph.n_poses:
-        raise ValueError(f"anchor {a} is outside the {graph.n_poses} poses")
-    return a
+    """The pose the peers anchor: ``anchor``, else the first of :func:`~posegraph_lesson.problem.default_anchors`."""
+    return int(default_anchors(graph, anchor)[0])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -164,9 +157,6 @@ def _anchor(graph: PoseGraph, anchor: int | None) -> int:
 
 def _exact_between_factor(gtsam: ModuleType, graph: PoseGraph, m: int):
     """A ``CustomFactor`` with GTSAM's between error but our Jacobians (exact at small angles too)."""
-    from .covariance import retract_jacobian
-    from .symbolic import logmap_error, logmap_jacobians
-
     z = graph.z[m].copy()
 
     def error(this, values, H):
@@ -208,7 +198,7 @@ def gtsam_problem(
     exact_jacobians : bool
         ``False``: GTSAM's own ``BetweenFactorPose2``. ``True``: a ``CustomFactor`` (Python callback,
         slow) with the same error but the Jacobians of :func:`posegraph_lesson.symbolic.logmap_jacobians`
-        (GTSAM 4.3's ``Pose2::LogmapDerivative`` is inaccurate for rotation errors below ~1e-3 rad).
+        (GTSAM 4.3's ``Pose2::LogmapDerivative`` is inaccurate for small rotation errors).
 
     Returns
     -------
@@ -217,7 +207,7 @@ def gtsam_problem(
     values : gtsam.Values
     """
     gtsam = gtsam_module()
-    x = _initial(graph, poses)
+    x = graph.checked_poses(poses)
     a = _anchor(graph, anchor)
     fg = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
@@ -351,7 +341,7 @@ def g2o_optimize(
     method : {"gauss_newton", "levenberg_marquardt"}
     """
     g2o = g2o_module()
-    x = _initial(graph, poses)
+    x = graph.checked_poses(poses)
     a = _anchor(graph, anchor)
     opt = g2o.SparseOptimizer()
     block = g2o.BlockSolverSE2(g2o.LinearSolverEigenSE2())
@@ -390,8 +380,6 @@ def g2o_optimize(
 
 def pose_difference(a: ArrayLike, b: ArrayLike) -> tuple[float, float]:
     """Largest position difference (m, Euclidean) and heading difference (rad, wrapped) of two (N, 3)."""
-    from .se2 import wrap
-
     p, q = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if p.shape != q.shape or p.shape[-1:] != (3,):
         raise ValueError(f"pose arrays must have equal shapes (N, 3), got {p.shape} and {q.shape}")

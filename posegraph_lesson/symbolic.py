@@ -1,51 +1,21 @@
 r"""The lesson's Mathematica section (section 9) done in SymPy, plus the SE(2) log-map error.
 
-Two error definitions for an edge ``i -> j`` with measurement ``z = [dx, dy, dtheta]``:
+Two error definitions for an edge ``i -> j`` with measurement ``z = [dx, dy, dtheta]``, both functions
+of the relative error pose ``E = z^{-1} (x_i^{-1} x_j)``:
 
-* the **lesson's between-error** (section 2; :func:`posegraph_lesson.se2.between_error`)::
+* the **lesson's between-error** (:func:`posegraph_lesson.se2.between_error`, g2o's ``EDGE_SE2``): the
+  ``(x, y, theta)`` coordinates of ``E``;
+* the **log-map error** ``Log(E) = (V(phi)^{-1} t, phi)`` with
+  ``V(phi)^{-1} = alpha(phi) I - (phi/2) S``, ``alpha(phi) = (phi/2) cot(phi/2)``, ``S = R(pi/2)``
+  (GTSAM's ``BetweenFactor<Pose2>`` as built on PyPI, whose local coordinates are ``Log``).
 
-      e = [ R(dtheta)^T (R(theta_i)^T (t_j - t_i) - [dx, dy]) ;  wrap(theta_j - theta_i - dtheta) ]
-
-  These are exactly the ``(x, y, theta)`` coordinates of the relative pose
-  ``E = z^{-1} (x_i^{-1} x_j)``;
-
-* the **log-map error** ``e_log = Log(E)`` with the SE(2) logarithm
-  ``Log(t, phi) = (V(phi)^{-1} t, phi)``, where::
-
-      V(phi) = [[sin(phi)/phi, -(1 - cos(phi))/phi],
-                [(1 - cos(phi))/phi, sin(phi)/phi]]
-      V(phi)^{-1} = alpha(phi) I - (phi/2) S,   alpha(phi) = (phi/2) cot(phi/2),   S = R(pi/2).
-
-  The two agree to first order: ``e_log - e = O(|e|^2)``.
-
-Which of the two GTSAM's ``BetweenFactor<Pose2>`` minimizes depends on how GTSAM was compiled: its
-error is ``Local(z, x_i^{-1} x_j)``, and Pose2's local coordinates are either ``Log`` or the plain
-``(x, y, theta)`` chart of ``E`` (the lesson's error), a compile-time switch (``SLOW_BUT_CORRECT_EXPMAP``
-in older ``Pose2.cpp``). Measured for **GTSAM 4.3 from PyPI** (``tests/test_peers.py`` checks it):
-``Pose2.localCoordinates == Pose2.Logmap`` and ``Pose2.retract == Pose2.Expmap``, and
-``BetweenFactorPose2.unwhitenedError`` equals :func:`logmap_error` to 1e-15, with Jacobians equal to
-:func:`logmap_jacobians` times ``blockdiag(R(theta), 1)`` (GTSAM differentiates w.r.t. a right
-perturbation ``x Exp(xi)``; see :mod:`posegraph_lesson.covariance`). So ``error="logmap"``
-reproduces that GTSAM, and ``error="lesson"`` reproduces g2o's ``EDGE_SE2``. One caveat, measured:
-GTSAM 4.3's ``Pose2::LogmapDerivative`` is inaccurate for small rotation errors. Its closed form
-cancels catastrophically as ``phi -> 0`` (entries off by 2e-8 at ``|phi| = 1e-3`` and 3e-3 at
-``|phi| = 3e-5`` for ``|t| ~ 1 m``), and below ``|phi| ~ 1e-5`` it switches to a branch that is off by
-``~|phi|/2``. This module uses the Taylor series there (exact to double precision). At an optimum
-some edges always have tiny rotation errors, so GTSAM's Gauss-Newton steps are slightly wrong near
-convergence. On a badly conditioned map (ring.g2o) that leaves it ~1e-4 m from the true optimum
-of its own objective.
-
-SymPy derives every Jacobian here. The numeric functions (:func:`lambdify_jacobians`,
+The two agree to first order. SymPy derives every Jacobian, with respect to the lesson's additive,
+global parameterization ``x = [x, y, theta]``; the numeric functions (:func:`lambdify_jacobians`,
 :func:`logmap`, :func:`logmap_error`, :func:`logmap_jacobians`, :func:`expmap`) are vectorized over
-stacks of ``M`` edges, shape ``(M, 3)``, with no per-edge Python loop; the Jacobians are lambdified
-from SymPy once and cached. All Jacobians are with respect to the
-lesson's additive, global parameterization ``x = [x, y, theta]`` (world frame), the one its
-Gauss-Newton update ``x <- x + dx`` uses.
-
-The log-map error needs the limit ``phi -> 0``, where ``alpha`` and ``alpha'`` are ``0/0`` in closed
-form. SymPy differentiates ``alpha`` as an opaque function (:class:`alpha`, whose derivative is
-:class:`alpha_prime`); numerically both are evaluated in closed form away from 0 and by their Taylor
-series (the Bernoulli-number series of ``(phi/2) cot(phi/2)``) for ``|phi| < 0.1``.
+stacks of ``M`` edges, shape ``(M, 3)``, lambdified once and cached. ``alpha`` and its derivative are
+``0/0`` at ``phi = 0`` in closed form: SymPy treats ``alpha`` as an opaque function (:class:`alpha`,
+:class:`alpha_prime`), and numerically both switch to their Taylor series for ``|phi| <``
+:data:`SMALL_ANGLE`, exact to double precision where a closed form cancels catastrophically.
 """
 
 from __future__ import annotations

@@ -204,8 +204,8 @@ def manhattan_world(
     chosen uniformly (duplicates merged); edge ``i -> j`` with ``i`` the earlier pose. With the
     defaults the graph has about 1.5 edges per pose (M3500: 5453 / 3500 = 1.56).
 
-    Everything is vectorized (a stable sort groups the visits of each cell), so 100,000 poses
-    take well under a second.
+    Everything is vectorized (a stable sort groups the visits of each cell), so a world of 100,000
+    poses stays cheap to make.
 
     Parameters
     ----------
