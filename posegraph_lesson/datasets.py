@@ -17,6 +17,8 @@ Examples
 ['intel', 'm3500', 'm3500a', 'csail', 'fr079', 'city10000', 'ring', 'ring_groundtruth']
 >>> g = datasets.load("ring")                      # doctest: +SKIP
 >>> gt = datasets.ground_truth("m3500")            # doctest: +SKIP  (3500, 3) poses
+>>> datasets.optimum("m3500")                      # best known F from the file's guess
+137.912951
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from .graph import PoseGraph
 from .io import read_graph, read_poses
 
 __all__ = [
+    "OPTIMA",
     "REGISTRY",
     "DataFile",
     "DownloadError",
@@ -49,6 +52,7 @@ __all__ = [
     "ground_truth",
     "info",
     "load",
+    "optimum",
     "path",
     "user_cache_dir",
 ]
@@ -178,6 +182,38 @@ REGISTRY: Mapping[str, DataFile] = MappingProxyType(_FILES)
 _GRAPHS = ("intel", "m3500", "m3500a", "csail", "fr079", "city10000", "ring", "ring_groundtruth")
 # Ground truth of a graph: ("poses", file) for a pose list, ("graph", name) for a graph's vertices.
 _GROUND_TRUTH = {"m3500": ("poses", "m3500_groundtruth"), "ring": ("graph", "ring_groundtruth")}
+
+
+# The best known minimum of the lesson's objective F (error="lesson", the file's FIX pose or pose 0
+# anchored) reached from each graph's own initial guess (its VERTEX lines), six decimals. Each value is
+# reached by both of this package's solvers (Gauss-Newton and Levenberg-Marquardt) and confirmed by an
+# independent solver of the same objective: g2o's Gauss-Newton (EdgeSE2 is the lesson's error; its chi2 is
+# F), run through posegraph_lesson.peers.g2o_optimize, lands on the same six decimals for every entry.
+# GTSAM minimises the log-map error, a different objective, so it cannot confirm these numbers.
+# m3500a has no entry: from its file's guess the solvers do not converge to one minimum.
+_OPTIMA = {
+    "intel": 215.830235,
+    "m3500": 137.912951,
+    "csail": 38.956286,
+    "fr079": 37.599116,
+    "city10000": 511.985164,
+    "ring": 11.163101,
+}
+#: Best known optimum F of the lesson's objective from each graph's own initial guess (read-only).
+OPTIMA: Mapping[str, float] = MappingProxyType(_OPTIMA)
+
+
+def optimum(name: str) -> float:
+    """The best known optimum F of graph ``name`` from its own initial guess (:data:`OPTIMA`).
+
+    Raises
+    ------
+    ValueError
+        For a name without a known optimum, listing those with one.
+    """
+    if name not in OPTIMA:
+        raise ValueError(f"no known optimum for {name!r}; known for: {', '.join(OPTIMA)}")
+    return OPTIMA[name]
 
 
 class DownloadError(OSError):

@@ -31,7 +31,7 @@ import nbformat
 #: Debian's Chromium (``apt-get install chromium``); Playwright's own browser download is not used.
 CHROMIUM = Path("/usr/bin/chromium")
 
-#: Flags of issue 7. ``--disable-dev-shm-usage`` is extra: containers often have a 64 MB /dev/shm
+#: Chromium flags for a headless run in a container. ``--disable-dev-shm-usage``: containers often have a 64 MB /dev/shm
 #: (Debian's launcher means to add it then, but its size check misparses ``findmnt`` output).
 CHROMIUM_ARGS = [
     "--headless",

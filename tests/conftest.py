@@ -13,13 +13,3 @@ matplotlib.use("Agg")
 DATA = os.environ.get("POSEGRAPH_LESSON_DATA")
 HAVE_DATA = bool(DATA) and Path(DATA, "m3500.g2o").is_file()
 needs_data = pytest.mark.skipif(not HAVE_DATA, reason="real maps need POSEGRAPH_LESSON_DATA (make test sets it)")
-
-#: The optimum of the lesson's error from each file's own initial guess (issue 2).
-OPTIMA = {
-    "m3500": 137.912951,
-    "intel": 215.830235,
-    "csail": 38.956286,
-    "fr079": 37.599116,
-    "city10000": 511.985164,
-    "ring": 11.163101,
-}

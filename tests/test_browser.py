@@ -1,4 +1,4 @@
-"""The course in a real browser: JupyterLab in headless Chromium, driven by playwright-python (issue 7).
+"""The course in a real browser: JupyterLab in headless Chromium, driven by playwright-python.
 
 One JupyterLab server per test module serves a temporary copy of ``notebooks/`` (JupyterLab autosaves:
 never the repository itself), started like ``make lab`` (same ``--LabApp.default_url``, read from the

@@ -9,9 +9,10 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import DATA, OPTIMA, needs_data
+from conftest import DATA, needs_data
 
 from posegraph_lesson import cost, read_graph
+from posegraph_lesson.datasets import OPTIMA
 
 ITER_LINE = re.compile(r"^iter=\d\d chi2=\S+ \|dx\|=\S+")
 SUMMARY = re.compile(

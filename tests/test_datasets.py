@@ -322,3 +322,12 @@ def test_unreachable_server_is_a_clear_error(served_ring, server, tmp_path):
     msg = str(info.value)
     assert datasets.info("ring").url in msg and "POSEGRAPH_LESSON_DATA" in msg
     assert cache_files(tmp_path / "cache") == []
+
+
+def test_optima_table():
+    assert set(datasets.OPTIMA) <= set(datasets.available())
+    assert datasets.optimum("m3500") == datasets.OPTIMA["m3500"] > 0
+    with pytest.raises(TypeError):
+        datasets.OPTIMA["m3500"] = 1.0  # read-only
+    with pytest.raises(ValueError, match="no known optimum for 'm3500a'"):
+        datasets.optimum("m3500a")

@@ -11,10 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import OPTIMA, needs_data
+from conftest import needs_data
 from scipy.sparse.csgraph import shortest_path
 
 from posegraph_lesson import datasets, gauge, initial, io, linearize, se2, solvers, synthetic
+from posegraph_lesson.datasets import OPTIMA
 from posegraph_lesson.graph import PoseGraph
 
 # --------------------------------------------------------------------------------------------

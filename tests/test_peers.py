@@ -6,10 +6,11 @@ import functools
 
 import numpy as np
 import pytest
-from conftest import OPTIMA, needs_data
+from conftest import needs_data
 
 from posegraph_lesson import covariance as cv
 from posegraph_lesson import datasets, linearize, peers, se2, solvers, symbolic
+from posegraph_lesson.datasets import OPTIMA
 
 needs_gtsam = pytest.mark.skipif(not peers.have_gtsam(), reason=peers.status()["gtsam"])
 needs_g2o = pytest.mark.skipif(not peers.have_g2o(), reason=peers.status()["g2o"])
@@ -189,6 +190,14 @@ def test_gtsam_defaults_stop_millimetres_short_on_ring():
     default = _gtsam("ring", tight=False)
     dpos, _ = peers.pose_difference(default.poses, ours.poses)
     assert 1e-4 < dpos < 1e-2
+
+
+@needs_g2o
+@needs_data
+@pytest.mark.parametrize("name", sorted(set(OPTIMA) - {"m3500", "csail", "ring"}))
+def test_every_best_known_optimum_is_confirmed_by_g2o(name):
+    """The table of optima on the dataset registry: g2o's Gauss-Newton reaches each value (six decimals)."""
+    assert _g2o(name).cost == pytest.approx(OPTIMA[name], abs=1e-5)
 
 
 @needs_g2o

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ast
+import json
 import re
 import tomllib
 from pathlib import Path
@@ -145,3 +147,91 @@ def test_result_has_the_documented_fields():
     for field in ("poses", "cost", "iterations", "stop_reason", "history"):
         assert hasattr(result, field), field
     assert result.poses.shape == (8, 3)
+
+
+# --------------------------------------------------------------------------------------------------
+# The product speaks of the course alone, and stays readable
+# --------------------------------------------------------------------------------------------------
+
+#: What the product must not say: tracker and team talk a reader of the repository has never seen.
+TRACKER_WORDS = re.compile(
+    r"\bissues? #?[0-9]|\bdone[ _-]?when\b|\bconftest\b|\btracker\b|\bengineers?\b|\bthe lead\b|\bthis session\b",
+    re.IGNORECASE,
+)
+#: Where the product lives (the notebooks' and exercises' cell sources, the code, the tests).
+PRODUCT = ("posegraph_lesson", "notebooks", "solutions", "exercises", "tests", "benchmarks")
+
+
+def product_lines() -> list[tuple[str, int, str]]:
+    """(file, line, text) of every line of the product's text files (notebook cells line by line)."""
+    out = []
+    for top in PRODUCT:
+        for path in sorted((ROOT / top).rglob("*")):
+            if not path.is_file() or ".ipynb_checkpoints" in path.parts or path.suffix not in (".py", ".ipynb", ".md"):
+                continue
+            rel = str(path.relative_to(ROOT))
+            if path.suffix == ".ipynb":
+                cells = json.loads(path.read_text())["cells"]
+                for k, cell in enumerate(cells):
+                    for n, text in enumerate("".join(cell["source"]).splitlines(), 1):
+                        out.append((f"{rel} cell {k}", n, text))
+            else:
+                out.extend((rel, n, text) for n, text in enumerate(path.read_text().splitlines(), 1))
+    return out
+
+
+def test_no_tracker_words_in_the_product():
+    """No "issue N", "Done when", conftest names or team talk in the package, notebooks, exercises, tests."""
+    this = str(Path(__file__).relative_to(ROOT))
+    hits = [
+        f"{where}:{n}: {text.strip()[:100]}"
+        for where, n, text in product_lines()
+        if where != this
+        and TRACKER_WORDS.search(text)
+        and not re.match(r"\s*from conftest import ", text)  # pytest's own plumbing, not prose
+    ]
+    assert not hits, "tracker words in the product:\n" + "\n".join(hits)
+
+
+def test_the_tracker_word_check_can_fail():
+    for text in ("see issue 2", "Done when: it works", "tests/conftest.OPTIMA", "the lead engineer said"):
+        assert TRACKER_WORDS.search(text), text
+    for text in ("an issue with the gauge", "what is done, when the step is small", "a Jupyter session"):
+        assert not TRACKER_WORDS.search(text), text
+
+
+def body_lengths(source: str) -> list[tuple[str, int, int]]:
+    """(name, line, body lines) of every function in ``source``, the docstring left out."""
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+            body = node.body
+            if isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) and isinstance(
+                body[0].value.value, str
+            ):
+                body = body[1:]
+            if body:
+                out.append((node.name, node.lineno, node.end_lineno - body[0].lineno + 1))
+    return out
+
+
+MAX_MODULE_LINES = 600
+MAX_BODY_LINES = 80
+
+
+def test_modules_and_functions_stay_short():
+    """No module of the package over 600 lines, no function body over 80 (docstring aside)."""
+    long = []
+    for path in sorted((ROOT / "posegraph_lesson").rglob("*.py")):
+        source = path.read_text()
+        rel = path.relative_to(ROOT)
+        if len(source.splitlines()) > MAX_MODULE_LINES:
+            long.append(f"{rel}: {len(source.splitlines())} lines")
+        long += [f"{rel}:{line} {name}: body of {n} lines"
+                 for name, line, n in body_lengths(source) if n > MAX_BODY_LINES]
+    assert not long, "over the size limits:\n" + "\n".join(long)
+
+
+def test_body_length_leaves_out_the_docstring():
+    source = 'def f():\n    """Doc\n\n    more doc.\n    """\n    a = 1\n    return a\n\n\ndef g():\n    return 2\n'
+    assert body_lengths(source) == [("f", 1, 2), ("g", 10, 1)]

@@ -11,10 +11,11 @@ import re
 
 import numpy as np
 import pytest
-from conftest import OPTIMA, needs_data
+from conftest import needs_data
 
 from posegraph_lesson import SolverResult, datasets, gauss_newton, levenberg_marquardt, linalg, se2, synthetic
 from posegraph_lesson import linearize as L
+from posegraph_lesson.datasets import OPTIMA
 from posegraph_lesson.graph import PoseGraph
 from posegraph_lesson.problem import Problem
 
