@@ -235,3 +235,45 @@ def test_modules_and_functions_stay_short():
 def test_body_length_leaves_out_the_docstring():
     source = 'def f():\n    """Doc\n\n    more doc.\n    """\n    a = 1\n    return a\n\n\ndef g():\n    return 2\n'
     assert body_lengths(source) == [("f", 1, 2), ("g", 10, 1)]
+
+
+def package_imports() -> dict[str, set[str]]:
+    """Each package module and the package modules it imports anywhere (top level or in a function)."""
+    modules = {".".join(p.relative_to(ROOT).with_suffix("").parts): p for p in (ROOT / "posegraph_lesson").rglob("*.py")}
+    modules = {name.removesuffix(".__init__"): p for name, p in modules.items()}
+    edges: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level:
+                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1])
+                target = f"{base}.{node.module}" if node.module else base
+                found |= {t for t in [target] + [f"{target}.{a.name}" for a in node.names] if t in modules}
+            elif isinstance(node, ast.ImportFrom | ast.Import):
+                names = [node.module] if isinstance(node, ast.ImportFrom) else [a.name for a in node.names]
+                found |= {n for n in names if n in modules}
+        edges[name] = found - {name, "posegraph_lesson"}
+    return edges
+
+
+def test_no_import_cycle_in_the_package():
+    """Counting imports inside functions too: a lazy import that hides a cycle is still a cycle."""
+    edges = package_imports()
+    assert "posegraph_lesson.linearize" in edges["posegraph_lesson.solvers"]  # the scan sees imports
+    state: dict[str, int] = {}  # 1 on the current path, 2 done
+    cycles = []
+
+    def visit(node: str, path: list[str]) -> None:
+        state[node] = 1
+        for nxt in sorted(edges.get(node, ())):
+            if state.get(nxt) == 1:
+                cycles.append(" -> ".join(path[path.index(nxt):] + [nxt]))
+            elif nxt not in state:
+                visit(nxt, path + [nxt])
+        state[node] = 2
+
+    for module in sorted(edges):
+        if module not in state:
+            visit(module, [module])
+    assert not cycles, "import cycles:\n" + "\n".join(cycles)
