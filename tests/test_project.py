@@ -239,8 +239,8 @@ def test_body_length_leaves_out_the_docstring():
 
 def package_imports() -> dict[str, set[str]]:
     """Each package module and the package modules it imports anywhere (top level or in a function)."""
-    modules = {".".join(p.relative_to(ROOT).with_suffix("").parts): p for p in (ROOT / "posegraph_lesson").rglob("*.py")}
-    modules = {name.removesuffix(".__init__"): p for name, p in modules.items()}
+    files = (ROOT / "posegraph_lesson").rglob("*.py")
+    modules = {".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"): p for p in files}
     edges: dict[str, set[str]] = {}
     for name, path in modules.items():
         package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
