@@ -8,11 +8,14 @@ The stable public API (used by the notebooks, the exercises and outside scripts)
     gauss_newton(graph, **options) -> SolverResult
     levenberg_marquardt(graph, **options) -> SolverResult   # .poses .cost .iterations .stop_reason .history
 
-Submodules hold the rest: se2, graph, io, datasets, synthetic, linearize, linalg, solvers, gauge,
-symbolic, plotting, widgets, checks, grading.
+    marginal_covariances(result) -> (N, 3, 3)                # with the result's own error model and gauge
+
+Submodules hold the rest, one role each (the README's package section lists them): se2, graph, io,
+datasets, synthetic, metrics, problem, linearize, linalg, gauge, solvers, stopping, initial,
+covariance, symbolic, peers, plotting, widgets, claims, and the exercise machinery.
 """
 
-from . import covariance, datasets, gauge, initial, io, linearize, peers, se2, solvers, synthetic
+from . import covariance, datasets, gauge, initial, io, linearize, metrics, peers, se2, solvers, synthetic
 from .covariance import marginal_covariances, to_pose_frame
 from .graph import PoseGraph
 from .initial import initial_guess
@@ -38,6 +41,7 @@ __all__ = [
     "levenberg_marquardt",
     "linearize",
     "marginal_covariances",
+    "metrics",
     "peers",
     "read_graph",
     "se2",
