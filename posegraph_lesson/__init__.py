@@ -7,7 +7,6 @@ The stable public API (used by the notebooks, the exercises and outside scripts)
     cost(graph, poses) -> float                # F(x) = sum e^T Omega e
     gauss_newton(graph, **options) -> SolverResult
     levenberg_marquardt(graph, **options) -> SolverResult   # .poses .cost .iterations .stop_reason .history
-
     marginal_covariances(result) -> (N, 3, 3)                # with the result's own error model and gauge
 
 Submodules hold the rest, one role each (the README's package section lists them): se2, graph, io,
