@@ -359,3 +359,17 @@ def test_pose_graph_with_poses_and_copy():
     c = graph.copy()
     c.z[0, 0] += 1.0
     assert graph.z[0, 0] != c.z[0, 0]
+
+
+def test_checked_poses_is_the_one_pose_check():
+    graph, truth = synthetic.lesson_arc(n=6)
+    assert graph.checked_poses() is graph.poses
+    np.testing.assert_array_equal(graph.checked_poses(truth.tolist()), truth)
+    bad = truth.copy()
+    bad[4, 1] = np.inf
+    with pytest.raises(ValueError, match=r"NaN or inf \(pose row 4\)"):
+        graph.checked_poses(bad)
+    with pytest.raises(ValueError, match=r"shape \(6, 3\), got \(6, 2\)"):
+        graph.checked_poses(truth[:, :2])
+    with pytest.raises(ValueError, match="NaN"):
+        graph.with_poses(bad)

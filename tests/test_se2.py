@@ -359,3 +359,30 @@ def test_mismatched_edge_counts_raise(fn):
 def test_from_matrix_bad_shape():
     with pytest.raises(ValueError, match="3x3"):
         se2.from_matrix(np.eye(2))
+
+
+def test_unwrapped_between_error_differs_by_whole_turns_only():
+    rng = np.random.default_rng(21)
+    xi = np.c_[rng.normal(size=(200, 2)), rng.uniform(-np.pi, np.pi, 200)]
+    xj = np.c_[rng.normal(size=(200, 2)), rng.uniform(-np.pi, np.pi, 200)]
+    z = np.c_[rng.normal(size=(200, 2)), rng.uniform(-np.pi, np.pi, 200)]
+    e, raw = se2.between_error(xi, xj, z), se2.unwrapped_between_error(xi, xj, z)
+    np.testing.assert_array_equal(raw[:, :2], e[:, :2])
+    np.testing.assert_array_equal(raw[:, 2], xj[:, 2] - xi[:, 2] - z[:, 2])
+    turns = (raw[:, 2] - e[:, 2]) / (2 * np.pi)
+    np.testing.assert_allclose(turns, np.round(turns), atol=1e-12)
+    assert np.any(np.round(turns) != 0), "some edges must cross the seam"
+    # Across the seam: the truth has zero wrapped error but a 2 pi unwrapped one.
+    a = np.array([0.0, 0.0, 3.0])
+    b = se2.compose(a, [1.0, 0.0, 0.3])  # heading 3.3 stored as 3.3 - 2 pi
+    assert abs(se2.between_error(a, b, [1.0, 0.0, 0.3])[2]) < 1e-12
+    assert se2.unwrapped_between_error(a, b, [1.0, 0.0, 0.3])[2] == pytest.approx(-2 * np.pi)
+
+
+def test_retract_jacobian_rotates_xy_only():
+    theta = np.array([0.3, -2.0])
+    M = se2.retract_jacobian(theta)
+    assert M.shape == (2, 3, 3)
+    np.testing.assert_array_equal(M[:, :2, :2], se2.rot(theta))
+    np.testing.assert_array_equal(M[:, 2], [[0, 0, 1], [0, 0, 1]])
+    np.testing.assert_array_equal(M[:, :2, 2], 0.0)
