@@ -54,6 +54,19 @@ def test_random_spd_systems(name, upper, seed):
 
 
 @pytest.mark.parametrize("name", ALL)
+def test_several_right_hand_sides_at_once(name):
+    """solve(B) with B of shape (n, k): one factorization, the same as k separate solves."""
+    H = random_spd(45, 0.08, 4)
+    B = np.random.default_rng(7).normal(size=(45, 5))
+    s = linalg.make_solver(name)
+    s.factor(sp.triu(H, format="csc"), upper=True)
+    X = s.solve(B)
+    assert X.shape == B.shape
+    np.testing.assert_allclose(X, dense_solution(H, B), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(X[:, 2], s.solve(B[:, 2]), rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("name", ALL)
 def test_pose_graph_H_of_a_synthetic_world(name):
     graph, _ = synthetic.manhattan_world(300, seed=3)
     ne = linearize.NormalEquations(graph, (0,))
