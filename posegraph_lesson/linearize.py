@@ -212,7 +212,9 @@ class UpperPattern(NamedTuple):
     diagonal_block_slots: NDArray[np.int64]
 
 
-def _off_diagonal_blocks(rank_i: NDArray[np.int64], rank_j: NDArray[np.int64], n_free: int):
+def _off_diagonal_blocks(
+    rank_i: NDArray[np.int64], rank_j: NDArray[np.int64], n_free: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """The distinct blocks above H's diagonal that the edges fill, and each edge's block.
 
     Parameters
@@ -257,7 +259,9 @@ def _upper_pattern(block_row: NDArray[np.int64], block_col: NDArray[np.int64], n
     return UpperPattern(indptr, indices, block_slots.astype(np.int64), diagonal_block_slots.astype(np.int64))
 
 
-def _edge_entry_slots(pattern: UpperPattern, rank_i, rank_j, edge_block, nnz: int) -> NDArray[np.int64]:
+def _edge_entry_slots(
+    pattern: UpperPattern, rank_i: NDArray[np.int64], rank_j: NDArray[np.int64], edge_block: NDArray[np.int64], nnz: int
+) -> NDArray[np.int64]:
     """Data slot of each of the 36 entries of every edge's ``J^T Omega J``, shape (M * 36,).
 
     The edge block ``[[Hii, Hij], [Hji, Hjj]]`` is taken row-major, ``(s_r, a, s_c, b)`` with
