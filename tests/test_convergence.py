@@ -8,10 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import OPTIMA, needs_data
+from conftest import needs_data
 
 from posegraph_lesson import auto, datasets, se2, synthetic
 from posegraph_lesson import linearize as L
+from posegraph_lesson.datasets import OPTIMA
 from posegraph_lesson.solvers import SolverResult, gauss_newton, levenberg_marquardt
 from posegraph_lesson.trust_region import cauchy_point, dogleg, dogleg_step
 

@@ -260,7 +260,7 @@ def package_imports() -> dict[str, set[str]]:
 def test_no_import_cycle_in_the_package():
     """Counting imports inside functions too: a lazy import that hides a cycle is still a cycle."""
     edges = package_imports()
-    assert "posegraph_lesson.linearize" in edges["posegraph_lesson.solvers"]  # the scan sees imports
+    assert "posegraph_lesson.se2" in edges["posegraph_lesson.io"]  # the scan sees imports
     state: dict[str, int] = {}  # 1 on the current path, 2 done
     cycles = []
 
