@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from posegraph_lesson import gauge, se2, synthetic
 from posegraph_lesson import linearize as L
 from posegraph_lesson.graph import PoseGraph
+from posegraph_lesson.problem import Problem
 
 SETTINGS = settings(max_examples=60, deadline=None, derandomize=True)
 
@@ -188,3 +189,20 @@ def test_bad_shapes_raise():
         gauge.apply_global_transform(np.zeros((4, 3)), [1.0, 2.0])
     with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
         gauge.apply_global_transform(np.zeros((4, 2)), [1.0, 2.0, 0.0])
+
+
+@pytest.mark.parametrize(("mode", "anchor"), [("anchor", None), ("anchor", [1, 4]), ("prior", 3), ("none", None)])
+def test_gauge_fix_from_a_problem_equals_the_keyword_form(arc, mode, anchor):
+    info = np.diag([2.0, 3.0, 5.0]) if mode == "prior" else None
+    problem = Problem.build(arc, gauge=mode, anchor=anchor, prior_info=info)
+    start = arc.poses + 0.1  # priors are centred on the problem's initial guess, or on the poses given
+    for poses in (None, start):
+        f1, p1 = gauge.gauge_fix(problem, poses, require=False)
+        centre = problem.initial if poses is None else start
+        f2, p2 = gauge.gauge_fix(arc, centre, mode, anchor, info, require=False)
+        np.testing.assert_array_equal(f1, f2)
+        assert len(p1) == len(p2)
+        for a, b in zip(p1, p2, strict=True):
+            assert a.pose == b.pose and np.array_equal(a.mean, b.mean) and np.array_equal(a.info, b.info)
+    with pytest.raises(ValueError, match="come from the problem"):
+        gauge.gauge_fix(problem, gauge="anchor")
