@@ -217,6 +217,7 @@ def read_graph(path: PathLike, *, skip_unknown: bool = False) -> PoseGraph:
     """
     lines = _read_lines(path)
     records = _Records()
+    add_edge, add_vertex = records.add_edge, records.add_vertex  # bound once: called on every line
     unknown: dict[str, list[int]] = {}  # tag -> [count, first line]
     lineno = 0
     try:
@@ -230,9 +231,9 @@ def read_graph(path: PathLike, *, skip_unknown: bool = False) -> PoseGraph:
             # Python's float() also takes '1_000' and non-ASCII digits; such lines take the strict path.
             strict = not raw.isascii() or raw.count("_") != tag.count("_")
             if tag == "EDGE_SE2" or tag == "EDGE2":
-                records.add_edge(toks, strict, lineno)
+                add_edge(toks, strict, lineno)
             elif tag == "VERTEX_SE2" or tag == "VERTEX2":
-                records.add_vertex(toks, strict, lineno)
+                add_vertex(toks, strict, lineno)
             elif tag == "FIX":
                 records.add_fix(toks, lineno)
             elif skip_unknown:
