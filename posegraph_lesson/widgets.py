@@ -9,7 +9,7 @@ with described sliders; the demo's return value is then ``widget.result``::
     w.children[0].value = 0.1      # move the first slider
     w.result["final_rms"]          # the callback ran again; read its summary
 
-Positions errors are root-mean-square distances to the ground truth, in metres, with pose 0
+Position errors are root-mean-square distances to the ground truth, in metres, with pose 0
 anchored at the truth (so no alignment is needed).
 """
 
