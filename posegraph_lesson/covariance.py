@@ -152,17 +152,6 @@ def posterior_information(
     return H, ne.var
 
 
-def _solve_many(solver: linalg.LinearSolver, B: Array) -> Array:
-    """Solve for several right-hand sides with one factorization (column by column if need be)."""
-    try:
-        X = np.asarray(solver.solve(B))
-        if X.shape == B.shape:
-            return X
-    except (ValueError, TypeError):  # a solver that only takes vectors
-        pass
-    return np.column_stack([solver.solve(B[:, c]) for c in range(B.shape[1])])
-
-
 def marginal_covariances(
     source: Source,
     poses: ArrayLike | None = None,
@@ -228,7 +217,10 @@ def marginal_covariances(
         cols = index[rows[chunk]]  # first state index of each pose in this batch
         B = np.zeros((ne.n, 3 * chunk.size))
         B[(cols[:, None] + a3).ravel(), np.arange(3 * chunk.size)] = 1.0
-        X = _solve_many(solver, B).reshape(ne.n, chunk.size, 3)
+        try:
+            X = solver.solve(B).reshape(ne.n, chunk.size, 3)  # every linear solver takes several columns
+        except linalg.SingularSystemError as exc:
+            raise ValueError(f"H is singular ({exc}); is every pose connected to an anchored one?") from None
         # block t: rows cols[t] .. cols[t]+2 of the 3 columns of pose t
         out[chunk] = X[cols[:, None] + a3, np.arange(chunk.size)[:, None], :]
     if not np.all(np.isfinite(out)):

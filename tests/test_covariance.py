@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from posegraph_lesson import covariance as cv
-from posegraph_lesson import linearize, se2, solvers, symbolic, synthetic
+from posegraph_lesson import linalg, linearize, se2, solvers, symbolic, synthetic
 from posegraph_lesson.graph import PoseGraph
 from posegraph_lesson.problem import Problem
 
@@ -96,11 +96,11 @@ def test_covariances_are_symmetric_positive_definite(arc):
     assert np.linalg.eigvalsh(C).min() > 0
 
 
-def test_dense_solver_gives_the_same(arc):
-    graph, x = arc
-    a = cv.marginal_covariances(graph, x)
-    b = cv.marginal_covariances(graph, x, linear_solver="dense")
-    assert _rel(b, a) < 1e-10
+@pytest.mark.parametrize("name", linalg.available_solvers())
+def test_every_linear_solver_gives_the_same(manhattan, name):
+    graph, x = manhattan
+    ref = _dense_blocks(graph, x)
+    assert _rel(cv.marginal_covariances(graph, x, linear_solver=name), ref) < 1e-10
 
 
 # ----------------------------------------------------------------------------- what the numbers mean
