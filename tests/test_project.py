@@ -155,7 +155,8 @@ def test_result_has_the_documented_fields():
 
 #: What the product must not say: tracker and team talk a reader of the repository has never seen.
 TRACKER_WORDS = re.compile(
-    r"\bissues? #?[0-9]|\bdone[ _-]?when\b|\bconftest\b|\btracker\b|\bengineers?\b|\bthe lead\b|\bthis session\b",
+    r"\bissues? #?[0-9]|\bdone[ _-]?when\b|\bconftest\b|\btracker\b|\bengineers?\b|\bthe lead\b|\bthis session\b"
+    r"|\bnb[ab]\b|\b(?:arch|conv|grader|lead|robust|manifold|book) ?->",  # the team's notes: "conv -> arch: ..."
     re.IGNORECASE,
 )
 #: Where the product lives (the notebooks' and exercises' cell sources, the code, the tests).
@@ -194,9 +195,11 @@ def test_no_tracker_words_in_the_product():
 
 
 def test_the_tracker_word_check_can_fail():
-    for text in ("see issue 2", "Done when: it works", "tests/conftest.OPTIMA", "the lead engineer said"):
+    for text in ("see issue 2", "Done when: it works", "tests/conftest.OPTIMA", "the lead engineer said",
+                 "conv -> arch: ok", "nbb: re-run"):
         assert TRACKER_WORDS.search(text), text
-    for text in ("an issue with the gauge", "what is done, when the step is small", "a Jupyter session"):
+    for text in ("an issue with the gauge", "what is done, when the step is small", "a Jupyter session",
+                 "a robust kernel", "the grader's report", "the manifold update x -> x Exp(dx)"):
         assert not TRACKER_WORDS.search(text), text
 
 
