@@ -37,6 +37,31 @@ CANDIDATES = {
     "dogleg (default)": (dogleg, {}),
 }
 CANDIDATE_MAPS = ["ring", "intel", "m3500", "m3500a", "city10000", "m3500_h020"]
+CANDIDATE_NOTES = """
+What the candidates show:
+
+- **Why LM needed many more solves than GN from a good guess** (ring, orientation_first): the first damped
+  step, at lambda = 1e-5 with D = diag(H), is several times shorter than GN's although lambda is tiny. H has
+  soft directions (a long loop bending as a whole) whose curvature is below 1e-5 diag(H), and the damping cuts
+  exactly those. From that point GN's step raises F, the GN trials fail and back off, and Nielsen's rule lowers
+  lambda by at most 3x per accepted step, so it takes a dozen steps to free the soft directions. Starting with
+  the GN step (the column "GN trial first") removes this: GN's first step from a good guess is good.
+- **Why LM crawled on intel from the file**: GN's first step raises F about 30x and its next two bring F far
+  below the start (linearized, a rotation of a whole sub-trajectory overshoots its positions; the next step
+  puts them back). A descent method rejects that first step, and its damped steps creep along the curved valley
+  for hundreds of solves. No damping schedule changes that: a larger or smaller lambda0, D = I, a faster
+  decrease of lambda (at most 10x per step instead of 3x) or lambda shrunk after every accepted GN step (the
+  last two measured with a prototype) all stay in the hundreds.
+- **The fix, the lookahead** (a watchdog, as in Chamberlain, Powell, Lemarechal and Pedersen, 1982; Ceres'
+  non-monotonic steps are the same idea): after a GN trial that raises F, up to `lookahead` further GN steps are
+  taken from there and the first point below the current F is kept. The kept points still decrease, so where GN
+  diverges (the M3500 variants from the odometry guess) the excursion fails, the trials back off (1, 2, 4, ...
+  accepted steps), and LM spends about what classic LM spends. Two steps suffice on every map here.
+- **Dogleg** takes the same GN step inside its radius and the same lookahead; a rejected step only shrinks the
+  radius and reuses the factorization, so on hard starts it needs fewer solves than it makes trials.
+- Not measured: Moré's scaling (D = the running maximum of diag(H)) and geodesic acceleration; accepting a GN
+  step by its actual decrease is what the lookahead does, with the decrease measured where the excursion ends.
+"""
 
 
 def load(name: str):
@@ -105,6 +130,7 @@ def candidates_table(out: list[str]) -> None:
                    for r in runs.values()]
             out.append(f"| {name}, {init} | " + " | ".join(row) + " |")
             print(out[-1], flush=True)
+    out.append(CANDIDATE_NOTES)
 
 
 def convergence(args, out: list[str]) -> list[dict]:

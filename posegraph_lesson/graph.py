@@ -115,6 +115,22 @@ class PoseGraph:
             raise KeyError(f"no vertex with id {vertex_id}")
         return int(hits[0])
 
+    def default_anchors(self, anchor: int | Sequence[int] | ArrayLike | None = None) -> IntArray:
+        """The pose rows that fix the frame, shape (K,): ``anchor`` if given, else the file's FIX poses, else pose 0.
+
+        Raises
+        ------
+        ValueError
+            When a row is outside the graph's poses.
+        """
+        if anchor is None:
+            rows = np.asarray(self.fixed, dtype=np.int64) if len(self.fixed) else np.zeros(1, np.int64)
+        else:
+            rows = np.atleast_1d(np.asarray(anchor)).astype(np.int64).reshape(-1)
+        if rows.size and (rows.min() < 0 or rows.max() >= self.n_poses):
+            raise ValueError(f"anchor {rows.tolist()} is outside the {self.n_poses} poses")
+        return rows
+
     def checked_poses(self, poses: ArrayLike | None = None) -> Array:
         """An estimate of this graph's poses as a float array (N, 3); ``graph.poses`` when None.
 

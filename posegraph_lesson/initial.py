@@ -49,7 +49,6 @@ from numpy.typing import NDArray
 
 from . import linalg, se2
 from .graph import PoseGraph
-from .problem import default_anchors
 
 __all__ = [
     "INITS",
@@ -135,7 +134,7 @@ class SpanningTree:
 def _root_of(graph: PoseGraph, root: int | None) -> int:
     """The root row: ``root`` if given, else the problem's default anchor (the first FIX pose, else 0)."""
     if root is None:
-        return int(default_anchors(graph)[0])
+        return int(graph.default_anchors()[0])
     r = int(root)
     if not 0 <= r < graph.n_poses:
         raise ValueError(f"root {root} is outside the {graph.n_poses} poses")

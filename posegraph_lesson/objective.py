@@ -75,13 +75,17 @@ class Objective:
         self.upper = True
         self._diagonal = self.equations.upper_diagonal_slots
 
-    def assemble(self, x: Array) -> tuple[sp.csc_matrix, Array, float]:
-        """H (its upper triangle), g (n,) and F (priors included) at x (N, 3)."""
-        return self.equations.assemble(x, upper=True)
+    def residuals(self, x: Array) -> Array:
+        """Edge residuals (M, 3) at x (N, 3), for :meth:`cost` and :meth:`assemble` at the same point."""
+        return self.equations.residuals(x)
 
-    def cost(self, x: Array) -> float:
-        """F at x (N, 3), priors included, without assembling H."""
-        return self.equations.cost(x)
+    def assemble(self, x: Array, e: Array | None = None) -> tuple[sp.csc_matrix, Array, float]:
+        """H (its upper triangle), g (n,) and F (priors included) at x (N, 3); ``e``: its residuals if at hand."""
+        return self.equations.assemble(x, e, upper=True)
+
+    def cost(self, x: Array, e: Array | None = None) -> float:
+        """F at x (N, 3), priors included, without assembling H; ``e``: its residuals if at hand."""
+        return self.equations.cost(x, e)
 
     def edge_cost(self, x: Array, F: float | None = None) -> float:
         """F of the edges alone at x (what SolverResult reports); ``F`` (priors included) is it when there are none."""

@@ -70,11 +70,7 @@ class Problem:
                                      ("update", self.update, UPDATES)):
             if value not in allowed:
                 raise ValueError(f"unknown {name} {value!r}; use one of {', '.join(map(repr, allowed))}")
-        x = np.asarray(self.initial, dtype=float)
-        if x.shape != self.graph.poses.shape:
-            raise ValueError(f"initial poses must have shape {self.graph.poses.shape}, got {x.shape}")
-        if not np.all(np.isfinite(x)):
-            raise ValueError("the initial guess contains NaN or inf")
+        self.graph.checked_poses(self.initial)  # the one pose check: shape (N, 3), finite
 
     @classmethod
     def build(
@@ -99,7 +95,7 @@ class Problem:
         elif init == "file":
             x = graph.poses.copy()
         else:
-            from .initial import initial_guess  # initial imports this module (default_anchors)
+            from .initial import initial_guess  # the guesses need the package's linear algebra: built on demand
 
             x = initial_guess(graph, init)
         info = None if prior_info is None else np.array(prior_info, dtype=float)
@@ -121,17 +117,5 @@ class Problem:
 
 
 def default_anchors(graph: PoseGraph, anchor: int | Sequence[int] | ArrayLike | None = None) -> NDArray[np.int64]:
-    """The pose rows that fix the frame, shape (K,): ``anchor`` if given, else the file's FIX poses, else pose 0.
-
-    Raises
-    ------
-    ValueError
-        When a row is outside the graph's poses.
-    """
-    if anchor is None:
-        rows = np.asarray(graph.fixed, dtype=np.int64) if len(graph.fixed) else np.zeros(1, np.int64)
-    else:
-        rows = np.atleast_1d(np.asarray(anchor)).astype(np.int64).reshape(-1)
-    if rows.size and (rows.min() < 0 or rows.max() >= graph.n_poses):
-        raise ValueError(f"anchor {rows.tolist()} is outside the {graph.n_poses} poses")
-    return rows
+    """The pose rows that fix the frame (K,): :meth:`PoseGraph.default_anchors` (``anchor``, else FIX, else 0)."""
+    return graph.default_anchors(anchor)

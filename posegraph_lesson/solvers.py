@@ -354,8 +354,8 @@ class GaussNewtonTrials:
 
 def gauss_newton_lookahead(
     obj: Objective, y: Array, F_ref: float, depth: int, history: list[IterationRecord], max_solves: int,
-    verbose: bool = False,
-) -> tuple[Array, float, float, float] | None:
+    verbose: bool = False, residuals: Array | None = None,
+) -> tuple[Array, float, float, float, Array] | None:
     """Continue Gauss-Newton from a rejected trial point ``y`` for up to ``depth`` steps (a watchdog).
 
     A Gauss-Newton step that raises F is often the first of a few that end far below where they
@@ -367,12 +367,13 @@ def gauss_newton_lookahead(
 
     Returns
     -------
-    (poses, F, step_norm, gain_ratio) of the accepted point, or None.
+    (poses, F, step_norm, gain_ratio, residuals) of the accepted point, or None.
     """
+    e_y = residuals  # of y, when the caller has them
     for _ in range(depth):
         if len(history) >= max_solves:
             return None
-        H, g, F = obj.assemble(y)
+        H, g, F = obj.assemble(y, e_y)
         try:
             dx = obj.solve(H, g, "H")
         except ValueError:
@@ -380,14 +381,15 @@ def gauss_newton_lookahead(
         step = float(np.linalg.norm(dx))
         _log(verbose, len(history), F, step, 0.0)
         y = obj.retract(y, dx)
-        F_new = obj.cost(y)
+        e_y = obj.residuals(y)
+        F_new = obj.cost(y, e_y)
         predicted = -float(g @ dx)
         rho = (F - F_new) / predicted if predicted > 0 else -np.inf
         found = bool(np.isfinite(F_new) and F_new < F_ref)
         history.append(IterationRecord(iteration=len(history), cost=F, step_norm=step, new_cost=F_new,
                                        gain_ratio=float(rho), lam=0.0, accepted=found))
         if found:
-            return y, F_new, step, float(rho)
+            return y, F_new, step, float(rho), e_y
         if not np.isfinite(F_new):
             return None
     return None
@@ -486,7 +488,8 @@ def levenberg_marquardt(
         step = float(np.linalg.norm(dx))
         _log(verbose, len(history), F, step, 0.0 if gn else lam)
         x_new = obj.retract(x, dx)
-        F_new = obj.cost(x_new)
+        e_new = obj.residuals(x_new)
+        F_new = obj.cost(x_new, e_new)
         # F - L(dx) = -(2 g^T dx + dx^T H dx) = -g^T dx + lambda dx^T D dx, since (H + lambda D) dx = -g.
         predicted = -float(g @ dx) + (0.0 if gn else lam * float(dx @ (d * dx)))
         rho = (F - F_new) / predicted if predicted > 0 else -np.inf
@@ -495,9 +498,9 @@ def levenberg_marquardt(
                                        gain_ratio=float(rho), lam=0.0 if gn else lam, accepted=accepted))
         undamped = gn
         if gn and not accepted and lookahead > 0 and np.isfinite(F_new):
-            found = gauss_newton_lookahead(obj, x_new, F, lookahead, history, max_iterations, verbose)
+            found = gauss_newton_lookahead(obj, x_new, F, lookahead, history, max_iterations, verbose, e_new)
             if found is not None:
-                (x_new, F_new, step, rho), accepted, undamped = found, True, False
+                (x_new, F_new, step, rho, e_new), accepted, undamped = found, True, False
         if accepted:
             # The stopping test comes before the assembly at the new point: a last H is not needed.
             found_reason = stop.after_accepted(step, F, F_new, float(rho), undamped=undamped)
@@ -505,7 +508,7 @@ def levenberg_marquardt(
             if found_reason:
                 reason, fresh = found_reason, False
                 break
-            H, g, _ = obj.assemble(x)
+            H, g, _ = obj.assemble(x, e_new)
             if gn:
                 trials.succeeded()
             else:

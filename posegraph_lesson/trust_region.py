@@ -134,7 +134,8 @@ def dogleg(
         step = float(np.linalg.norm(h))
         _log(verbose, len(history), F, step, radius, "radius")
         x_new = obj.retract(x, h)
-        F_new = obj.cost(x_new)
+        e_new = obj.residuals(x_new)
+        F_new = obj.cost(x_new, e_new)
         predicted = -float(g @ h) if kind == "gauss_newton" else -(2.0 * float(g @ h) + float(h @ obj.matvec(H, h)))
         rho = (F - F_new) / predicted if predicted > 0 else -np.inf
         accepted = bool(np.isfinite(F_new) and F_new < F)
@@ -143,12 +144,12 @@ def dogleg(
         undamped = kind == "gauss_newton"
         if undamped and not accepted and trials.due() and np.isfinite(F_new):
             n0 = len(history)
-            found = gauss_newton_lookahead(obj, x_new, F, lookahead, history, max_iterations, verbose)
+            found = gauss_newton_lookahead(obj, x_new, F, lookahead, history, max_iterations, verbose, e_new)
             solves += len(history) - n0
             if found is None:
                 trials.failed()
             else:
-                (x_new, F_new, step, rho), accepted, undamped = found, True, False
+                (x_new, F_new, step, rho, e_new), accepted, undamped = found, True, False
                 trials.succeeded()
         elif accepted:
             trials.succeeded() if undamped else trials.own_step_accepted()
@@ -158,7 +159,7 @@ def dogleg(
             if found_reason:
                 reason, fresh = found_reason, False
                 break
-            H, g, _ = obj.assemble(x)
+            H, g, _ = obj.assemble(x, e_new)
             h_gn = None
             radius = max(radius, 3.0 * step) if rho > 0.75 else (0.5 * radius if rho < 0.25 else radius)
         else:
