@@ -213,3 +213,15 @@ def test_auto_runs_each_start_and_keeps_the_lowest():
     assert one.init == "file" and one.method == "gauss_newton"
     with pytest.raises(ValueError, match="unknown method"):
         auto.solve(graph, method="newton")
+
+
+@pytest.mark.parametrize("method", sorted(DESCENT))
+@pytest.mark.parametrize("options", [{"gauge": "prior"}, {"error": "logmap"}, {"anchor": [3, 17]},
+                                     {"gauge": "prior", "prior_info": 1e4 * np.eye(3), "error": "logmap"}])
+def test_descent_methods_take_the_objective_options(method, options):
+    graph, _ = synthetic.lesson_arc()
+    gn = gauss_newton(graph, **options)
+    r = DESCENT[method](graph, **options)
+    assert r.converged and abs(r.cost - gn.cost) <= 1e-9 * gn.cost
+    assert r.problem.error == gn.problem.error and r.problem.gauge == gn.problem.gauge
+    np.testing.assert_allclose(r.poses, gn.poses, atol=1e-7)
