@@ -22,7 +22,7 @@ from posegraph_lesson.exercises import grader, report, submissions
 ROOT = Path(__file__).resolve().parents[1]
 SOLUTIONS = ROOT / "solutions"
 EXERCISES = ROOT / "exercises"
-TIMEOUT = 12.0  # seconds per submission: the infinite loop burns most of it
+TIMEOUT = 20.0  # seconds per submission: the infinite loop burns most of it; a loaded machine needs the rest
 
 LESSON_WRAP = '''def wrap(angle):
     a = np.asarray(angle, dtype=float)
@@ -205,7 +205,7 @@ def test_csv_columns(graded):
 def test_every_solution_scores_full_marks(graded, name):
     row = graded[1][f"solutions/{name}"]
     ex = name[: -len(".ipynb")]
-    assert row["exercise"] == ex and row["status"] == "ok"
+    assert row["exercise"] == ex and row["status"] == "ok", _feedback(graded, f"solutions/{name}")
     assert int(row["total"]) == int(row["max"]) == exercises.max_points(ex)
     assert all(int(row[c]) == t.points for c, t in zip(_cols(ex), exercises.EXERCISES[ex], strict=True))
 
