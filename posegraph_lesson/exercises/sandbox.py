@@ -28,6 +28,7 @@ UDP and other non-TCP networking stays open; and CPU time is bounded per process
 from __future__ import annotations
 
 import ctypes
+import functools
 import json
 import os
 import platform
@@ -35,6 +36,7 @@ import resource
 import signal
 import site
 import stat
+import subprocess
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -75,8 +77,8 @@ def _libc() -> ctypes.CDLL:
     return libc
 
 
-def landlock_abi() -> int:
-    """The Landlock ABI version this system offers (0: none; Landlock needs Linux 5.13 or newer)."""
+def _query_abi() -> int:
+    """The Landlock ABI version the kernel reports (0: none; Landlock needs Linux 5.13 or newer)."""
     if platform.system() != "Linux":
         return 0
     try:
@@ -84,6 +86,27 @@ def landlock_abi() -> int:
     except (OSError, AttributeError):
         return 0
     return max(0, int(abi))
+
+
+# Restricts a throw-away interpreter to reading "/": a container's seccomp filter may report an ABI
+# but refuse the restriction itself.
+_PROBE = (
+    "import runpy, sys\n"
+    "sandbox = runpy.run_path(sys.argv[1], run_name='landlock_probe')\n"  # this file alone, not the package
+    "sys.exit(0 if sandbox['apply_landlock'](['/'], []) > 0 else 1)\n"
+)
+
+
+@functools.cache
+def landlock_abi() -> int:
+    """The Landlock ABI version a kernel will be confined with here (0: none), probed once per process."""
+    if _query_abi() <= 0:
+        return 0
+    try:
+        res = subprocess.run([sys.executable, "-I", "-c", _PROBE, __file__], capture_output=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
+        return 0
+    return _query_abi() if res.returncode == 0 else 0
 
 
 def sandbox_status() -> str:
@@ -153,7 +176,7 @@ def apply_landlock(read: Sequence[str], write: Sequence[str]) -> int:
     Must be called while the process has one thread (Landlock restricts the calling thread and the
     threads and processes it creates afterwards).
     """
-    abi = landlock_abi()
+    abi = _query_abi()
     if abi <= 0:
         return 0
     handled = _FS_BY_ABI[max(k for k in _FS_BY_ABI if k <= abi)]
