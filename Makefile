@@ -3,8 +3,9 @@
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-# Optional extras to install besides the test tools: `make test EXTRAS=dev,peers` adds GTSAM and g2o.
-EXTRAS ?= dev
+# Optional extras to install besides the test tools: `make test EXTRAS=dev,book,peers` adds GTSAM and g2o.
+# book: the static book's tools (`make book`, tests/test_book.py).
+EXTRAS ?= dev,book
 comma := ,
 STAMP := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 # Real maps: read from the shared folder next to the checkout when it exists (no network in tests/CI).
@@ -19,7 +20,7 @@ export PYDEVD_DISABLE_FILE_VALIDATION := 1
 
 NBVAL := --nbval-current-env --nbval-sanitize-with tests/nbval_sanitize.cfg --nbval-cell-timeout=600 -p no:cacheprovider
 
-.PHONY: lab test pytest nbval notebooks exercises bench lint clean venv
+.PHONY: lab test pytest nbval notebooks exercises bench lint clean venv book
 
 venv: $(STAMP)
 
@@ -58,12 +59,16 @@ notebooks: $(STAMP)
 exercises: $(STAMP)
 	$(BIN)/python -m posegraph_lesson.exercise_gen solutions exercises
 
+# The course as a static HTML site: _build/book/html/index.html (BOOK_REPOSITORY_URL: see book/build.py).
+book: $(STAMP)
+	$(BIN)/python book/build.py --out _build/book
+
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py
 	$(BIN)/python benchmarks/grade_bench.py
 
 lint: $(STAMP)
-	$(BIN)/ruff check posegraph_lesson tests benchmarks tools notebooks solutions
+	$(BIN)/ruff check posegraph_lesson tests benchmarks tools notebooks solutions book
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) .pytest_cache _build

@@ -246,6 +246,17 @@ def start_lab(root: Path, runtime: Path, default_url: str, env: dict[str, str] |
 
 
 # -------------------------------------------------------------------------------------------------- page
+def save_palette_screenshot(page, target: Path, colors: int = 64) -> None:
+    """Write the visible page to ``target`` as a small palette PNG (the README's screenshots in docs/)."""
+    from PIL import Image
+
+    raw = target.with_suffix(".raw.png")
+    page.screenshot(path=str(raw))
+    with Image.open(raw) as image:
+        image.convert("RGB").quantize(colors=colors, method=Image.Quantize.MEDIANCUT).save(target, optimize=True)
+    raw.unlink()
+
+
 #: JavaScript: the current notebook panel's path, session and kernel as JupyterLab sees them.
 _KERNEL_STATE = """() => {
   const app = window.jupyterapp;

@@ -1,0 +1,67 @@
+"""Sphinx configuration of the course book (``make book``; ``book/build.py`` prepares the sources).
+
+The sources are a staged copy of the repository's ``notebooks/`` and ``exercises/`` plus generated pages
+(the index with its table of contents, the README's student and instructor sections): see ``book/build.py``.
+The notebooks are rendered as committed (executed, checked by nbval); nothing is executed here.
+
+One setting: ``BOOK_REPOSITORY_URL`` (defined in ``book/build.py``), the public repository the launch (Binder)
+and repository buttons point to. Its default is a placeholder; the publish workflow sets it.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from build import REPOSITORY_BRANCH, REPOSITORY_URL  # noqa: E402  (the setting lives in one place)
+
+project = "Pose Graph Optimization"
+author = "posegraph-lesson"
+copyright = "posegraph-lesson authors, MIT licence"
+
+extensions = [
+    "myst_nb",
+    # MathJax 3 shipped inside the package and copied into _static/mathjax: the book needs no CDN.
+    "sphinx-mathjax-offline",
+]
+
+# The notebooks are committed executed and checked by nbval: render their stored outputs as they are.
+nb_execution_mode = "off"
+# myst-nb would load require.js and the widget manager from a CDN; the static pages show a note instead
+# (book/build.py), and the live widgets run after the launch button opens the notebook.
+nb_ipywidgets_js: dict = {}
+myst_enable_extensions = ["dollarmath", "amsmath", "colon_fence"]
+# README sections link to their own headings (#exercises): give headings anchors, as GitHub does.
+myst_heading_anchors = 3
+
+# The download button serves _sources/<page>.ipynb: keep the notebook's own name (no '.txt').
+html_sourcelink_suffix = ""
+
+html_theme = "sphinx_book_theme"
+html_title = "Pose Graph Optimization: the course"
+html_static_path: list[str] = []
+html_last_updated_fmt = None
+html_theme_options = {
+    "repository_url": REPOSITORY_URL,
+    "repository_branch": REPOSITORY_BRANCH,
+    # The staged sources mirror the repository's layout: notebooks/NN_x.ipynb is notebooks/NN_x.ipynb there.
+    "path_to_docs": "",
+    "use_repository_button": True,
+    "use_download_button": True,
+    "launch_buttons": {"binderhub_url": "https://mybinder.org", "notebook_interface": "jupyterlab"},
+    "home_page_in_toc": True,
+    "show_toc_level": 2,
+}
+
+# Light or dark as the reader's system prefers (without it the theme logs a console error on a first visit).
+html_context = {"default_mode": "auto"}
+
+exclude_patterns = ["**.ipynb_checkpoints"]
+
+# Warnings fail the build (book/build.py runs sphinx-build -W). The allow-list, each with its reason:
+suppress_warnings = [
+    # The generated exercises put their task headings (###) right under the title (#): a style choice of the
+    # exercise generator, harmless on the page (the headings render at their written size).
+    "myst.header",
+]
