@@ -24,6 +24,8 @@ extensions = [
     "myst_nb",
     # MathJax 3 shipped inside the package and copied into _static/mathjax: the book needs no CDN.
     "sphinx-mathjax-offline",
+    # .nojekyll in the site, so GitHub Pages serves the _static folder as it is.
+    "sphinx.ext.githubpages",
 ]
 
 # The notebooks are committed executed and checked by nbval: render their stored outputs as they are.

@@ -134,6 +134,16 @@ def test_the_built_site_is_sound(site):
     assert (site / "_static" / "mathjax" / "tex-chtml.js").is_file(), "MathJax is not bundled"
 
 
+def test_publish_workflow_builds_and_uploads_the_book():
+    workflow = (ROOT / ".github" / "workflows" / "book.yml").read_text()
+    assert re.search(r"^\s+run: make book\b", workflow, re.M), "the workflow does not run make book"
+    assert re.search(r"^\s+path: _build/book/html\s*$", workflow, re.M), "the workflow uploads another folder"
+    assert "BOOK_REPOSITORY_URL: ${{ github.server_url }}/${{ github.repository }}" in workflow
+    assert "actions/deploy-pages@" in workflow
+    makefile = (ROOT / "Makefile").read_text()
+    assert re.search(r"^book:.*\n\t.*book/build\.py --out _build/book$", makefile, re.M)
+
+
 # ------------------------------------------------------------------------------------ the checks themselves
 def test_notebook_parts_by_number():
     assert [book.notebook_part(n) for n in ("00_a.ipynb", "08_b.ipynb", "09_c.ipynb", "89_d.ipynb", "90_e.ipynb")] \
