@@ -165,17 +165,33 @@ def index_page(readme: str, parts: list[Section]) -> str:
     return "\n".join(out)
 
 
-def local_images(markdown: str) -> list[str]:
-    """Relative paths of the images a Markdown text shows (``![alt](path)``)."""
-    paths = re.findall(r"!\[[^\]]*\]\(([^)\s]+)\)", markdown)
-    return [p for p in paths if not urlsplit(p).scheme and not p.startswith("/")]
+def local_images(root: Path, markdown: str, folder: str) -> dict[str, bytes]:
+    """The repository images a Markdown text in ``folder`` shows (``![alt](path)``): ``{repository path: bytes}``.
+
+    A missing image is left out: Sphinx then reports it (the build fails).
+    """
+    images = {}
+    for url in re.findall(r"!\[[^\]]*\]\(([^)\s]+)\)", markdown):
+        if urlsplit(url).scheme or url.startswith("/"):
+            continue
+        path = os.path.normpath(os.path.join(folder, unquote(urlsplit(url).path))).replace(os.sep, "/")
+        if not path.startswith("../") and (root / path).is_file():
+            images[path] = (root / path).read_bytes()
+    return images
 
 
-def repository_links(markdown: str, folder: str, pages: set[str]) -> str:
+def markdown_text(path: Path) -> str:
+    """The Markdown cells of the notebook at ``path``, one after another."""
+    cells = json.loads(path.read_text(encoding="utf-8")).get("cells", [])
+    sources = [c["source"] for c in cells if c.get("cell_type") == "markdown"]
+    return "\n\n".join("".join(s) if isinstance(s, list) else s for s in sources)
+
+
+def repository_links(markdown: str, folder: str, pages: set[str], root: Path = ROOT) -> str:
     """``markdown`` with its relative links to repository files that are not book pages pointing to the repository.
 
-    ``folder`` is the Markdown's folder in the repository ("" for the top), ``pages`` the book's pages as
-    repository paths (``notebooks/04_x.ipynb``). A link to a page, an anchor or another host is kept.
+    ``folder`` is the Markdown's folder in the repository at ``root`` ("" for the top), ``pages`` the book's
+    pages as repository paths (``notebooks/04_x.ipynb``). A link to a page, an anchor or another host is kept.
     """
 
     def rewrite(match: re.Match) -> str:
@@ -184,23 +200,23 @@ def repository_links(markdown: str, folder: str, pages: set[str]) -> str:
         if parts.scheme or parts.netloc or not parts.path or url.startswith("/"):
             return match[0]
         path = os.path.normpath(os.path.join(folder, unquote(parts.path))).replace(os.sep, "/")
-        if path in pages or path.startswith("../") or not (ROOT / path).exists():
+        if path in pages or path.startswith("../") or not (root / path).exists():
             return match[0]  # a book page, or a missing file: Sphinx's reference check reports the latter
-        kind = "tree" if (ROOT / path).is_dir() else "blob"
+        kind = "tree" if (root / path).is_dir() else "blob"
         fragment = f"#{parts.fragment}" if parts.fragment else ""
         return f"{match[1]}({REPOSITORY_URL}/{kind}/{REPOSITORY_BRANCH}/{path}{fragment})"
 
     return re.sub(r"(?<!!)(\[[^\]]*\])\(([^)\s]+)\)", rewrite, markdown)
 
 
-def static_notebook(path: Path, folder: str, pages: set[str]) -> bytes:
+def static_notebook(path: Path, folder: str, pages: set[str], root: Path = ROOT) -> bytes:
     """The notebook at ``path`` as the book shows it: each widget output replaced by a note (no kernel here),
     links to repository files outside the book pointing to the repository (see ``repository_links``)."""
     nb = json.loads(path.read_text(encoding="utf-8"))
     for cell in nb.get("cells", []):
         if cell.get("cell_type") == "markdown":
             source = "".join(cell["source"]) if isinstance(cell["source"], list) else cell["source"]
-            cell["source"] = repository_links(source, folder, pages)
+            cell["source"] = repository_links(source, folder, pages, root)
         for output in cell.get("outputs", []):
             if WIDGET_VIEW in output.get("data", {}):
                 output["data"] = {"text/markdown": WIDGET_NOTE, "text/plain": WIDGET_NOTE}
@@ -226,14 +242,15 @@ def stage(root: Path, src: Path) -> list[Section]:
     readme = (root / "README.md").read_text(encoding="utf-8")
     parts = table_of_contents(root)
     pages = {f"{doc}.ipynb" for part in parts for doc in part.docs if doc.startswith(("notebooks/", "exercises/"))}
-    files: dict[str, bytes] = {"index.md": repository_links(index_page(readme, parts), "", pages).encode()}
+    files: dict[str, bytes] = {"index.md": repository_links(index_page(readme, parts), "", pages, root).encode()}
     for name, (title, keywords) in GUIDES.items():
-        page = repository_links(guide_page(readme, title, keywords), "", pages)
+        page = repository_links(guide_page(readme, title, keywords), "", pages, root)
         files[f"{name}.md"] = page.encode()
-        for image in local_images(page):
-            files[image] = (root / image).read_bytes()
+        files.update(local_images(root, page, ""))
     for rel in sorted(pages):
-        files[rel] = static_notebook(root / rel, rel.rsplit("/", 1)[0], pages)
+        folder = rel.rsplit("/", 1)[0]
+        files[rel] = static_notebook(root / rel, folder, pages, root)
+        files.update(local_images(root, markdown_text(root / rel), folder))
     for rel, data in files.items():
         write_if_changed(src / rel, data)
     for path in sorted(src.rglob("*"), reverse=True):

@@ -145,6 +145,61 @@ def test_publish_workflow_builds_and_uploads_the_book():
 
 
 # ------------------------------------------------------------------------------------ the checks themselves
+def _notebook(*cells: tuple[str, str], outputs: list | None = None) -> str:
+    """A notebook's JSON: ``(kind, source)`` cells; ``outputs`` go to the first code cell."""
+    made = []
+    for kind, source in cells:
+        cell = {"cell_type": kind, "metadata": {}, "source": source}
+        if kind == "code":
+            cell |= {"execution_count": 1, "outputs": outputs or []}
+            outputs = None
+        made.append(cell)
+    return json.dumps({"cells": made, "metadata": {"kernelspec": {"name": "python3", "display_name": "Python 3",
+                                                                   "language": "python"}},
+                       "nbformat": 4, "nbformat_minor": 5})
+
+
+def test_a_made_up_course_builds_from_its_folders(tmp_path):
+    from PIL import Image
+
+    repo = tmp_path / "repo"
+    for folder in ("notebooks", "exercises", "docs", "benchmarks"):
+        (repo / folder).mkdir(parents=True)
+    Image.new("RGB", (8, 6), "red").save(repo / "docs" / "fig.png")
+    (repo / "benchmarks" / "NOTES.md").write_text("notes\n")
+    (repo / "README.md").write_text("# made-up\n\nA made-up course.\n\nMore.\n\n## Opening the course\n\nopen\n\n"
+                                    "## Exercises\n\n### For students\n\ndo\n\n### For instructors\n\ngrade\n")
+    widget = {"output_type": "display_data", "metadata": {},
+              "data": {"text/plain": "interactive(...)", book.WIDGET_VIEW: {"model_id": "1", "version_major": 2}}}
+    (repo / "notebooks" / "00_intro.ipynb").write_text(_notebook(
+        ("markdown", "# 00 · Intro with $x$\n\n$$\\mathbf H \\delta x = -g$$\n\n![a figure](../docs/fig.png)\n\n"
+                     "[the notes](../benchmarks/NOTES.md), [the exercise](../exercises/ex01_a.ipynb)"),
+        ("code", "interactive()"), outputs=[widget]))
+    (repo / "notebooks" / "09_more.ipynb").write_text(_notebook(("markdown", "# 09 · More")))
+    (repo / "notebooks" / "95_appendix.ipynb").write_text(_notebook(("markdown", "# 95 · Appendix")))
+    (repo / "exercises" / "ex01_a.ipynb").write_text(_notebook(("markdown", "# Exercise 1"),
+                                                               ("code", "# YOUR CODE HERE")))
+    site = book.build(tmp_path / "out", root=repo)
+    nav = re.search(r'<nav class="[^"]*bd-docs-nav.*?</nav>', (site / "index.html").read_text(), re.S)[0]
+    assert re.findall(r'<span class="caption-text">(.*?)</span>', nav) == \
+        ["Start here", "The lesson", "Beyond the lesson", "Exercises", "For instructors"]
+    assert re.findall(r'href="([^"#]+)\.html"', nav) == \
+        ["students", "notebooks/00_intro", "notebooks/09_more", "exercises/ex01_a", "instructors",
+         "notebooks/95_appendix"]
+    intro = (site / "notebooks" / "00_intro.html").read_text()
+    assert book.WIDGET_NOTE.split("`")[0].strip("*") in intro and "interactive(...)" not in intro
+    assert f"{book.REPOSITORY_URL}/blob/{book.REPOSITORY_BRANCH}/benchmarks/NOTES.md" in intro
+    assert 'href="../exercises/ex01_a.html"' in intro
+    assert list((site / "_images").glob("fig*.png")), "the notebook's image is not in the site"
+    assert "grade" in (site / "instructors.html").read_text() and "open" in (site / "students.html").read_text()
+    assert book.check_site(site) == []
+
+    # A link to a file that does not exist fails the build, naming the notebook.
+    (repo / "notebooks" / "09_more.ipynb").write_text(_notebook(("markdown", "# 09 · More\n\n[gone](gone.md)")))
+    with pytest.raises(RuntimeError, match="09_more.ipynb.*gone.md"):
+        book.build(tmp_path / "out", root=repo)
+
+
 def test_notebook_parts_by_number():
     assert [book.notebook_part(n) for n in ("00_a.ipynb", "08_b.ipynb", "09_c.ipynb", "89_d.ipynb", "90_e.ipynb")] \
         == ["lesson", "lesson", "beyond", "beyond", "appendix"]
