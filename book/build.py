@@ -21,6 +21,7 @@ another host (the site works offline). Usage::
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import re
@@ -225,6 +226,20 @@ def static_notebook(path: Path, folder: str, pages: set[str], root: Path = ROOT)
     return (json.dumps(nb, indent=1, ensure_ascii=False) + "\n").encode()
 
 
+#: TeX commands that only choose a font: dropped from a plain-text title (``\\mathbf H`` is "H").
+FONT_COMMANDS = ("mathbf", "mathrm", "mathit", "mathcal", "mathsf", "boldsymbol", "bm", "text", "operatorname")
+
+
+def plain_title(title: str) -> str:
+    """A page title as plain text for the browser's tab and the print header, which cannot typeset math:
+    tags and math delimiters dropped, font commands dropped, other commands by name (``\\xi`` is "xi")."""
+    text = re.sub(r"<[^>]+>", "", title)
+    text = re.sub(r"\\[()\[\]]|\$", "", text)
+    text = re.sub(r"\\(?:{})\b\s*".format("|".join(FONT_COMMANDS)), "", text)  # noqa: UP032 (a regex's braces)
+    text = re.sub(r"\\([A-Za-z]+)", r"\1", text)
+    return re.sub(r"\s+", " ", text.replace("{", "").replace("}", "")).strip()
+
+
 # -------------------------------------------------------------------------------------------- staging
 def write_if_changed(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` unless it already holds exactly that (keeps Sphinx's rebuild incremental)."""
@@ -279,11 +294,18 @@ def run_sphinx(src: Path, html: Path, doctrees: Path, jobs: str = "1") -> None:
     RuntimeError
         With Sphinx's warnings when the build fails.
     """
-    cmd = [sys.executable, "-m", "sphinx", "-b", "html", "-c", str(CONF_DIR), "-d", str(doctrees),
+    # Sphinx rebuilds what changed in the sources and in config values, not in the code of book/: when that
+    # changed since the last build, read everything afresh (-E).
+    stamp = doctrees / "book-code.sha256"
+    code = hashlib.sha256(b"".join(p.read_bytes() for p in sorted(CONF_DIR.rglob("*")) if p.is_file()
+                                   and "__pycache__" not in p.parts)).hexdigest()
+    fresh = ["-E"] if not stamp.is_file() or stamp.read_text() != code else []
+    cmd = [sys.executable, "-m", "sphinx", "-b", "html", "-c", str(CONF_DIR), "-d", str(doctrees), *fresh,
            "-W", "--keep-going", "-q", "-j", jobs, str(src), str(html)]
     done = subprocess.run(cmd, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"sphinx-build failed ({done.returncode}):\n{done.stderr}\n{done.stdout}")
+    stamp.write_text(code)
 
 
 # -------------------------------------------------------------------------------------------- checking
@@ -294,17 +316,40 @@ RESOURCE_ATTRIBUTES = {"script": "src", "img": "src", "link": "href", "iframe": 
 LINK_REFERENCES = {"canonical", "alternate", "index", "search", "next", "prev", "author", "license", "help"}
 
 
+#: Elements whose text is not prose: code, scripts, and the math MathJax typesets.
+NOT_PROSE = {"pre", "code", "script", "style", "textarea", "kbd", "samp"}
+#: HTML elements without an end tag.
+VOID = {"area", "base", "br", "col", "embed", "hr", "img", "input", "link", "meta", "source", "track", "wbr"}
+#: TeX left in the prose: math that the Markdown parser did not recognise (shown raw, or with stray dollars).
+RAW_TEX = re.compile(r"\$\$|\\\(|\\\)|\\\[|\\\]|\\begin\{")
+
+
 class _PageParser(HTMLParser):
-    """Collects a page's element ids, the links it follows (``<a href>``) and the resources it loads."""
+    """Collects a page's element ids, the links it follows (``<a href>``), the resources it loads and the raw
+    TeX in its prose (outside code and math elements)."""
 
     def __init__(self) -> None:
         super().__init__(convert_charrefs=True)
         self.ids: set[str] = set()
         self.links: list[str] = []
         self.loads: list[str] = []
+        self.raw_tex: list[str] = []
+        self._open: list[bool] = []  # one per open element: is it (or an ancestor) code or math?
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag not in VOID and self._open:
+            self._open.pop()
+
+    def handle_data(self, data: str) -> None:
+        found = None if self._open and self._open[-1] else RAW_TEX.search(data)
+        if found:  # one report per stretch of text
+            self.raw_tex.append(data[max(0, found.start() - 40): found.end() + 40].strip())
 
     def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
         a = {k: v or "" for k, v in attrs}
+        if tag not in VOID:
+            skip = tag in NOT_PROSE or "math" in a.get("class", "").split()
+            self._open.append(skip or bool(self._open and self._open[-1]))
         for key in ("id", "name") if tag == "a" else ("id",):
             if a.get(key):
                 self.ids.add(a[key])
@@ -328,7 +373,8 @@ def check_site(html: Path) -> list[str]:
     """Problems of the built site at ``html``, one line each (an empty list: the site is sound).
 
     - every local link and resource of every page resolves to a file, and a ``#fragment`` to an id there;
-    - no page and no stylesheet loads anything from another host (scripts, styles, fonts, images).
+    - no page and no stylesheet loads anything from another host (scripts, styles, fonts, images);
+    - no page shows raw TeX (``$$``, ``\\(``, ``\\begin{``) outside code and math elements.
     Links the reader follows to other hosts (Binder, the repository) are allowed.
     """
     # Pages only: _static holds the theme's template fragments (Jinja, not HTML) and _sources the sources.
@@ -336,6 +382,7 @@ def check_site(html: Path) -> list[str]:
     problems = []
     for page, parsed in sorted(pages.items()):
         rel = page.relative_to(html).as_posix()
+        problems += [f"{rel}: raw TeX in the text: ...{text}..." for text in parsed.raw_tex]
         for url in parsed.loads:
             if is_external(url):
                 problems.append(f"{rel}: loads {url} from another host")

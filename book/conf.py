@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from build import REPOSITORY_BRANCH, REPOSITORY_URL  # noqa: E402  (the setting lives in one place)
+from build import REPOSITORY_BRANCH, REPOSITORY_URL, plain_title  # noqa: E402  (one place for the setting)
 
 project = "Pose Graph Optimization"
 author = "posegraph-lesson"
@@ -33,7 +33,12 @@ nb_execution_mode = "off"
 # myst-nb would load require.js and the widget manager from a CDN; the static pages show a note instead
 # (book/build.py), and the live widgets run after the launch button opens the notebook.
 nb_ipywidgets_js: dict = {}
+# An unknown TeX macro is an error box (MathJax's noundefined package would print it in red as text), which
+# tests/test_book.py sees.
+mathjax3_config = {"tex": {"packages": {"[-]": ["noundefined"]}}}
 myst_enable_extensions = ["dollarmath", "amsmath", "colon_fence"]
+# $$...$$ inside a paragraph is display math, as JupyterLab shows it (MyST would otherwise read $ $...$ $).
+myst_dmath_double_inline = True
 # README sections link to their own headings (#exercises): give headings anchors, as GitHub does.
 myst_heading_anchors = 3
 
@@ -43,6 +48,8 @@ html_sourcelink_suffix = ""
 html_theme = "sphinx_book_theme"
 html_title = "Pose Graph Optimization: the course"
 html_static_path: list[str] = []
+# A page's icon (without one the browser asks the server for /favicon.ico).
+html_favicon = "_static/favicon.svg"
 html_last_updated_fmt = None
 html_theme_options = {
     "repository_url": REPOSITORY_URL,
@@ -67,3 +74,17 @@ suppress_warnings = [
     # exercise generator, harmless on the page (the headings render at their written size).
     "myst.header",
 ]
+
+
+def _plain_page_title(app, pagename, templatename, context, doctree):
+    # The <title> (title) and the print header (pagetitle) show the title as text: no raw TeX there.
+    for key in ("title", "pagetitle"):
+        if context.get(key):
+            context[key] = plain_title(context[key])
+
+
+def setup(app):
+    # MathJax on every page, not only on pages with math: the sidebar's titles have math ($\mathbf H$) too.
+    app.set_html_assets_policy("always")
+    # After the book theme's handler, which sets pagetitle.
+    app.connect("html-page-context", _plain_page_title, priority=900)

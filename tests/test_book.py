@@ -5,7 +5,7 @@ follows the folders (every notebook and exercise has a page, in reading order, t
 heading), no page comes from ``solutions/``, every notebook page has its Binder launch link and its
 download link (the committed notebook), and the site check of ``book/build.py`` finds nothing, while it
 does find each kind of fault in a small broken site. In headless Chromium (Debian's, driven by
-playwright as in ``tests/test_browser.py``), served from 127.0.0.1: the index and three pages typeset
+playwright as in ``tests/test_browser.py``), served from 127.0.0.1: the index and four pages typeset
 their math, load every image, log no console error, and request nothing from another host.
 """
 
@@ -245,19 +245,28 @@ def test_check_site_finds_each_kind_of_fault(tmp_path):
         '<html><head><script src="https://cdn.example.org/x.js"></script>'
         '<link rel="stylesheet" href="../s.css"><link rel="canonical" href="https://example.org/p"></head>'
         '<body id="top"><a href="../missing.html">m</a><a href="p.html#nowhere">n</a><a href="#top">ok</a>'
-        '<a href="https://mybinder.org/v2">ok</a><img src="../i.png"><img src="../gone.png"></body></html>')
+        '<a href="https://mybinder.org/v2">ok</a><img src="../i.png"><img src="../gone.png">'
+        '<p>shown: $$x^2$$ <span class="math">\\(x\\)</span> <code>$$ in code</code><br>'
+        '<span class="math notranslate"><span>\\begin{a}</span></span></p></body></html>')
     (tmp_path / "s.css").write_text('@import "https://fonts.example.org/f.css"; a { background: url(font.woff2) }')
     (tmp_path / "i.png").write_bytes(b"png")
     problems = "\n".join(book.check_site(tmp_path))
     for fault in ("loads https://cdn.example.org/x.js", "../missing.html points to a missing file",
                   "no element with id 'nowhere'", "../gone.png points to a missing file",
-                  "s.css: loads https://fonts.example.org/f.css", "s.css: font.woff2 is missing"):
+                  "s.css: loads https://fonts.example.org/f.css", "s.css: font.woff2 is missing",
+                  "raw TeX in the text: ...shown: $$x^2$$..."):
         assert fault in problems, fault
-    assert len(problems.splitlines()) == 6, problems
+    assert len(problems.splitlines()) == 7, problems
+
+
+def test_plain_title_drops_tex():
+    assert book.plain_title(r'why <span class="math">\(\mathbf H\)</span> is') == "why H is"
+    assert book.plain_title(r"$\boldsymbol\xi$ and $\mathbf{H}^{-1}$") == "xi and H^-1"
 
 
 # ------------------------------------------------------------------------------------------------ browser
-#: JavaScript: once MathJax has typeset the page, how many math elements it has and which are left raw.
+#: JavaScript: once MathJax has typeset the page, how many math elements it has, which are left raw, which
+#: MathJax could not typeset (its error messages), and how many TeX delimiters are left in the text.
 _MATH_STATE = """async () => {
   if (window.MathJax && MathJax.startup && MathJax.startup.promise) { await MathJax.startup.promise; }
   const math = Array.from(document.querySelectorAll('.math'));
@@ -266,7 +275,8 @@ _MATH_STATE = """async () => {
   const clone = main.cloneNode(true);
   clone.querySelectorAll('pre, code, mjx-container, script, .highlight').forEach(n => n.remove());
   const dollars = (clone.textContent.match(/\\$\\$|\\\\\\(|\\\\\\[/g) || []).length;
-  return {math: math.length, typeset: document.querySelectorAll('mjx-container').length, raw: raw,
+  const failed = Array.from(document.querySelectorAll('mjx-merror')).map(n => n.getAttribute('data-mjx-error'));
+  return {math: math.length, typeset: document.querySelectorAll('mjx-container').length, raw: raw, failed: failed,
           dollars: dollars, mathjax: !!(window.MathJax && MathJax.version)};
 }"""
 
@@ -280,7 +290,8 @@ _IMAGES = """async () => {
 
 
 def pages_to_open(site: Path) -> list[str]:
-    """The index, the lesson's page with the most math, the chapter beyond with the most images, an exercise."""
+    """The index, the lesson's page with the most math, the chapter beyond with the most images, an exercise,
+    and the student guide (a page without math of its own: the sidebar's titles still need MathJax)."""
     def score(doc: str, what: str) -> int:
         return (site / f"{doc}.html").read_text().count(what)
 
@@ -292,7 +303,7 @@ def pages_to_open(site: Path) -> list[str]:
     chosen += [max(lesson, key=lambda d: score(d, 'class="math'))] if lesson else []
     chosen += [max(beyond, key=lambda d: score(d, "<img"))] if beyond else []
     chosen += exercises[:1]
-    return chosen
+    return chosen + ["students"]
 
 
 @pytest.fixture(scope="module")
@@ -319,7 +330,7 @@ class _QuietHandler(SimpleHTTPRequestHandler):
 @pytest.mark.skipif(sync_playwright is None, reason="playwright-python is not installed")
 def test_pages_in_chromium(site, served, tmp_path_factory):
     chosen = pages_to_open(site)
-    assert len(chosen) == 4, chosen
+    assert len(chosen) == 5, chosen
     profile = tmp_path_factory.mktemp("book-chromium")
     outside: list[str] = []
     report: dict[str, dict] = {}
@@ -347,6 +358,7 @@ def test_pages_in_chromium(site, served, tmp_path_factory):
         assert seen["failed"] == [], f"{doc}: failed requests {seen['failed']}"
         assert seen["math"]["mathjax"], f"{doc}: MathJax did not load"
         assert seen["math"]["raw"] == [] and seen["math"]["dollars"] == 0, f"{doc}: raw math {seen['math']}"
+        assert seen["math"]["failed"] == [], f"{doc}: TeX that MathJax cannot typeset: {seen['math']['failed']}"
         assert seen["images"]["broken"] == [], f"{doc}: images that do not load {seen['images']['broken']}"
     assert sum(s["math"]["typeset"] for s in report.values()) > 0, "no typeset math on the pages opened"
     assert sum(s["images"]["count"] for s in report.values()) > 0, "no images on the pages opened"
