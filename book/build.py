@@ -21,13 +21,15 @@ another host (the site works offline). Usage::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
+import io
 import json
 import os
 import re
 import shutil
-import subprocess
 import sys
+import warnings
 from dataclasses import dataclass, field
 from html.parser import HTMLParser
 from pathlib import Path
@@ -68,7 +70,7 @@ download button saves the `.ipynb`. On your own machine, `make lab` opens the co
 
 
 @dataclass
-class Section:
+class Part:
     """One table-of-contents part: its caption and its documents (staged paths without suffix)."""
 
     caption: str
@@ -91,13 +93,13 @@ def notebook_part(name: str) -> str:
     return "lesson" if number <= 8 else "beyond" if number <= 89 else "appendix"
 
 
-def table_of_contents(root: Path) -> list[Section]:
+def table_of_contents(root: Path) -> list[Part]:
     """The book's parts in reading order, from the folders under ``root`` (empty parts left out)."""
-    parts = {"students": Section("Start here", ["students"]),
-             "lesson": Section("The lesson"),
-             "beyond": Section("Beyond the lesson"),
-             "exercises": Section("Exercises"),
-             "appendix": Section("For instructors", ["instructors"])}
+    parts = {"students": Part("Start here", ["students"]),
+             "lesson": Part("The lesson"),
+             "beyond": Part("Beyond the lesson"),
+             "exercises": Part("Exercises"),
+             "appendix": Part("For instructors", ["instructors"])}
     for path in sorted((root / "notebooks").glob("*.ipynb")):
         parts[notebook_part(path.name)].docs.append(f"notebooks/{path.stem}")
     for path in sorted((root / "exercises").glob("*.ipynb")):
@@ -154,7 +156,7 @@ def guide_page(readme: str, title: str, keywords: tuple[str, ...]) -> str:
     return "\n".join(out).rstrip() + "\n"
 
 
-def index_page(readme: str, parts: list[Section]) -> str:
+def index_page(readme: str, parts: list[Part]) -> str:
     """The home page: the README's first paragraph, how to read the book, the table of contents (one toctree
     per part)."""
     sections = readme_sections(readme)
@@ -249,7 +251,7 @@ def write_if_changed(path: Path, data: bytes) -> None:
     path.write_bytes(data)
 
 
-def stage(root: Path, src: Path) -> list[Section]:
+def stage(root: Path, src: Path) -> list[Part]:
     """Write the book's sources under ``src`` from the repository at ``root``; return the table of contents.
 
     Files in ``src`` that the book no longer has are removed (a renamed notebook leaves no stale page).
@@ -277,7 +279,7 @@ def stage(root: Path, src: Path) -> list[Section]:
     return parts
 
 
-def restore_downloads(root: Path, html: Path, parts: list[Section]) -> None:
+def restore_downloads(root: Path, html: Path, parts: list[Part]) -> None:
     """Put the committed notebooks (not the staged copies with widget notes) behind the download buttons."""
     for part in parts:
         for doc in part.docs:
@@ -300,11 +302,21 @@ def run_sphinx(src: Path, html: Path, doctrees: Path, jobs: str = "1") -> None:
     code = hashlib.sha256(b"".join(p.read_bytes() for p in sorted(CONF_DIR.rglob("*")) if p.is_file()
                                    and "__pycache__" not in p.parts)).hexdigest()
     fresh = ["-E"] if not stamp.is_file() or stamp.read_text() != code else []
-    cmd = [sys.executable, "-m", "sphinx", "-b", "html", "-c", str(CONF_DIR), "-d", str(doctrees), *fresh,
-           "-W", "--keep-going", "-q", "-j", jobs, str(src), str(html)]
-    done = subprocess.run(cmd, capture_output=True, text=True)
-    if done.returncode != 0:
-        raise RuntimeError(f"sphinx-build failed ({done.returncode}):\n{done.stderr}\n{done.stdout}")
+    args = ["-b", "html", "-c", str(CONF_DIR), "-d", str(doctrees), *fresh,
+            "-W", "--keep-going", "-q", "-j", jobs, str(src), str(html)]
+    # In this process (Sphinx's own entry point): a second build, as in the tests, skips the imports' cost.
+    from sphinx.cmd.build import build_main
+
+    log = io.StringIO()
+    with contextlib.redirect_stderr(log), contextlib.redirect_stdout(log), warnings.catch_warnings():
+        # The theme's and MyST's use of Sphinx APIs that Sphinx 11 removes: theirs to change, not the book's.
+        warnings.filterwarnings("ignore", category=DeprecationWarning,
+                                module=r"(sphinx_book_theme|pydata_sphinx_theme|myst_parser|myst_nb)\b")
+        warnings.filterwarnings("ignore", category=PendingDeprecationWarning,
+                                module=r"(sphinx_book_theme|pydata_sphinx_theme|myst_parser|myst_nb)\b")
+        returncode = build_main(args)
+    if returncode != 0:
+        raise RuntimeError(f"sphinx-build failed ({returncode}):\n{log.getvalue()}")
     stamp.write_text(code)
 
 

@@ -13,7 +13,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+if str(Path(__file__).resolve().parent) not in sys.path:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
 from build import REPOSITORY_BRANCH, REPOSITORY_URL, plain_title  # noqa: E402  (one place for the setting)
 
 project = "Pose Graph Optimization"

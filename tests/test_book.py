@@ -148,8 +148,8 @@ def test_publish_workflow_builds_and_uploads_the_book():
 def _notebook(*cells: tuple[str, str], outputs: list | None = None) -> str:
     """A notebook's JSON: ``(kind, source)`` cells; ``outputs`` go to the first code cell."""
     made = []
-    for kind, source in cells:
-        cell = {"cell_type": kind, "metadata": {}, "source": source}
+    for number, (kind, source) in enumerate(cells):
+        cell = {"cell_type": kind, "id": f"cell-{number}", "metadata": {}, "source": source}
         if kind == "code":
             cell |= {"execution_count": 1, "outputs": outputs or []}
             outputs = None
