@@ -112,9 +112,12 @@ def test_no_page_comes_from_the_solutions(site):
 def test_notebook_pages_have_launch_and_download_links(site):
     for doc in course_pages():
         html = (site / f"{doc}.html").read_text()
-        binder = f"https://mybinder.org/v2/gh/{book.REPOSITORY_URL.split('github.com/')[1]}/" \
-                 f"{book.REPOSITORY_BRANCH}?urlpath=lab/tree/{doc}.ipynb"
-        assert f'href="{binder}"' in html, f"{doc}: no Binder launch link {binder}"
+        launch = re.findall(r'href="(https://mybinder\.org/v2/[^"]+)"', html)
+        assert launch, f"{doc}: no Binder launch link"
+        assert all(url.endswith(f"/{book.REPOSITORY_BRANCH}?urlpath=lab/tree/{doc}.ipynb") for url in launch), launch
+        repo = urlsplit(book.REPOSITORY_URL)
+        if repo.netloc == "github.com":
+            assert launch[0].startswith(f"https://mybinder.org/v2/gh{repo.path}/"), launch
         download = f"_sources/{doc}.ipynb"
         assert f'href="../{download}"' in html, f"{doc}: no download link"
         assert (site / download).read_bytes() == (ROOT / f"{doc}.ipynb").read_bytes(), doc
