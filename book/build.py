@@ -8,14 +8,16 @@ The table of contents comes from the folders, so a new notebook appears without 
 - ``exercises/exNN_..``: the exercises as handed out (the stripped student versions, never ``solutions/``);
 - the README's student and instructor sections, each as a page.
 
-Each page's title is its first heading. The sources are staged into ``<out>/src`` (copies; files are rewritten
-only when they change, so Sphinx rebuilds only what changed), Sphinx writes ``<out>/html`` with warnings as
-errors, and the built site is checked: every local link and anchor resolves, and no page loads a resource from
-another host (the site works offline). Usage::
+Each page's title is its first heading. The sources are staged into ``<out>/src``: copies, with widget outputs
+replaced by a note (a static page has no kernel) and links to repository files outside the book pointed at the
+repository; files are rewritten only when they change, so Sphinx rebuilds only what changed. Sphinx writes
+``<out>/html`` with warnings as errors (``book/conf.py``), and the built site is checked: every local link and
+anchor resolves, no page loads a resource from another host (the site works offline), no raw TeX is left in the
+text. Usage::
 
     python book/build.py [--out _build/book]
 
-``BOOK_REPOSITORY_URL`` (see ``book/conf.py``) names the repository the launch buttons open on Binder.
+``BOOK_REPOSITORY_URL`` (below) names the repository the launch buttons open on Binder.
 """
 
 from __future__ import annotations
@@ -100,7 +102,11 @@ def table_of_contents(root: Path) -> list[Part]:
              "beyond": Part("Beyond the lesson"),
              "exercises": Part("Exercises"),
              "appendix": Part("For instructors", ["instructors"])}
-    for path in sorted((root / "notebooks").glob("*.ipynb")):
+    for path in sorted((root / "notebooks").rglob("*.ipynb")):
+        if ".ipynb_checkpoints" in path.parts:
+            continue
+        if path.parent != root / "notebooks":  # a page the table of contents would silently miss
+            raise ValueError(f"{path.relative_to(root)}: the book takes the notebooks in notebooks/ itself")
         parts[notebook_part(path.name)].docs.append(f"notebooks/{path.stem}")
     for path in sorted((root / "exercises").glob("*.ipynb")):
         if not EXERCISE_NAME.match(path.name):

@@ -210,6 +210,18 @@ def test_notebook_parts_by_number():
         book.notebook_part("intro.ipynb")
 
 
+def test_table_of_contents_refuses_what_it_would_miss(tmp_path):
+    (tmp_path / "notebooks" / "appendix").mkdir(parents=True)
+    (tmp_path / "exercises").mkdir()
+    (tmp_path / "notebooks" / "appendix" / "90_x.ipynb").write_text("{}")
+    with pytest.raises(ValueError, match="notebooks/appendix/90_x.ipynb"):
+        book.table_of_contents(tmp_path)
+    (tmp_path / "notebooks" / "appendix" / "90_x.ipynb").unlink()
+    (tmp_path / "exercises" / "extra.ipynb").write_text("{}")
+    with pytest.raises(ValueError, match="exercises/extra.ipynb"):
+        book.table_of_contents(tmp_path)
+
+
 def test_guide_page_takes_matching_sections_with_their_subsections():
     readme = "# T\n\nintro\n\n## Students\n\ns\n\n```\n# not a heading\n```\n\n### Sub\n\nsub\n\n## Other\n\nx\n" \
              "### For instructors\n\ni\n"
