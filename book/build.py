@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import hashlib
+import importlib.util
 import io
 import json
 import os
@@ -469,6 +470,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="build folder (the site is OUT/html)")
     parser.add_argument("--jobs", default="1", help="Sphinx's parallel jobs (-j)")
     args = parser.parse_args(argv)
+    missing = [m for m in ("sphinx", "myst_nb", "sphinx_book_theme") if importlib.util.find_spec(m) is None]
+    if missing:
+        print(f"book: {', '.join(missing)} not installed: pip install -e '.[book]' (make book EXTRAS=dev,book)",
+              file=sys.stderr)
+        return 1
     try:
         html = build(args.out, jobs=args.jobs)
     except (RuntimeError, ValueError, OSError) as exc:
