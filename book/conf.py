@@ -10,12 +10,24 @@ and repository buttons point to. Its default is a placeholder; the publish workf
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 from pathlib import Path
 
-if str(Path(__file__).resolve().parent) not in sys.path:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-from build import REPOSITORY_BRANCH, REPOSITORY_URL, plain_title  # noqa: E402  (one place for the setting)
+
+def _book_build():
+    """book/build.py as the module ``book_build`` (by path: a top-level name ``build`` may be another package)."""
+    if "book_build" not in sys.modules:
+        spec = importlib.util.spec_from_file_location("book_build", Path(__file__).resolve().parent / "build.py")
+        module = sys.modules["book_build"] = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    return sys.modules["book_build"]
+
+
+# The settings live in book/build.py, in one place.
+REPOSITORY_URL = _book_build().REPOSITORY_URL
+REPOSITORY_BRANCH = _book_build().REPOSITORY_BRANCH
+plain_title = _book_build().plain_title
 
 project = "Pose Graph Optimization"
 author = "posegraph-lesson"

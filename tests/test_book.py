@@ -29,8 +29,10 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 _spec = importlib.util.spec_from_file_location("book_build", ROOT / "book" / "build.py")
-book = sys.modules.setdefault("book_build", importlib.util.module_from_spec(_spec))
-_spec.loader.exec_module(book)
+if "book_build" not in sys.modules:  # the name book/conf.py loads it under, too
+    sys.modules["book_build"] = importlib.util.module_from_spec(_spec)
+    _spec.loader.exec_module(sys.modules["book_build"])
+book = sys.modules["book_build"]
 
 try:
     from playwright.sync_api import sync_playwright
