@@ -65,14 +65,18 @@ def first_heading(path: Path) -> str:
     raise AssertionError(f"{path}: no heading")
 
 
-def page_title(html: Path) -> str:
-    """The article's ``<h1>`` of a built page as text (MathJax's ``\\(...\\)`` delimiters kept)."""
-    article = html.read_text().split('<article class="bd-article"', 1)[1]
-    h1 = re.search(r"<h1[^>]*>(.*?)</h1>", article, re.S)[1]
-    text = html_module.unescape(re.sub(r"<[^>]+>", "", h1)).replace("#", "")
-    # Sphinx's smart quotes: the typographic forms back to the typed ones
-    text = text.translate(str.maketrans({"’": "'", "‘": "'", "“": '"', "”": '"'}))
+def as_text(markup: str) -> str:
+    """HTML as the text a reader sees: tags dropped, entities decoded, Sphinx's smart quotes typed again,
+    runs of white space one space (MathJax's ``\\(...\\)`` delimiters kept)."""
+    text = html_module.unescape(re.sub(r"<[^>]+>", "", markup))
+    text = text.translate(str.maketrans({"\u2019": "'", "\u2018": "'", "\u201c": '"', "\u201d": '"'}))
     return re.sub(r"\s+", " ", text).strip()
+
+
+def page_title(html: Path) -> str:
+    """The article's ``<h1>`` of a built page as text."""
+    article = html.read_text().split('<article class="bd-article"', 1)[1]
+    return as_text(re.search(r"<h1[^>]*>(.*?)</h1>", article, re.S)[1]).replace("#", "").strip()
 
 
 # ------------------------------------------------------------------------------------------------- static
@@ -128,7 +132,7 @@ def test_notebook_pages_have_launch_and_download_links(site):
 def test_the_guides_are_the_readme_sections(site):
     readme = (ROOT / "README.md").read_text()
     for name, (_, keywords) in book.GUIDES.items():
-        text = re.sub(r"<[^>]+>", "", (site / f"{name}.html").read_text()).lower()
+        text = as_text((site / f"{name}.html").read_text()).lower()
         for _level, heading, _body in book.readme_sections(readme)[1:]:
             if any(k in heading.lower() for k in keywords):
                 assert heading.replace("`", "").lower() in text, f"{name}: README section {heading!r} missing"
