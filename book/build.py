@@ -339,8 +339,11 @@ LINK_REFERENCES = {"canonical", "alternate", "index", "search", "next", "prev", 
 NOT_PROSE = {"pre", "code", "script", "style", "textarea", "kbd", "samp"}
 #: HTML elements without an end tag.
 VOID = {"area", "base", "br", "col", "embed", "hr", "img", "input", "link", "meta", "source", "track", "wbr"}
-#: TeX left in the prose: math that the Markdown parser did not recognise (shown raw, or with stray dollars).
-RAW_TEX = re.compile(r"\$\$|\\\(|\\\)|\\\[|\\\]|\\begin\{")
+#: Stands for a math element in a page's prose (see ``_PageParser.raw_tex``).
+MATH_MARK = "\x00"
+#: TeX left in the prose: math that the Markdown parser did not recognise (shown raw, or with stray dollars
+#: beside a math element, as ``$$a$$`` inside a paragraph becomes when read as ``$`` ``$a$`` ``$``).
+RAW_TEX = re.compile(r"\$\$|\\\(|\\\)|\\\[|\\\]|\\begin\{|\$\x00|\x00\$")
 
 
 class _PageParser(HTMLParser):
@@ -352,23 +355,34 @@ class _PageParser(HTMLParser):
         self.ids: set[str] = set()
         self.links: list[str] = []
         self.loads: list[str] = []
-        self.raw_tex: list[str] = []
+        self._prose: list[str] = []  # the text outside code and math, MATH_MARK for each math element
         self._open: list[bool] = []  # one per open element: is it (or an ancestor) code or math?
+
+    def raw_tex(self) -> list[str]:
+        """Excerpts of the prose around each stretch of raw TeX (a math element shown as ``[math]``)."""
+        prose, found, end = "".join(self._prose), [], 0
+        for match in RAW_TEX.finditer(prose):
+            if match.start() >= end:  # one report for matches close together ($$...$$)
+                end = match.end() + 40
+                found.append(prose[max(0, match.start() - 40): end].replace(MATH_MARK, "[math]").strip())
+        return found
 
     def handle_endtag(self, tag: str) -> None:
         if tag not in VOID and self._open:
             self._open.pop()
 
     def handle_data(self, data: str) -> None:
-        found = None if self._open and self._open[-1] else RAW_TEX.search(data)
-        if found:  # one report per stretch of text
-            self.raw_tex.append(data[max(0, found.start() - 40): found.end() + 40].strip())
+        if not (self._open and self._open[-1]):
+            self._prose.append(data)
 
     def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
         a = {k: v or "" for k, v in attrs}
         if tag not in VOID:
-            skip = tag in NOT_PROSE or "math" in a.get("class", "").split()
-            self._open.append(skip or bool(self._open and self._open[-1]))
+            inside = bool(self._open and self._open[-1])
+            math = "math" in a.get("class", "").split()
+            if math and not inside:
+                self._prose.append(MATH_MARK)
+            self._open.append(inside or math or tag in NOT_PROSE)
         for key in ("id", "name") if tag == "a" else ("id",):
             if a.get(key):
                 self.ids.add(a[key])
@@ -401,7 +415,7 @@ def check_site(html: Path) -> list[str]:
     problems = []
     for page, parsed in sorted(pages.items()):
         rel = page.relative_to(html).as_posix()
-        problems += [f"{rel}: raw TeX in the text: ...{text}..." for text in parsed.raw_tex]
+        problems += [f"{rel}: raw TeX in the text: ...{text}..." for text in parsed.raw_tex()]
         for url in parsed.loads:
             if is_external(url):
                 problems.append(f"{rel}: loads {url} from another host")

@@ -181,7 +181,8 @@ def test_a_made_up_course_builds_from_its_folders(tmp_path):
     widget = {"output_type": "display_data", "metadata": {},
               "data": {"text/plain": "interactive(...)", book.WIDGET_VIEW: {"model_id": "1", "version_major": 2}}}
     (repo / "notebooks" / "00_intro.ipynb").write_text(_notebook(
-        ("markdown", "# 00 · Intro with $x$\n\n$$\\mathbf H \\delta x = -g$$\n\n![a figure](../docs/fig.png)\n\n"
+        ("markdown", "# 00 · Intro with $x$\n\n$$\\mathbf H \\delta x = -g$$\n\n"
+                     "In a paragraph:\n$$a = b$$\nas JupyterLab shows it.\n\n![a figure](../docs/fig.png)\n\n"
                      "[the notes](../benchmarks/NOTES.md), [the exercise](../exercises/ex01_a.ipynb)"),
         ("code", "interactive()"), outputs=[widget]))
     (repo / "notebooks" / "09_more.ipynb").write_text(_notebook(("markdown", "# 09 · More")))
@@ -275,7 +276,7 @@ def test_check_site_finds_each_kind_of_fault(tmp_path):
     for fault in ("loads https://cdn.example.org/x.js", "../missing.html points to a missing file",
                   "no element with id 'nowhere'", "../gone.png points to a missing file",
                   "s.css: loads https://fonts.example.org/f.css", "s.css: font.woff2 is missing",
-                  "raw TeX in the text: ...shown: $$x^2$$..."):
+                  "shown: $$x^2$$ [math] [math]"):
         assert fault in problems, fault
     assert len(problems.splitlines()) == 7, problems
 
