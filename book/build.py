@@ -54,6 +54,15 @@ NOTEBOOK_NAME = re.compile(r"^(?P<number>\d{2})_[A-Za-z0-9_-]+\.ipynb$")
 #: An exercise's name, as ``posegraph_lesson.exercise_gen`` writes it.
 EXERCISE_NAME = re.compile(r"^ex\d{2}_[A-Za-z0-9_-]+\.ipynb$")
 
+#: Notebooks that the course's notebooks already link to but that are still being written (they are on their
+#: authors' branches). Until one arrives in notebooks/, a link to it shows as its plain text; any other link
+#: to a missing file fails the build. Delete an entry once its notebook has landed (an entry whose notebook
+#: exists changes nothing).
+PENDING_NOTEBOOKS = {
+    "notebooks/13_outliers_and_robust_kernels.ipynb",
+    "notebooks/17_incremental_smoothing.ipynb",
+}
+
 #: The MIME type of a displayed widget: a static page has no kernel to draw it.
 WIDGET_VIEW = "application/vnd.jupyter.widget-view+json"
 WIDGET_NOTE = ("*This cell shows live sliders when the notebook runs: open it in JupyterLab with the launch "
@@ -201,7 +210,8 @@ def repository_links(markdown: str, folder: str, pages: set[str], root: Path = R
     """``markdown`` with its relative links to repository files that are not book pages pointing to the repository.
 
     ``folder`` is the Markdown's folder in the repository at ``root`` ("" for the top), ``pages`` the book's
-    pages as repository paths (``notebooks/04_x.ipynb``). A link to a page, an anchor or another host is kept.
+    pages as repository paths (``notebooks/04_x.ipynb``). A link to a page, an anchor or another host is kept;
+    a link to a missing notebook of ``PENDING_NOTEBOOKS`` becomes its text.
     """
 
     def rewrite(match: re.Match) -> str:
@@ -210,6 +220,8 @@ def repository_links(markdown: str, folder: str, pages: set[str], root: Path = R
         if parts.scheme or parts.netloc or not parts.path or url.startswith("/"):
             return match[0]
         path = os.path.normpath(os.path.join(folder, unquote(parts.path))).replace(os.sep, "/")
+        if path in PENDING_NOTEBOOKS and not (root / path).exists():
+            return match[1][1:-1]
         if path in pages or path.startswith("../") or not (root / path).exists():
             return match[0]  # a book page, or a missing file: Sphinx's reference check reports the latter
         kind = "tree" if (root / path).is_dir() else "blob"
