@@ -19,7 +19,7 @@ export PYDEVD_DISABLE_FILE_VALIDATION := 1
 
 NBVAL := --nbval-current-env --nbval-sanitize-with tests/nbval_sanitize.cfg --nbval-cell-timeout=600 -p no:cacheprovider
 
-.PHONY: lab test pytest nbval notebooks exercises bench lint clean venv
+.PHONY: lab test pytest nbval nbval-other-cpu notebooks exercises bench lint clean venv
 
 venv: $(STAMP)
 
@@ -43,12 +43,22 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope tests
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope --nbval $(NBVAL) notebooks solutions
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope --nbval-lax $(NBVAL) exercises
+	$(MAKE) --no-print-directory nbval-other-cpu
 
 pytest: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope tests
 
 nbval: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope --nbval $(NBVAL) notebooks solutions
+
+# Strict nbval once more under another OpenBLAS kernel, as on a student's CPU: the committed outputs must not
+# depend on the rounding of the machine that executed them. Prescott (SSE3) rounds unlike the AVX2/AVX-512
+# kernels OpenBLAS picks on today's x86-64; `make nbval-other-cpu OTHER_CPU=Haswell` tries another one.
+# The first command checks that the variable reaches the kernels nbval starts and changes the BLAS kernel.
+OTHER_CPU ?= Prescott
+nbval-other-cpu: $(STAMP)
+	OPENBLAS_CORETYPE=$(OTHER_CPU) $(BIN)/python -m pytest -q -p no:cacheprovider tests/test_blas_kernel.py
+	OPENBLAS_CORETYPE=$(OTHER_CPU) $(BIN)/python -m pytest -q -n 2 --dist loadscope --nbval $(NBVAL) notebooks solutions
 
 # Re-execute the committed notebooks top to bottom (they are stored with outputs for nbval).
 notebooks: $(STAMP)
