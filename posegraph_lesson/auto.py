@@ -34,7 +34,7 @@ METHODS: dict[str, Callable[..., SolverResult]] = {
 def auto_initial_guesses(graph: PoseGraph, error: str = "lesson", **options) -> list[Problem]:
     """The problems ``init="auto"`` solves: one per guess of :data:`AUTO_INITS`, then ``"file"`` if it starts lower.
 
-    ``options`` are the objective's keywords (``gauge, anchor, prior_info``), the same for all.
+    ``options`` are the objective's keywords (``gauge, anchor, prior_info, update``), the same for all.
     """
     file = Problem.build(graph, init="file", error=error, **options)
     # A graph the solvers would refuse (a piece without anchor) is refused before any guess is built.
@@ -79,7 +79,7 @@ def solve_from_each(graph: PoseGraph, *, init: str = "auto", method: str = "lm",
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     fn = METHODS[method]
-    objective = {k: options.pop(k) for k in ("gauge", "anchor", "prior_info") if k in options}
+    objective = {k: options.pop(k) for k in ("gauge", "anchor", "prior_info", "update") if k in options}
     if init != "auto":
         return [fn(graph, init=init, error=error, **objective, **options)]
     return [fn(problem=p, **options) for p in auto_initial_guesses(graph, error, **objective)]
