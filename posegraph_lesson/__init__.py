@@ -7,6 +7,8 @@ The stable public API (used by the notebooks, the exercises and outside scripts)
     cost(graph, poses) -> float                # F(x) = sum e^T Omega e
     gauss_newton(graph, **options) -> SolverResult
     levenberg_marquardt(graph, **options) -> SolverResult   # .poses .cost .iterations .stop_reason .history
+    dogleg(graph, **options) -> SolverResult                 # Powell's dogleg, the same options
+    solve(graph) -> SolverResult               # the best optimum from several initial guesses
     marginal_covariances(result) -> (N, 3, 3)                # with the result's own error model and gauge
 
 Submodules hold the rest, one role each (the README's package section lists them): se2, graph, io,
@@ -14,13 +16,15 @@ datasets, synthetic, metrics, problem, linearize, linalg, gauge, solvers, stoppi
 covariance, symbolic, peers, plotting, widgets, claims, and the exercise machinery.
 """
 
-from . import covariance, datasets, gauge, initial, io, linearize, metrics, peers, se2, solvers, synthetic
+from . import auto, covariance, datasets, gauge, initial, io, linearize, metrics, peers, se2, solvers, synthetic
+from .auto import solve
 from .covariance import marginal_covariances, to_pose_frame
 from .graph import PoseGraph
 from .initial import initial_guess
 from .io import GraphFileError, read_graph, write_g2o
 from .linearize import cost
 from .solvers import IterationRecord, SolverResult, gauss_newton, levenberg_marquardt
+from .trust_region import dogleg
 
 __version__ = "0.1.0"
 
@@ -29,9 +33,11 @@ __all__ = [
     "IterationRecord",
     "PoseGraph",
     "SolverResult",
+    "auto",
     "cost",
     "covariance",
     "datasets",
+    "dogleg",
     "gauge",
     "gauss_newton",
     "initial",
@@ -44,6 +50,7 @@ __all__ = [
     "peers",
     "read_graph",
     "se2",
+    "solve",
     "solvers",
     "synthetic",
     "to_pose_frame",
