@@ -25,6 +25,7 @@ dependencies:
   - ruff>=0.6
   - nbstripout>=0.7
   - nbgrader>=0.9.6
+  - threadpoolctl>=3.1
   - playwright>=1.45
   - pip
   - pip:
