@@ -36,20 +36,39 @@ def _logmap_model() -> tuple[ErrorFn, JacobianFn]:
     return symbolic.logmap_error, symbolic.logmap_jacobians
 
 
-def error_model(error: str = "lesson") -> tuple[ErrorFn, JacobianFn]:
-    """The residual function and its Jacobians for an error definition.
+def error_model(error: str = "lesson", update: str = "additive") -> tuple[ErrorFn, JacobianFn]:
+    """The residual function and its Jacobians for an error definition and an update rule.
 
     Parameters
     ----------
     error : {"lesson", "logmap"}
         ``"lesson"``: the lesson's between-error (:func:`se2.between_error`, g2o's EDGE_SE2).
         ``"logmap"``: the SE(2) log-map of the relative error (GTSAM's BetweenFactor<Pose2>).
+    update : {"additive", "manifold"}
+        What the Jacobians differentiate with respect to: ``"additive"``, the global ``[x, y, theta]``
+        of the lesson's ``x + dx``; ``"manifold"``, the local perturbation ``d`` of ``x ⊞ d = x ∘ Exp(d)``.
+        This is the one place the local linearization lives: by the chain rule it is the global
+        Jacobian times :func:`se2.boxplus_jacobian` of each end (written out for the lesson's error,
+        :func:`se2.between_jacobians_local`).
     """
     if error == "lesson":
-        return se2.between_error, se2.between_jacobians
-    if error == "logmap":
-        return _logmap_model()
-    raise ValueError(f"unknown error definition {error!r}; use 'lesson' or 'logmap'")
+        fun, jac = se2.between_error, se2.between_jacobians
+        if update == "manifold":
+            return fun, se2.between_jacobians_local
+    elif error == "logmap":
+        fun, jac = _logmap_model()
+    else:
+        raise ValueError(f"unknown error definition {error!r}; use 'lesson' or 'logmap'")
+    if update == "additive":
+        return fun, jac
+    if update != "manifold":
+        raise ValueError(f"unknown update {update!r}; use 'additive' or 'manifold'")
+
+    def local_jacobians(xi: Array, xj: Array, z: Array) -> tuple[Array, Array]:
+        A, B = jac(xi, xj, z)
+        return A @ se2.boxplus_jacobian(np.asarray(xi)[..., 2]), B @ se2.boxplus_jacobian(np.asarray(xj)[..., 2])
+
+    return fun, local_jacobians
 
 
 def residuals(graph: PoseGraph, poses: ArrayLike | None = None, *, error: str = "lesson") -> Array:
@@ -85,16 +104,26 @@ def variable_index(n_poses: int, fixed: Sequence[int] | ArrayLike = ()) -> NDArr
     return idx
 
 
-def apply_increment(poses: ArrayLike, dx: ArrayLike, fixed: Sequence[int] | ArrayLike = ()) -> Array:
-    """Add the increment ``dx`` (3 * free poses,) to the free poses; headings wrapped.
+def apply_increment(
+    poses: ArrayLike, dx: ArrayLike, fixed: Sequence[int] | ArrayLike = (), update: str = "additive"
+) -> Array:
+    """Apply the step ``dx`` (3 * free poses,) to the free poses; headings wrapped.
 
+    ``update="additive"``: the lesson's ``x_k + dx_k``. ``update="manifold"``: ``x_k ⊞ dx_k =
+    x_k ∘ Exp(dx_k)`` (:func:`se2.boxplus`), ``dx_k`` in the frame of pose k.
     Returns a new (N, 3) array; anchored poses are unchanged.
     """
     x = np.array(poses, dtype=float)
     idx = variable_index(len(x), fixed)
     free = idx >= 0
-    x[free] += np.asarray(dx, dtype=float).reshape(-1, 3)
-    x[:, 2] = se2.wrap(x[:, 2])
+    step = np.asarray(dx, dtype=float).reshape(-1, 3)
+    if update == "manifold":
+        x[free] = se2.boxplus(x[free], step)
+    elif update == "additive":
+        x[free] += step
+        x[:, 2] = se2.wrap(x[:, 2])
+    else:
+        raise ValueError(f"unknown update {update!r}; use 'additive' or 'manifold'")
     return x
 
 
@@ -124,6 +153,12 @@ class Prior:
         r = self.residual(poses)
         return float(r @ self.info @ r)
 
+    def jacobian(self, poses: Array, update: str = "additive") -> Array:
+        """d residual / d step, (3, 3): the identity, or :func:`se2.boxplus_jacobian` for a manifold step."""
+        if update == "manifold":
+            return se2.boxplus_jacobian(float(poses[self.pose][2]))
+        return np.eye(3)
+
 
 def prior_cost(priors: Sequence[Prior], poses: Array) -> float:
     """Sum of the prior terms ``r^T Omega_p r``."""
@@ -137,6 +172,7 @@ def normal_equations_loop(
     fixed: Sequence[int] = (0,),
     priors: Sequence[Prior] = (),
     error: str = "lesson",
+    update: str = "additive",
 ) -> tuple[sp.csr_matrix, Array, float]:
     """The lesson's assembly: one edge at a time, scattered into a ``lil_matrix``.
 
@@ -149,6 +185,8 @@ def normal_equations_loop(
         Row indices of anchored poses (their blocks are skipped).
     priors : sequence of Prior
     error : {"lesson", "logmap"}
+    update : {"additive", "manifold"}
+        Differentiate with respect to the global coordinates or the local perturbation (:func:`error_model`).
 
     Returns
     -------
@@ -158,7 +196,7 @@ def normal_equations_loop(
         Cost at ``poses``, priors included.
     """
     x = graph.poses if poses is None else np.asarray(poses, dtype=float)
-    fun, jac = error_model(error)
+    fun, jac = error_model(error, update)
     idx = variable_index(len(x), fixed)
     n = 3 * int((idx >= 0).sum())
     H = sp.lil_matrix((n, n))
@@ -186,8 +224,9 @@ def normal_equations_loop(
         F += float(r @ pr.info @ r)
         if idx[pr.pose] >= 0:
             s = slice(idx[pr.pose], idx[pr.pose] + 3)
-            g[s] += pr.info @ r
-            H[s, s] = H[s, s] + sp.lil_matrix(pr.info)
+            Jp = pr.jacobian(x, update)
+            g[s] += Jp.T @ pr.info @ r
+            H[s, s] = H[s, s] + sp.lil_matrix(Jp.T @ pr.info @ Jp)
     return H.tocsr(), g, F
 
 
@@ -209,6 +248,8 @@ class NormalEquations:
         Row indices of anchored poses (left out of the state vector).
     priors : sequence of Prior
     error : {"lesson", "logmap"}
+    update : {"additive", "manifold"}
+        The Jacobians' parameterization (:func:`error_model`); a prior's Jacobian follows it.
 
     Attributes
     ----------
@@ -226,12 +267,14 @@ class NormalEquations:
         fixed: Sequence[int] = (0,),
         priors: Sequence[Prior] = (),
         error: str = "lesson",
+        update: str = "additive",
     ) -> None:
         self.graph = graph
         self.fixed = np.asarray(fixed, dtype=np.int64)
         self.priors = list(priors)
         self.error = error
-        self._fun, self._jac = error_model(error)
+        self.update = update
+        self._fun, self._jac = error_model(error, update)
         idx = variable_index(graph.n_poses, self.fixed)
         self.var = idx
         self.n = n = 3 * int((idx >= 0).sum())
@@ -404,8 +447,9 @@ class NormalEquations:
                 r = pr.residual(x)
                 F += float(r @ pr.info @ r)
                 if v >= 0:
-                    pvals.append(np.asarray(pr.info, dtype=float).reshape(-1))
-                    g[v : v + 3] += pr.info @ r
+                    Jp = pr.jacobian(x, self.update)
+                    pvals.append((Jp.T @ pr.info @ Jp).reshape(-1))
+                    g[v : v + 3] += Jp.T @ pr.info @ r
             if pvals:
                 vals = np.concatenate([vals] + pvals)
         return vals, g, F
@@ -454,7 +498,8 @@ def normal_equations(
     fixed: Sequence[int] = (0,),
     priors: Sequence[Prior] = (),
     error: str = "lesson",
+    update: str = "additive",
 ) -> tuple[sp.csc_matrix, Array, float]:
     """Vectorized H, g and F in one call (see :class:`NormalEquations`; same results as the loop)."""
     x = graph.poses if poses is None else poses
-    return NormalEquations(graph, fixed, priors, error).assemble(x)
+    return NormalEquations(graph, fixed, priors, error, update).assemble(x)

@@ -185,3 +185,145 @@ def between_jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array
     A[..., 2, 2] = -1.0
     B[..., 2, 2] = 1.0
     return A, B
+
+
+# --------------------------------------------------------------------------------------------------
+# Updates on the manifold: the exponential, the logarithm, x ⊞ dx = x ∘ Exp(dx) and its Jacobians
+# --------------------------------------------------------------------------------------------------
+
+#: Below this ``|phi|`` the exponential and the logarithm use Taylor series (exact to double precision).
+_SERIES_ANGLE = 1e-3
+
+
+def exp(v: ArrayLike) -> Array:
+    """The SE(2) exponential of tangent vectors ``v = [v_x, v_y, w]`` (in the pose's own frame).
+
+    ``Exp(v) = [V(w) [v_x, v_y] ; wrap(w)]`` with
+    ``V(w) = [[sin w / w, -(1 - cos w) / w], [(1 - cos w) / w, sin w / w]]``: the pose reached by moving
+    along a circular arc with constant body velocity ``v`` for unit time. ``Exp(0) = 0`` and its
+    derivative there is the identity.
+
+    Parameters
+    ----------
+    v : array_like, shape (3,) or (M, 3)
+
+    Returns
+    -------
+    ndarray, shape (3,) or (M, 3)
+    """
+    u = _as_poses(v)
+    w = u[..., 2]
+    small = np.abs(w) < _SERIES_ANGLE
+    q = np.where(small, 1.0, w)
+    w2 = w * w
+    a = np.where(small, 1.0 - w2 / 6.0 + w2 * w2 / 120.0, np.sin(q) / q)  # sin w / w
+    b = np.where(small, w / 2.0 - w * w2 / 24.0 + w * w2 * w2 / 720.0, 2.0 * np.sin(0.5 * q) ** 2 / q)  # (1 - cos w) / w
+    out = np.empty(u.shape)
+    out[..., 0] = a * u[..., 0] - b * u[..., 1]
+    out[..., 1] = b * u[..., 0] + a * u[..., 1]
+    out[..., 2] = wrap(w)
+    return out
+
+
+def log(x: ArrayLike) -> Array:
+    """The SE(2) logarithm, the inverse of :func:`exp` for headings in ``(-pi, pi]``.
+
+    ``Log(t, theta) = [V(theta)^-1 t ; theta]`` with ``V^-1 = a(theta) I - (theta / 2) S`` and
+    ``a(theta) = (theta / 2) cot(theta / 2)`` (series near 0). The heading is wrapped first.
+
+    Parameters
+    ----------
+    x : array_like, shape (3,) or (M, 3)
+
+    Returns
+    -------
+    ndarray, shape (3,) or (M, 3)
+    """
+    p = _as_poses(x)
+    th = wrap(p[..., 2])
+    small = np.abs(th) < _SERIES_ANGLE
+    half = 0.5 * np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th * th / 12.0 - th**4 / 720.0, half / np.tan(half))
+    out = np.empty(p.shape)
+    out[..., 0] = a * p[..., 0] + 0.5 * th * p[..., 1]
+    out[..., 1] = a * p[..., 1] - 0.5 * th * p[..., 0]
+    out[..., 2] = th
+    return out
+
+
+def boxplus(x: ArrayLike, dx: ArrayLike) -> Array:
+    """The right-perturbation update ``x ⊞ dx = x ∘ Exp(dx)``, ``dx`` in the frame of ``x``.
+
+    Parameters
+    ----------
+    x, dx : array_like, shape (3,) or (M, 3)
+
+    Returns
+    -------
+    ndarray, shape (3,) or (M, 3)
+        ``[t + R(theta) V(w) [dx_x, dx_y] ; wrap(theta + w)]``.
+    """
+    return compose(x, exp(dx))
+
+
+def boxminus(y: ArrayLike, x: ArrayLike) -> Array:
+    """The inverse of :func:`boxplus`: ``y ⊟ x = Log(x^-1 ∘ y)``, so ``x ⊞ (y ⊟ x) = y``."""
+    return log(relative_pose(x, y))
+
+
+def boxplus_jacobian(theta: ArrayLike) -> Array:
+    """``d(x ⊞ dx) / d dx`` at ``dx = 0`` in global ``[x, y, theta]`` coordinates: ``[[R(theta), 0], [0, 1]]``.
+
+    The derivative of ``Exp`` at 0 is the identity, so a local step ``dx`` moves the position by
+    ``R(theta) dx[:2]`` and the heading by ``dx[2]``. By the chain rule the Jacobian of any function
+    of the pose with respect to the local perturbation is its global Jacobian times this matrix.
+
+    Parameters
+    ----------
+    theta : array_like, shape (...)
+        Headings.
+
+    Returns
+    -------
+    ndarray, shape (..., 3, 3)
+    """
+    th = np.asarray(theta, dtype=float)
+    M = np.zeros(th.shape + (3, 3))
+    M[..., :2, :2] = rot(th)
+    M[..., 2, 2] = 1.0
+    return M
+
+
+def between_jacobians_local(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array, Array]:
+    """Jacobians of :func:`between_error` with respect to right perturbations ``x_i ⊞ d_i``, ``x_j ⊞ d_j``.
+
+    With ``u = R(theta_i)^T (t_j - t_i)`` and the error's heading ``e_theta``::
+
+        A = [[-R(dtheta)^T, -R(dtheta)^T S u], [0, 0, -1]]
+        B = [[ R(e_theta),   0],               [0, 0,  1]]
+
+    (the global :func:`between_jacobians` times :func:`boxplus_jacobian`: ``R(dtheta)^T R(theta_i)^T R(theta_i)``
+    and ``R(dtheta)^T R(theta_i)^T R(theta_j) = R(e_theta)``). ``A`` does not depend on ``theta_i``:
+    the error does not change when the whole edge is rotated, and a local perturbation rotates with the pose.
+
+    Returns
+    -------
+    A, B : ndarray, shape (3, 3) or (M, 3, 3)
+    """
+    pi_, pj, pz = _as_poses(xi), _as_poses(xj), _as_poses(z)
+    shape = _edge_shape(pi_, pj, pz)
+    ci, si = np.cos(pi_[..., 2]), np.sin(pi_[..., 2])
+    cz, sz = np.cos(pz[..., 2]), np.sin(pz[..., 2])
+    dx, dy = pj[..., 0] - pi_[..., 0], pj[..., 1] - pi_[..., 1]
+    ux, uy = ci * dx + si * dy, -si * dx + ci * dy
+    et = pj[..., 2] - pi_[..., 2] - pz[..., 2]
+    ce, se = np.cos(et), np.sin(et)
+    A = np.zeros(shape + (3, 3))
+    B = np.zeros(shape + (3, 3))
+    A[..., 0, 0], A[..., 0, 1], A[..., 1, 0], A[..., 1, 1] = -cz, -sz, sz, -cz
+    A[..., 0, 2] = cz * uy - sz * ux
+    A[..., 1, 2] = -sz * uy - cz * ux
+    A[..., 2, 2] = -1.0
+    B[..., 0, 0], B[..., 0, 1], B[..., 1, 0], B[..., 1, 1] = ce, -se, se, ce
+    B[..., 2, 2] = 1.0
+    return A, B

@@ -553,3 +553,69 @@ def finite_difference_jacobians(
     A = np.stack([column(0, k) for k in range(3)], axis=-1)
     B = np.stack([column(1, k) for k in range(3)], axis=-1)
     return A, B
+
+
+# --------------------------------------------------------------------------------------------------
+# Jacobians with respect to a right perturbation x ⊞ d = x ∘ Exp(d)
+# --------------------------------------------------------------------------------------------------
+
+#: Local perturbations of pose i and pose j (the arguments of ``x ⊞ d``).
+d_i = sp.ImmutableMatrix(sp.symbols("delta_x_i delta_y_i delta_theta_i", real=True))
+d_j = sp.ImmutableMatrix(sp.symbols("delta_x_j delta_y_j delta_theta_j", real=True))
+
+
+def se2_exp_expr(v: sp.MatrixBase) -> sp.ImmutableMatrix:
+    """The SE(2) exponential ``Exp(v) = (V(w) [v_x, v_y], w)`` of a 3x1 SymPy vector.
+
+    ``V(w) = [[sinc w, -(w/2) sinc^2(w/2)], [(w/2) sinc^2(w/2), sinc w]]`` (``(1 - cos w)/w`` written with
+    ``sinc``, so the expression and its derivatives are regular at ``w = 0``).
+    """
+    w = v[2]
+    a, b = sp.sinc(w), w / 2 * sp.sinc(w / 2) ** 2
+    return sp.ImmutableMatrix([a * v[0] - b * v[1], b * v[0] + a * v[1], w])
+
+
+def _boxplus_expr(x: sp.MatrixBase, d: sp.MatrixBase) -> sp.Matrix:
+    """``x ∘ Exp(d)`` for a pose ``x = (x, y, theta)`` in SymPy (no wrap)."""
+    u = se2_exp_expr(d)
+    t = sp.Matrix([x[0], x[1]]) + rot_expr(x[2]) * sp.Matrix([u[0], u[1]])
+    return sp.Matrix([t[0], t[1], x[2] + u[2]])
+
+
+@functools.cache
+def local_jacobians_expr() -> tuple[sp.ImmutableMatrix, sp.ImmutableMatrix]:
+    """Jacobians of the lesson's error w.r.t. right perturbations, derived from ``e(x_i ⊞ d_i, x_j ⊞ d_j)``.
+
+    The error is evaluated at the perturbed poses, differentiated with respect to ``d_i`` and ``d_j``
+    and set to ``d = 0``; the result is simplified. ``sinc`` is replaced by its Taylor polynomial
+    (SymPy's ``series``, to third order) before differentiating: the first derivative at 0 is the same,
+    and the expression then evaluates at ``d = 0`` without a 0/0. It should equal
+    :func:`posegraph_lesson.se2.between_jacobians_local` (the global Jacobians times
+    ``blockdiag(R(theta), 1)``).
+
+    Returns
+    -------
+    A, B : sympy.ImmutableMatrix, shape (3, 3)
+    """
+    e = sp.Matrix(lesson_error_expr())
+    at = dict(zip(XI, _boxplus_expr(XI, d_i), strict=True)) | dict(zip(XJ, _boxplus_expr(XJ, d_j), strict=True))
+    s = sp.Symbol("s")
+    sinc_poly = sp.series(sp.sinc(s), s, 0, 4).removeO()
+    e_pert = e.subs(at, simultaneous=True).replace(sp.sinc, lambda a: sinc_poly.subs(s, a))
+    zero = {s: 0 for s in (*d_i, *d_j)}
+    A = e_pert.jacobian(d_i).subs(zero).applyfunc(_simplify_entry)
+    B = e_pert.jacobian(d_j).subs(zero).applyfunc(_simplify_entry)
+    return sp.ImmutableMatrix(A), sp.ImmutableMatrix(B)
+
+
+@functools.cache
+def lambdify_local_jacobians() -> JacobianFn:
+    """A numpy ``f(xi, xj, z) -> (A, B)`` from :func:`local_jacobians_expr` (derived once, cached)."""
+    evaluate = _lambdify_matrices(EDGE_ARGS, list(local_jacobians_expr()))
+
+    def jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array, Array]:
+        a, b, c, _ = _edge_arrays(xi, xj, z)
+        JA, JB = evaluate(*_edge_columns(a, b, c))
+        return JA, JB
+
+    return jacobians
