@@ -217,7 +217,8 @@ def exp(v: ArrayLike) -> Array:
     q = np.where(small, 1.0, w)
     w2 = w * w
     a = np.where(small, 1.0 - w2 / 6.0 + w2 * w2 / 120.0, np.sin(q) / q)  # sin w / w
-    b = np.where(small, w / 2.0 - w * w2 / 24.0 + w * w2 * w2 / 720.0, 2.0 * np.sin(0.5 * q) ** 2 / q)  # (1 - cos w) / w
+    # (1 - cos w) / w, written with sin^2(w/2): no cancellation for small w
+    b = np.where(small, w / 2.0 - w * w2 / 24.0 + w * w2 * w2 / 720.0, 2.0 * np.sin(0.5 * q) ** 2 / q)
     out = np.empty(u.shape)
     out[..., 0] = a * u[..., 0] - b * u[..., 1]
     out[..., 1] = b * u[..., 0] + a * u[..., 1]

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from test_linearize import priors_for, random_graph, rel_err
 
-from posegraph_lesson import se2, symbolic
 from posegraph_lesson import linearize as L
+from posegraph_lesson import se2, symbolic
 
 
 def random_edges(seed: int, m: int = 200, seam: bool = False):
