@@ -132,12 +132,12 @@ def _log(verbose: bool, k: int, F: float, step: float, lam: float | None) -> Non
         print(f"iter={k:02d} chi2={F:.6f} |dx|={step:.3e}{extra}")
 
 
-def _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, require_gauge):
+def _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, require_gauge, update="additive"):
     x = _initial_poses(graph, poses, init)
     if not np.all(np.isfinite(x)):
         raise ValueError("the initial guess contains NaN or inf")
     fixed, priors = gauge_fix(graph, x, gauge, anchor, prior_info, require=require_gauge)
-    ne = NormalEquations(graph, fixed, priors, error)
+    ne = NormalEquations(graph, fixed, priors, error, update)
     return x, fixed, ne, linalg.make_solver(linear_solver)
 
 
@@ -199,6 +199,7 @@ def gauss_newton(
     anchor: int | Sequence[int] | None = None,
     prior_info: ArrayLike | None = None,
     error: str = "lesson",
+    update: str = "additive",
     max_iterations: int = 50,
     step_tol: float = 1e-8,
     cost_tol: float = 1e-12,
@@ -223,6 +224,9 @@ def gauss_newton(
         Information of the prior when ``gauge="prior"`` (default identity).
     error : {"lesson", "logmap"}
         Residual definition.
+    update : {"additive", "manifold"}
+        How a step is applied: the lesson's ``x + dx``, or ``x ⊞ dx = x ∘ Exp(dx)`` with ``dx`` in each
+        pose's own frame (the Jacobians are then taken with respect to that local perturbation).
     max_iterations : int
     step_tol : float
         Stop when ``||dx|| < step_tol``.
@@ -244,7 +248,7 @@ def gauss_newton(
     SolverResult
     """
     t0 = time.perf_counter()
-    x, fixed, ne, solver = _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, True)
+    x, fixed, ne, solver = _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, True, update)
     upper = bool(getattr(solver, "prefers_upper", False))
     assemble = ne.assemble_upper if upper else ne.assemble
     H, g, F = assemble(x)
@@ -256,7 +260,7 @@ def gauss_newton(
         dx = _solve(solver, H, g, "H", upper)
         step = float(np.linalg.norm(dx))
         _log(verbose, k, F, step, None)
-        x = apply_increment(x, dx, fixed)
+        x = apply_increment(x, dx, fixed, update)
         H_new, g_new, F_new = assemble(x)
         # Model decrease F - L(dx) = -(2 g^T dx + dx^T H dx) = -g^T dx, since H dx = -g.
         predicted = -float(g @ dx)
@@ -292,6 +296,7 @@ def levenberg_marquardt(
     anchor: int | Sequence[int] | None = None,
     prior_info: ArrayLike | None = None,
     error: str = "lesson",
+    update: str = "additive",
     damping: str = "diagonal",
     lambda_init: float = 1e-5,
     lambda_max: float = 1e16,
@@ -350,7 +355,7 @@ def levenberg_marquardt(
     """
     t0 = time.perf_counter()
     x, fixed, ne, solver = _setup(
-        graph, poses, init, gauge, anchor, prior_info, error, linear_solver, gauge != "none"
+        graph, poses, init, gauge, anchor, prior_info, error, linear_solver, gauge != "none", update
     )
     damping_diagonal(np.zeros(0), damping)  # reject an unknown damping before any work
     upper = bool(getattr(solver, "prefers_upper", False))
@@ -386,7 +391,7 @@ def levenberg_marquardt(
             continue
         step = float(np.linalg.norm(dx))
         _log(verbose, k, F, step, lam_k)
-        x_new = apply_increment(x, dx, fixed)
+        x_new = apply_increment(x, dx, fixed, update)
         F_new = ne.cost(x_new)
         # F - L(dx) = -(2 g^T dx + dx^T H dx) = -g^T dx + lambda dx^T D dx, since (H + lambda D) dx = -g.
         predicted = -float(g @ dx) + (lam_k * float(dx @ (d * dx)) if lam_k else 0.0)

@@ -156,3 +156,71 @@ def test_manifold_and_additive_hessians_are_congruent():
     M = block_diag(*se2.boxplus_jacobian(graph.poses[1:, 2]))
     np.testing.assert_allclose(Hl.toarray(), M.T @ Hg.toarray() @ M, rtol=1e-10, atol=1e-9)
     np.testing.assert_allclose(gl, M.T @ gg, rtol=1e-10, atol=1e-9)
+
+
+# --------------------------------------------------------------------------------------------------
+# The solvers with update="manifold"
+# --------------------------------------------------------------------------------------------------
+
+from conftest import OPTIMA, needs_data  # noqa: E402
+
+from posegraph_lesson import datasets, solvers, synthetic  # noqa: E402
+
+TIGHT = {"rate_tol": 1e-14, "cost_tol": 1e-15, "step_tol": 1e-10}
+
+
+def _methods():
+    out = [solvers.gauss_newton, solvers.levenberg_marquardt]
+    if hasattr(solvers, "dogleg"):
+        out.append(solvers.dogleg)
+    return out
+
+
+@pytest.mark.parametrize("gauge", ["anchor", "prior"])
+def test_manifold_update_reaches_the_additive_optimum_on_the_lesson_arc(gauge):
+    graph, _ = synthetic.lesson_arc(n=40, noise_xy=0.05, noise_theta=0.03, seed=3)
+    for method in _methods():
+        a = method(graph, gauge=gauge, **TIGHT)
+        m = method(graph, gauge=gauge, update="manifold", **TIGHT)
+        assert a.converged and m.converged
+        assert abs(a.cost - m.cost) <= 1e-12 * a.cost
+        np.testing.assert_allclose(m.poses, a.poses, atol=1e-7)
+
+
+def test_manifold_and_additive_gauss_newton_steps_differ_at_second_order():
+    """Same linear system up to coordinates, different retraction: the first steps differ by O(|dx|^2)."""
+    graph, _ = synthetic.lesson_arc(n=20, noise_xy=0.0, noise_theta=0.0)  # exact: the optimum is the truth
+    gaps = []
+    for scale in (0.02, 0.04, 0.08):
+        rng = np.random.default_rng(0)
+        x0 = graph.poses + scale * rng.normal(size=graph.poses.shape) * np.array([0.1, 0.1, 1.0])
+        a = solvers.gauss_newton(graph, poses=x0, max_iterations=1)
+        m = solvers.gauss_newton(graph, poses=x0, update="manifold", max_iterations=1)
+        gaps.append(float(np.abs(a.poses - m.poses).max()))
+    assert gaps[0] > 0
+    assert 3.0 < gaps[1] / gaps[0] < 5.0 and 3.0 < gaps[2] / gaps[1] < 5.0  # quadratic: x2 scale -> x4 gap
+
+
+@needs_data
+@pytest.mark.parametrize("name", sorted(OPTIMA))
+def test_manifold_update_reaches_the_same_optimum_on_real_maps(name):
+    graph = datasets.load(name)
+    for method in _methods():
+        extra = {"max_iterations": 5000} if method is not solvers.gauss_newton else {}
+        a = method(graph, **TIGHT, **extra)
+        m = method(graph, update="manifold", **TIGHT, **extra)
+        assert a.converged and m.converged, (method.__name__, a.stop_reason, m.stop_reason)
+        assert abs(a.cost - m.cost) <= 1e-9 * a.cost, (method.__name__, a.cost, m.cost)
+        assert abs(a.cost - OPTIMA[name]) <= 1e-6 * OPTIMA[name]
+
+
+@needs_data
+def test_manifold_update_on_m3500a_from_a_good_initial_guess():
+    """m3500a's odometry guess is too poor for either update (different stationary points); from the
+    orientation-first guess both reach the same optimum."""
+    graph = datasets.load("m3500a")
+    for method in _methods():
+        a = method(graph, init="orientation_first", **TIGHT)
+        m = method(graph, init="orientation_first", update="manifold", **TIGHT)
+        assert a.converged and m.converged
+        assert abs(a.cost - m.cost) <= 1e-9 * a.cost
