@@ -53,10 +53,11 @@ def arrival_steps(graph: PoseGraph, anchor: int = 0) -> IntArray:
 
 @dataclass
 class StepRecord:
-    """One arrival: the pose, the number of edges it brought, what the smoother did, the wall time (s)."""
+    """One arrival: the pose, the edges it brought, the block rows of R they changed, a rebuild, wall time (s)."""
 
     pose: int
     edges: int
+    touched: int
     relinearized: bool
     seconds: float
 
@@ -124,15 +125,20 @@ class IncrementalSmoother:
         cols = np.array([b[0] for b in blocks], np.int64)
         return cols, np.hstack([b[1] for b in blocks]), -(W @ e)
 
-    def _eliminate(self, cols: IntArray, vals: Array, rhs: Array) -> None:
-        """Fold three new rows into R: a small dense QR with each block row on their elimination path."""
+    def _eliminate(self, cols: IntArray, vals: Array, rhs: Array) -> int:
+        """Fold three new rows into R: a small dense QR with each block row on their elimination path.
+
+        Returns the number of block rows of R changed.
+        """
+        touched = 0
         while cols.size:
+            touched += 1
             k = int(cols[0])
             if self._cols[k] is None:  # an empty block row (a new pose): the rows become it
                 M = np.column_stack([vals, rhs])
                 _householder(M, 3)
                 self._cols[k], self._vals[k], self._rhs[k] = cols, M[:, :-1], M[:, -1]
-                return
+                return touched
             rc, rv = self._cols[k], self._vals[k]
             union = np.union1d(rc, cols)
             M = np.zeros((6, 3 * union.size + 1))
@@ -143,8 +149,9 @@ class IncrementalSmoother:
             _householder(M, 3)  # rows 3-5 are now zero in block column k
             self._cols[k], self._vals[k], self._rhs[k] = union, M[:3, :-1], M[:3, -1]
             if union.size == 1:
-                return  # the new rows are absorbed (only their residual is left)
+                return touched  # the new rows are absorbed (only their residual is left)
             cols, vals, rhs = union[1:], M[3:, 3:-1], M[3:, -1]
+        return touched
 
     def delta(self) -> Array:
         """``delta`` (n_positions, 3) by back-substitution ``R delta = c`` over every block row."""
@@ -269,9 +276,10 @@ class IncrementalSmoother:
             self._cols.append(None)
             self._vals.append(None)
             self._rhs.append(None)
+        touched = 0
         for k in arriving:
             self.edges.append(k)
-            self._eliminate(*self._factor_rows(k))
+            touched += self._eliminate(*self._factor_rows(k))
         n_steps = len(self.history) + 1
         if self.order and n_steps % self.reorder_every == 0:
             self._rebuild(self.estimate())
@@ -281,7 +289,7 @@ class IncrementalSmoother:
             if np.abs(d).max() > self.relinearize_threshold:
                 self._rebuild(self.estimate())
                 relinearized = True
-        rec = StepRecord(t, len(arriving), relinearized, time.perf_counter() - t0)
+        rec = StepRecord(t, len(arriving), touched, relinearized, time.perf_counter() - t0)
         self.history.append(rec)
         return rec
 
