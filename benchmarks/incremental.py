@@ -30,12 +30,14 @@ from posegraph_lesson import datasets, linearize, peers, se2, solvers  # noqa: E
 from posegraph_lesson.incremental import IncrementalSmoother, arrival_steps, prefix_graph  # noqa: E402
 
 
-def run_incremental(graph, **options) -> tuple[np.ndarray, np.ndarray, float, int]:
-    """(final estimate, per-step seconds, total seconds, rebuilds)."""
+def run_incremental(graph, **options) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float, int]:
+    """Estimates after the last arrival and after finish(), per-step seconds, seconds of both, rebuilds."""
     s = IncrementalSmoother(graph, **options)
     t0 = time.perf_counter()
-    x = s.run()
-    return x, s.step_times(), time.perf_counter() - t0, s.rebuilds
+    x_run = s.run()
+    t1 = time.perf_counter()
+    x = s.finish()
+    return x_run, x, s.step_times(), t1 - t0, time.perf_counter() - t1, s.rebuilds
 
 
 def batch_samples(graph, every: int) -> tuple[np.ndarray, np.ndarray]:
@@ -104,8 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     batch = solvers.gauss_newton(graph)
     one_batch = time.perf_counter() - t0
-    x_inc, steps_inc, total_inc, rebuilds = run_incremental(graph)
-    F_inc = linearize.cost(graph, x_inc)
+    x_run, x_inc, steps_inc, total_inc, finish_s, rebuilds = run_incremental(graph)
+    F_run, F_inc = linearize.cost(graph, x_run), linearize.cost(graph, x_inc)
     sizes, batch_sec = batch_samples(graph, args.batch_every)
     grid = np.arange(1, graph.n_poses + 1)
     batch_total = float(np.trapezoid(np.interp(grid, sizes, batch_sec), grid))
@@ -115,8 +117,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"One batch Gauss-Newton solve from the file's guess: {one_batch:.3f} s, F = {batch.cost:.6f}\n")
     print("| method | total for the stream [s] | median step, last 1000 [ms] | final F | rel. to batch |")
     print("|---|---:|---:|---:|---:|")
-    print(f"| posegraph_lesson incremental ({rebuilds} rebuilds) | {total_inc:.1f} | "
-          f"{1e3 * np.median(steps_inc[-1000:]):.2f} | {F_inc:.6f} | {abs(F_inc - batch.cost) / batch.cost:.1e} |")
+    print(f"| posegraph_lesson incremental, after the last arrival ({rebuilds} rebuilds in all) | {total_inc:.1f} | "
+          f"{1e3 * np.median(steps_inc[-1000:]):.2f} | {F_run:.6f} | {abs(F_run - batch.cost) / batch.cost:.1e} |")
+    print(f"| ... then finish() (relinearize until delta < 1e-8) | +{finish_s:.1f} | | {F_inc:.6f} | "
+          f"{abs(F_inc - batch.cost) / batch.cost:.1e} |")
     print(f"| batch re-solve per step (GN, warm start; sampled every {args.batch_every}) | {batch_total:.0f} (est.) | "
           f"{1e3 * batch_sec[-1]:.0f} (at {sizes[-1]} poses) | {batch.cost:.6f} | 0 |")
     if isam2 is not None:

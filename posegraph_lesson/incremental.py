@@ -300,6 +300,19 @@ class IncrementalSmoother:
             self.step()
         return self.estimate()
 
+    def finish(self, tol: float = 1e-8, max_rebuilds: int = 10) -> Array:
+        """Relinearize until the step ``delta`` is below ``tol`` everywhere; return the estimate (N, 3).
+
+        Between relinearizations the estimate carries the linearization error of a ``delta`` up to the
+        threshold; at the end of a stream (or whenever an exact answer is wanted) a few rebuilds, which are
+        Gauss-Newton iterations on the whole factor, remove it.
+        """
+        for _ in range(max_rebuilds):
+            if not self.order or np.abs(self.delta()).max() < tol:
+                break
+            self._rebuild(self.estimate())
+        return self.estimate()
+
     def step_times(self) -> Array:
         """Wall time of each step so far (s), shape (steps,)."""
         return np.array([h.seconds for h in self.history])

@@ -116,3 +116,15 @@ def test_incremental_m3500_prefix_matches_batch():
     pg = inc.prefix_graph(graph, 600)
     batch = solvers.gauss_newton(pg)
     assert abs(linearize.cost(pg, x[:600]) - batch.cost) <= 1e-6 * batch.cost
+
+
+def test_finish_relinearizes_to_the_optimum():
+    graph = looped_arc()
+    s = inc.IncrementalSmoother(graph, relinearize_threshold=0.5, check_every=50)
+    s.run()
+    before = s.rebuilds
+    x = s.finish()
+    batch = solvers.gauss_newton(graph)
+    assert s.rebuilds > before
+    assert abs(linearize.cost(graph, x) - batch.cost) <= 1e-9 * batch.cost
+    assert np.abs(s.delta()).max() < 1e-8
