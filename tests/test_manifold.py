@@ -164,16 +164,13 @@ def test_manifold_and_additive_hessians_are_congruent():
 
 from conftest import OPTIMA, needs_data  # noqa: E402
 
-from posegraph_lesson import datasets, solvers, synthetic  # noqa: E402
+from posegraph_lesson import datasets, solvers, synthetic, trust_region  # noqa: E402
 
 TIGHT = {"rate_tol": 1e-14, "cost_tol": 1e-15, "step_tol": 1e-10}
 
 
 def _methods():
-    out = [solvers.gauss_newton, solvers.levenberg_marquardt]
-    if hasattr(solvers, "dogleg"):
-        out.append(solvers.dogleg)
-    return out
+    return [solvers.gauss_newton, solvers.levenberg_marquardt, trust_region.dogleg]
 
 
 @pytest.mark.parametrize("gauge", ["anchor", "prior"])
