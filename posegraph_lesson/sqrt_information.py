@@ -257,12 +257,13 @@ def factor_nonzeros(H: sp.spmatrix, perm: ArrayLike | None = None) -> int:
     int
         Nonzeros of the upper triangular factor, diagonal included.
     """
-    A = sp.csc_matrix(H)
+    A = sp.csc_matrix(H, copy=True)
+    A.data = np.ones_like(A.data)  # the stored pattern, whatever the values (an entry that rounds to 0 still counts)
     n = A.shape[0]
     if perm is not None:
         p = np.asarray(perm, dtype=np.int64)
         A = A[p][:, p].tocsc()
-    A = (abs(A) + abs(A.T)).tocsc()
+    A = (A + A.T).tocsc()
     struct: list[set[int]] = [set() for _ in range(n)]
     total = 0
     for j in range(n):
