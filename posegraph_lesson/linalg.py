@@ -6,8 +6,8 @@ ordering, the symbolic factorization) do so: the pattern of H never changes duri
 
 ``H`` is symmetric positive (semi-)definite, shape (n, n). ``factor(H)`` takes it whole (both
 triangles, the default) or, with ``upper=True``, as its upper triangle with the diagonal (what a
-Cholesky or LDL^T factorization reads; :meth:`posegraph_lesson.linearize.NormalEquations.assemble_upper`
-builds it directly).
+Cholesky or LDL^T factorization reads; :meth:`posegraph_lesson.linearize.NormalEquations.assemble` builds it
+directly with ``upper=True``, which is what the solvers pass).
 
 Solvers
 -------
@@ -18,11 +18,12 @@ Solvers
     the same pattern only redo the numeric factorization. The fast path.
 ``"qdldl"``
     Sparse LDL^T (the QDLDL code of the OSQP project, package ``qdldl``), reusing its AMD ordering
-    and elimination tree the same way. Simplicial (column by column): as fast as CHOLMOD on M3500,
-    2-8x slower on larger maps. The fallback where cvxopt has no wheel.
+    and elimination tree the same way. Simplicial (column by column): as fast as CHOLMOD on small
+    maps, slower once the factor is large (``benchmarks/RESULTS.md``). The fallback where cvxopt has
+    no wheel.
 ``"splu"``
     SciPy's SuperLU with the COLAMD ordering, refactored from scratch each time: the teaching
-    baseline that needs nothing beyond SciPy (MMD_AT_PLUS_A takes minutes on city10000).
+    baseline that needs nothing beyond SciPy.
 ``"spsolve"``
     ``scipy.sparse.linalg.spsolve``, exactly what the lesson's listing calls.
 ``"dense"``
@@ -37,6 +38,7 @@ import warnings
 from typing import Protocol
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
@@ -50,12 +52,12 @@ class SingularSystemError(ValueError):
 
 class LinearSolver(Protocol):
     name: str
-    #: True when the solver reads only the upper triangle (so callers can skip building the lower one).
-    prefers_upper: bool
 
     def factor(self, H: sp.spmatrix, upper: bool = False) -> None: ...
 
-    def solve(self, b: Array) -> Array: ...
+    def solve(self, b: Array) -> Array:
+        """``H^-1 b`` for b of shape (n,) or (n, k) (several right-hand sides, one factorization)."""
+        ...
 
 
 def symmetric_from_upper(U: sp.spmatrix) -> sp.csc_matrix:
@@ -82,11 +84,10 @@ def _check_square(H: sp.spmatrix | Array) -> None:
 class SuperLUSolver:
     """SciPy's SuperLU (``splu``) with the COLAMD ordering, refactored from scratch each call: the baseline.
 
-    COLAMD, not SuperLU's default MMD_AT_PLUS_A, which takes minutes on city10000.
+    COLAMD, not SuperLU's default MMD_AT_PLUS_A, whose ordering alone is slow on large maps.
     """
 
     name = "splu"
-    prefers_upper = False
 
     def factor(self, H: sp.spmatrix, upper: bool = False) -> None:
         _check_square(H)
@@ -107,7 +108,6 @@ class SpsolveSolver:
     """``scipy.sparse.linalg.spsolve``, exactly what the lesson's listing calls."""
 
     name = "spsolve"
-    prefers_upper = False
 
     def factor(self, H: sp.spmatrix, upper: bool = False) -> None:
         _check_square(H)
@@ -126,11 +126,8 @@ class DenseCholeskySolver:
     """Dense Cholesky (``scipy.linalg.cho_factor``): for small graphs and for the dense-vs-sparse plot."""
 
     name = "dense"
-    prefers_upper = False
 
     def factor(self, H: sp.spmatrix, upper: bool = False) -> None:
-        import scipy.linalg as sla
-
         _check_square(H)
         Hd = H.toarray() if sp.issparse(H) else np.asarray(H, dtype=float)
         try:
@@ -140,8 +137,6 @@ class DenseCholeskySolver:
             raise SingularSystemError(f"dense Cholesky failed: {exc}") from None
 
     def solve(self, b: Array) -> Array:
-        import scipy.linalg as sla
-
         return sla.cho_solve(self._c, np.asarray(b, dtype=float))
 
 
@@ -246,7 +241,6 @@ class _ReusedAnalysisSolver:
     the upper triangle as CSC.
     """
 
-    prefers_upper = True
     #: Residual check: ``||H x - b||_inf <= tol * (max|H| ||x||_inf + ||b||_inf)``; loose, it only catches garbage.
     residual_tol = 1e-6
 
@@ -287,7 +281,7 @@ class _ReusedAnalysisSolver:
 
     def _residual_ok(self, x: Array, b: Array) -> bool:
         U = self._U
-        Hx = U @ x + U.T @ x - U.diagonal() * x
+        Hx = U @ x + U.T @ x - (U.diagonal() * x.T).T  # x: (n,) or (n, k)
         bound = self.residual_tol * (self._scale * np.abs(x).max(initial=0.0) + np.abs(b).max(initial=0.0))
         return bool(np.all(np.isfinite(x)) and np.abs(Hx - b).max(initial=0.0) <= bound)
 
@@ -308,11 +302,11 @@ class CholmodSolver(_ReusedAnalysisSolver):
 
     The fill-reducing ordering and the supernodal symbolic analysis are computed once per pattern;
     each iteration copies the new values into the same matrix and refactors. Dense BLAS kernels on
-    the supernodes make it several times faster than ``"qdldl"`` once the factor is large
-    (city10000: about 2x; a 100k-pose world: about 8x). The ordering is CHOLMOD's AMD, or, from
+    the supernodes make it faster than ``"qdldl"`` once the factor is large, the more so the larger
+    (``benchmarks/RESULTS.md``). The ordering is CHOLMOD's AMD, or, from
     :data:`METIS_MIN_UNKNOWNS` unknowns on and when the package ``pymetis`` is installed, METIS's
     nested dissection of the pose graph (:func:`block_nested_dissection`), whose factor on large 2D
-    maps takes about half the work; :attr:`ordering` says which. Needs H positive definite (gauge
+    maps takes less work; :attr:`ordering` says which. Needs H positive definite (gauge
     fixed, or damped): a zero or negative pivot raises :class:`SingularSystemError`.
     """
 
@@ -388,9 +382,9 @@ class CholmodSolver(_ReusedAnalysisSolver):
         self._numeric()
 
     def _solve(self, b: Array) -> Array:
-        B = self._cvxopt.matrix(b)
+        B = self._cvxopt.matrix(b)  # (n,) -> an n x 1 matrix; (n, k) -> n x k
         self._cvxopt.cholmod.solve(self._F, B)
-        return np.array(B, dtype=float).ravel()
+        return np.array(B, dtype=float).reshape(b.shape)
 
     def factor_nnz(self) -> int:
         """Nonzeros of the strictly lower part of the factor L (the fill)."""
@@ -428,7 +422,9 @@ class QDLDLSolver(_ReusedAnalysisSolver):
         self._solver.update(U, upper=True)
 
     def _solve(self, b: Array) -> Array:
-        return self._solver.solve(b)
+        if b.ndim == 1:
+            return self._solver.solve(b)
+        return np.column_stack([self._solver.solve(np.ascontiguousarray(c)) for c in b.T]).reshape(b.shape)
 
     def factor_nnz(self) -> int:
         """Nonzeros of the strictly lower factor L (the fill; D is the diagonal)."""

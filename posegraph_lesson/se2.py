@@ -138,6 +138,18 @@ def between_error(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> Array:
     ndarray, shape (3,) or (M, 3)
         ``[R(dtheta)^T (R(theta_i)^T (t_j - t_i) - [dx, dy]) ; wrap(theta_j - theta_i - dtheta)]``.
     """
+    e = unwrapped_between_error(xi, xj, z)
+    e[..., 2] = wrap(e[..., 2])
+    return e
+
+
+def unwrapped_between_error(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> Array:
+    """:func:`between_error` with the angle row **not** wrapped: ``theta_j - theta_i - dtheta``.
+
+    What a residual without the wrap sees: across the ``+-pi`` seam of the stored headings its angle
+    row jumps by ``2 pi`` although the poses did not move (the pitfall the lesson's wrap avoids).
+    Shapes as for :func:`between_error`.
+    """
     pi_, pj, pz = _as_poses(xi), _as_poses(xj), _as_poses(z)
     shape = _edge_shape(pi_, pj, pz)
     # Written out entry by entry (no stacks of 2x2 rotations): the solvers call this at every
@@ -150,7 +162,7 @@ def between_error(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> Array:
     e = np.empty(shape + (3,))
     e[..., 0] = cz * ax + sz * ay  # R(dtheta)^T (u - [dx, dy])
     e[..., 1] = -sz * ax + cz * ay
-    e[..., 2] = wrap(pj[..., 2] - pi_[..., 2] - pz[..., 2])
+    e[..., 2] = pj[..., 2] - pi_[..., 2] - pz[..., 2]
     return e
 
 
@@ -272,12 +284,11 @@ def boxminus(y: ArrayLike, x: ArrayLike) -> Array:
     return log(relative_pose(x, y))
 
 
-def boxplus_jacobian(theta: ArrayLike) -> Array:
-    """``d(x ⊞ dx) / d dx`` at ``dx = 0`` in global ``[x, y, theta]`` coordinates: ``[[R(theta), 0], [0, 1]]``.
+def retract_jacobian(theta: ArrayLike) -> Array:
+    """``M(theta) = d(global [x, y, theta]) / d(xi)`` at ``xi = 0`` for a right perturbation ``x * Retract(xi)``.
 
-    The derivative of ``Exp`` at 0 is the identity, so a local step ``dx`` moves the position by
-    ``R(theta) dx[:2]`` and the heading by ``dx[2]``. By the chain rule the Jacobian of any function
-    of the pose with respect to the local perturbation is its global Jacobian times this matrix.
+    ``Retract = Exp`` (GTSAM) and the ``(x, y, theta)`` chart (g2o) have the same derivative at
+    ``xi = 0`` (``dExp(0) = I``): ``[[R(theta), 0], [0, 1]]``.
 
     Parameters
     ----------
@@ -303,7 +314,7 @@ def between_jacobians_local(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple
         A = [[-R(dtheta)^T, -R(dtheta)^T S u], [0, 0, -1]]
         B = [[ R(e_theta),   0],               [0, 0,  1]]
 
-    (the global :func:`between_jacobians` times :func:`boxplus_jacobian`: ``R(dtheta)^T R(theta_i)^T R(theta_i)``
+    (the global :func:`between_jacobians` times :func:`retract_jacobian`: ``R(dtheta)^T R(theta_i)^T R(theta_i)``
     and ``R(dtheta)^T R(theta_i)^T R(theta_j) = R(e_theta)``). ``A`` does not depend on ``theta_i``:
     the error does not change when the whole edge is rotated, and a local perturbation rotates with the pose.
 

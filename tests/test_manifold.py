@@ -91,8 +91,8 @@ def test_local_jacobians_match_sympy_and_finite_differences(seam):
     np.testing.assert_allclose(B, FB, atol=1e-7)
     # chain rule: global Jacobians times d(x ⊞ d)/dd
     GA, GB = se2.between_jacobians(xi, xj, z)
-    np.testing.assert_allclose(A, GA @ se2.boxplus_jacobian(xi[:, 2]), atol=1e-12)
-    np.testing.assert_allclose(B, GB @ se2.boxplus_jacobian(xj[:, 2]), atol=1e-12)
+    np.testing.assert_allclose(A, GA @ se2.retract_jacobian(xi[:, 2]), atol=1e-12)
+    np.testing.assert_allclose(B, GB @ se2.retract_jacobian(xj[:, 2]), atol=1e-12)
 
 
 def test_local_jacobians_differ_from_global():
@@ -147,13 +147,13 @@ def test_manifold_gradient_is_the_derivative_along_local_steps():
 
 
 def test_manifold_and_additive_hessians_are_congruent():
-    """H_local = M^T H_global M with M = blockdiag of boxplus_jacobian: same eigen-structure up to rotation."""
+    """H_local = M^T H_global M with M = blockdiag of retract_jacobian: same eigen-structure up to rotation."""
     graph = random_graph(10)
     Hg, gg, _ = L.normal_equations(graph, fixed=(0,))
     Hl, gl, _ = L.normal_equations(graph, fixed=(0,), update="manifold")
     from scipy.linalg import block_diag
 
-    M = block_diag(*se2.boxplus_jacobian(graph.poses[1:, 2]))
+    M = block_diag(*se2.retract_jacobian(graph.poses[1:, 2]))
     np.testing.assert_allclose(Hl.toarray(), M.T @ Hg.toarray() @ M, rtol=1e-10, atol=1e-9)
     np.testing.assert_allclose(gl, M.T @ gg, rtol=1e-10, atol=1e-9)
 
@@ -162,9 +162,10 @@ def test_manifold_and_additive_hessians_are_congruent():
 # The solvers with update="manifold"
 # --------------------------------------------------------------------------------------------------
 
-from conftest import OPTIMA, needs_data  # noqa: E402
+from conftest import needs_data  # noqa: E402
 
 from posegraph_lesson import datasets, solvers, synthetic, trust_region  # noqa: E402
+from posegraph_lesson.datasets import OPTIMA  # noqa: E402
 
 TIGHT = {"rate_tol": 1e-14, "cost_tol": 1e-15, "step_tol": 1e-10}
 
