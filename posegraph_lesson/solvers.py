@@ -242,6 +242,7 @@ def gauss_newton(
     anchor: int | Sequence[int] | None = None,
     prior_info: ArrayLike | None = None,
     error: str = "lesson",
+    update: str = "additive",
     max_iterations: int = 50,
     step_tol: float = 1e-8,
     cost_tol: float = 1e-12,
@@ -268,6 +269,9 @@ def gauss_newton(
         Information of the prior when ``gauge="prior"`` (default identity).
     error : {"lesson", "logmap"}
         Residual definition.
+    update : {"additive", "manifold"}
+        How a step moves the poses: the lesson's ``x + dx``, or ``x ⊞ dx = x ∘ Exp(dx)`` with ``dx`` in each
+        pose's own frame (the Jacobians are then taken with respect to that local perturbation).
     max_iterations : int
     step_tol : float
         Stop when ``||dx|| < step_tol``.
@@ -285,7 +289,7 @@ def gauss_newton(
         Print the lesson's ``iter=00 chi2=... |dx|=...`` line per iteration.
     problem : Problem, optional
         The problem itself, instead of ``graph`` and the options that define it
-        (``poses, init, gauge, anchor, prior_info, error``).
+        (``poses, init, gauge, anchor, prior_info, error, update``).
 
     Returns
     -------
@@ -293,7 +297,7 @@ def gauss_newton(
     """
     t0 = time.perf_counter()
     problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
-                              prior_info=prior_info)
+                              prior_info=prior_info, update=update)
     obj = Objective(problem, linear_solver, require_gauge=True)
     stop = StoppingTest(step_tol, cost_tol, rate_tol)
     x = problem.initial.copy()
@@ -404,6 +408,7 @@ def levenberg_marquardt(
     anchor: int | Sequence[int] | None = None,
     prior_info: ArrayLike | None = None,
     error: str = "lesson",
+    update: str = "additive",
     damping: str = "diagonal",
     lambda_init: float = 1e-5,
     lambda_max: float = 1e16,
@@ -464,7 +469,7 @@ def levenberg_marquardt(
     """
     t0 = time.perf_counter()
     problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
-                              prior_info=prior_info)
+                              prior_info=prior_info, update=update)
     damping_diagonal(np.zeros(0), damping)  # reject an unknown damping before any work
     obj = Objective(problem, linear_solver, require_gauge=problem.gauge != "none")
     stop = StoppingTest(step_tol, cost_tol, rate_tol)

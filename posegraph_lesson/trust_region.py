@@ -79,6 +79,7 @@ def dogleg(
     anchor: int | Sequence[int] | None = None,
     prior_info: ArrayLike | None = None,
     error: str = "lesson",
+    update: str = "additive",
     radius_init: float | None = None,
     max_iterations: int = 1000,
     step_tol: float = 1e-8,
@@ -114,7 +115,7 @@ def dogleg(
     """
     t0 = time.perf_counter()
     problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
-                              prior_info=prior_info)
+                              prior_info=prior_info, update=update)
     obj = Objective(problem, linear_solver, require_gauge=True)
     stop = StoppingTest(step_tol, cost_tol, rate_tol)
     trials = GaussNewtonTrials(enabled=lookahead > 0)
