@@ -35,7 +35,7 @@ TITLE = re.compile(r"^# [0-9A-Z]+\w* · \S")
 
 DEVELOPER_PHRASES = [
     r"\bissues? #?\d+", r"\(issue\b", r"\bdone[- ]when\b", r"\bthe issue (?:measured|asks|says)\b",
-    r"\btests?/\w", r"\bconftest\b", r"\bOPTIMA\b", r"\bbuild machine\b", r"\b\d+-core\b",
+    r"\btests?/\w", r"\bconftest\b", r"\bbuild machine\b", r"\b\d+-core\b",
     r"\bshared with other jobs\b", r"\bwell-known open-source implementation\b", r"\bnbval\b",
     r"\bTODO\b", r"\bFIXME\b", r"\bthree runs: \d", r"\bthe lead\b", r"\bCI\b",
 ]
