@@ -9,10 +9,13 @@ Usage: python tools/execute_notebooks.py NOTEBOOK.ipynb [...]
 
 from __future__ import annotations
 
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 import nbformat
+from jupyter_client.manager import KernelManager
 from nbclient import NotebookClient
 
 
@@ -27,7 +30,13 @@ def clean(nb: nbformat.NotebookNode) -> None:
 def execute(path: Path, timeout: int = 300) -> None:
     """Run one notebook in a fresh kernel and write it back, outputs included."""
     nb = nbformat.read(path, as_version=4)
-    client = NotebookClient(nb, timeout=timeout, kernel_name="python3",
+    # On POSIX the kernel talks over Unix sockets in a private folder: TCP ports picked by several kernels
+    # starting at once can collide, which shows up as a kernel that never answers.
+    km = None
+    if os.name == "posix":
+        km = KernelManager(kernel_name="python3", transport="ipc",
+                           ip=os.path.join(tempfile.mkdtemp(prefix="pgl-kernel-"), "kernel"))
+    client = NotebookClient(nb, km=km, timeout=timeout, kernel_name="python3",
                             resources={"metadata": {"path": str(path.parent)}})
     client.execute()
     clean(nb)
