@@ -69,19 +69,23 @@ class Objective:
         self.fixed, priors = gauge_fix(problem.graph, problem.initial, problem.gauge, problem.anchors,
                                        problem.prior_info, require=require_gauge)
         self.has_priors = bool(priors)
-        self.equations = NormalEquations(problem.graph, self.fixed, priors, problem.error)
+        self.equations = NormalEquations(problem.graph, self.fixed, priors, problem.error, problem.update)
         self.solver = linalg.make_solver(linear_solver)
         #: H is kept as its upper triangle with the diagonal: what every linear solver reads.
         self.upper = True
         self._diagonal = self.equations.upper_diagonal_slots
 
-    def assemble(self, x: Array) -> tuple[sp.csc_matrix, Array, float]:
-        """H (its upper triangle), g (n,) and F (priors included) at x (N, 3)."""
-        return self.equations.assemble(x, upper=True)
+    def residuals(self, x: Array) -> Array:
+        """Edge residuals (M, 3) at x (N, 3), for :meth:`cost` and :meth:`assemble` at the same point."""
+        return self.equations.residuals(x)
 
-    def cost(self, x: Array) -> float:
-        """F at x (N, 3), priors included, without assembling H."""
-        return self.equations.cost(x)
+    def assemble(self, x: Array, e: Array | None = None) -> tuple[sp.csc_matrix, Array, float]:
+        """H (its upper triangle), g (n,) and F (priors included) at x (N, 3); ``e``: its residuals if at hand."""
+        return self.equations.assemble(x, e, upper=True)
+
+    def cost(self, x: Array, e: Array | None = None) -> float:
+        """F at x (N, 3), priors included, without assembling H; ``e``: its residuals if at hand."""
+        return self.equations.cost(x, e)
 
     def edge_cost(self, x: Array, F: float | None = None) -> float:
         """F of the edges alone at x (what SolverResult reports); ``F`` (priors included) is it when there are none."""
@@ -91,7 +95,7 @@ class Objective:
 
     def retract(self, x: Array, dx: Array) -> Array:
         """The poses (N, 3) after the step dx (n,) on the free poses."""
-        return apply_increment(x, dx, self.fixed)
+        return apply_increment(x, dx, self.fixed, self.problem.update)
 
     def diagonal(self, H: sp.csc_matrix) -> Array:
         """The diagonal of H (n,), read from :meth:`assemble`'s output."""
