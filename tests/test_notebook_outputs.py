@@ -8,7 +8,7 @@ BLAS kernels, SIMD math and summation order differ between processors in the las
 2. **a magnitude of order 1e-10 or smaller** (below 1e-9) as a value (``2.3e-15``, ``1.2e-10``): a quantity
    that small is round-off, or a difference of numbers that agree to ten digits; it is printed as the
    bound it satisfies, ``claim(..., show="bound")`` -> ``below 1e-12``, so a number that follows a bound
-   word (``below``, ``under``, ``<``, ``<=``, ``to``, as in ``= x to 1e-12``) is allowed;
+   word (``below``, ``under``, ``above``, ``over``, ``<``, ``>``, ``to``, as in ``= x to 1e-12``) is allowed;
 3. **an iteration or solve count above 20** (``627 solves``, ``in 120 iterations``): only a run that
    converges fast ends in the same iteration on every CPU; a long damped run's count moves with the
    rounding. Allowed: a count at the run's cap (the line says ``max_iterations``) or after a bound word
@@ -39,7 +39,7 @@ MAX_COUNT = 20
 # A decimal number: optional sign, digits with an optional fraction, optional exponent. Not inside a word
 # (hex addresses, identifiers like x_10 or ex06) and not part of a longer number.
 NUMBER = re.compile(r"(?<![\w.])[-+]?(\d+)(?:\.(\d+))?(?:[eE]([-+]?\d+))?(?![\w.])")
-BOUND_BEFORE = re.compile(r"(?:below|under|<|<=|≤|\bto)\s*$", re.IGNORECASE)
+BOUND_BEFORE = re.compile(r"(?:below|under|above|over|<|<=|≤|>|>=|≥|\bto)\s*$", re.IGNORECASE)
 COUNT = re.compile(r"(?<![\w.])(\d+)\s*(?:iterations?|solves?|it\.|linear solves?|GN steps|LM steps)\b")
 COUNT_BOUND_BEFORE = re.compile(
     r"(?:more than|fewer than|less than|at least|at most|over|under|<|>|<=|>=|≤|≥)\s*$", re.IGNORECASE)
@@ -97,6 +97,7 @@ def test_compared_outputs_are_the_same_on_every_cpu(path: Path):
     ("F = 137.912951 (6 iterations)", False),          # nine digits, a short run
     ("difference 2.3e-15", True),                      # round-off printed as a value
     ("difference below 1e-12", False),                 # ... and as its bound
+    ("smallest eigenvalue: above -1e-15", False),      # a lower bound
     ("relative difference = 0 to 1e-12", False),
     ("|dx|=1.196e-10", True),
     ("max |e| = 0.00e+00", False),                     # an exact zero
