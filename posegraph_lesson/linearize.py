@@ -378,15 +378,18 @@ class NormalEquations:
         A, B = self._jac(xi, xj, z)
         return e, A, B
 
-    def _values(self, poses: ArrayLike, symmetrize: bool = True) -> tuple[Array, Array, float]:
+    def _values(
+        self, poses: ArrayLike, symmetrize: bool = True, weights: Array | None = None
+    ) -> tuple[Array, Array, float]:
         """Per-entry values (36 M + 9 P,) of H in slot order, g (n,) and F, priors included.
 
         ``symmetrize=False`` leaves each edge block ``J^T Omega J`` as computed (symmetric up to
         rounding): enough when only one triangle of it is read, as :meth:`assemble_upper` does.
+        ``weights`` (M,) scales each edge's information (``w_k Omega_k``: IRLS for robust kernels).
         """
         x = np.asarray(poses, dtype=float)
         e, A, B = self.linearize(x)
-        Om = self.graph.info
+        Om = self.graph.info if weights is None else self.graph.info * np.asarray(weights, dtype=float)[:, None, None]
         J = np.concatenate([A, B], axis=2)  # (M, 3, 6)
         JtO = np.swapaxes(J, 1, 2) @ Om  # J^T Omega, (M, 6, 3)
         blocks = JtO @ J  # J^T Omega J = [[Hii, Hij], [Hji, Hjj]], (M, 6, 6)
@@ -410,19 +413,22 @@ class NormalEquations:
                 vals = np.concatenate([vals] + pvals)
         return vals, g, F
 
-    def assemble(self, poses: ArrayLike) -> tuple[sp.csc_matrix, Array, float]:
-        """H (csc, full symmetric), g (n,) and the cost F (priors included) at ``poses`` (N, 3)."""
-        vals, g, F = self._values(poses)
+    def assemble(self, poses: ArrayLike, weights: Array | None = None) -> tuple[sp.csc_matrix, Array, float]:
+        """H (csc, full symmetric), g (n,) and the cost F (priors included) at ``poses`` (N, 3).
+
+        ``weights`` (M,), optional, scales each edge's information (F is then the weighted sum).
+        """
+        vals, g, F = self._values(poses, weights=weights)
         data = np.bincount(self._slot, weights=vals, minlength=self._nnz + 1)[: self._nnz]
         H = sp.csc_matrix((data, self._indices, self._indptr), shape=(self.n, self.n))
         return H, g, F
 
-    def assemble_upper(self, poses: ArrayLike) -> tuple[sp.csc_matrix, Array, float]:
+    def assemble_upper(self, poses: ArrayLike, weights: Array | None = None) -> tuple[sp.csc_matrix, Array, float]:
         """Like :meth:`assemble`, but H as its upper triangle with the diagonal (csc, pattern :attr:`upper_pattern`).
 
         Half the scatter work of the full H; what the Cholesky and LDL^T solvers of :mod:`posegraph_lesson.linalg` read.
         """
-        vals, g, F = self._values(poses, symmetrize=False)
+        vals, g, F = self._values(poses, symmetrize=False, weights=weights)
         data = np.bincount(self._up_slot, weights=vals, minlength=self._nnz_up + 1)[: self._nnz_up]
         U = sp.csc_matrix((data, self._up_indices, self._up_indptr), shape=(self.n, self.n))
         return U, g, F
@@ -432,13 +438,21 @@ class NormalEquations:
         data = np.asarray(U.data)[self._full_from_up]
         return sp.csc_matrix((data, self._indices, self._indptr), shape=(self.n, self.n))
 
+    def edge_costs(self, poses: ArrayLike) -> Array:
+        """Per-edge ``e^T Omega e`` (M,) at ``poses``; the residuals are kept for the next assembly there."""
+        x = np.asarray(poses, dtype=float)
+        c = self._cache
+        if c is not None and c[0].shape == x.shape and np.array_equal(c[0], x):
+            e = c[1]
+        else:
+            e = self._fun(x[self.graph.i], x[self.graph.j], self.graph.z)
+            self._cache = (x.copy(), e)  # LM assembles at this point next if the step is kept
+        return np.einsum("mi,mij,mj->m", e, self.graph.info, e)
+
     def cost(self, poses: ArrayLike) -> float:
         """F at ``poses`` with the priors, without assembling H."""
         x = np.asarray(poses, dtype=float)
-        e = self._fun(x[self.graph.i], x[self.graph.j], self.graph.z)
-        self._cache = (x.copy(), e)  # LM assembles at this point next if the step is kept
-        Oe = np.einsum("mij,mj->mi", self.graph.info, e)
-        return float(np.einsum("mi,mi->", e, Oe)) + prior_cost(self.priors, x)
+        return float(self.edge_costs(x).sum()) + prior_cost(self.priors, x)
 
 
 def _indptr(col_of_entry: NDArray[np.int64], n: int) -> NDArray[np.int32]:

@@ -306,3 +306,44 @@ def plot_covariance_ellipses(poses: ArrayLike, covariances: ArrayLike, ax: Axes 
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     return ax
+
+
+def plot_edge_chi2(graph: PoseGraph, poses: ArrayLike | None, chi2: ArrayLike, ax: Axes | None = None, *,
+                   threshold: float = 7.81, title: str | None = None, cmap: str = "viridis") -> Axes:
+    """Every edge as a segment coloured by its chi2 (log scale), those above ``threshold`` drawn thick in red.
+
+    Parameters
+    ----------
+    graph : PoseGraph
+    poses : array_like, shape (N, 3), or None
+        Where to draw the poses (default ``graph.poses``).
+    chi2 : array_like, shape (M,)
+        Per-edge ``e^T Omega e`` (:func:`posegraph_lesson.diagnostics.edge_chi2`).
+    threshold : float
+        Flag level, by default ``chi2_3(0.95) = 7.81``.
+    """
+    from matplotlib.collections import LineCollection
+    from matplotlib.colors import LogNorm
+
+    x = graph.poses if poses is None else np.asarray(poses, dtype=float)
+    c = np.asarray(chi2, dtype=float)
+    if c.shape != (graph.n_edges,):
+        raise ValueError(f"chi2 must have shape ({graph.n_edges},), got {c.shape}")
+    ax = _axes(ax)
+    segs = np.stack([x[graph.i, :2], x[graph.j, :2]], axis=1)
+    flagged = c > threshold
+    lo = max(float(np.min(c[c > 0])) if np.any(c > 0) else 1e-6, 1e-6)
+    norm = LogNorm(vmin=lo, vmax=max(float(c.max()), threshold, 10 * lo))
+    lines = LineCollection(segs[~flagged], array=np.maximum(c[~flagged], lo), cmap=cmap, norm=norm, linewidths=0.8)
+    ax.add_collection(lines)
+    ax.add_collection(LineCollection(segs[flagged], colors="#D55E00", linewidths=2.0,
+                                     label=f"chi2 > {threshold:.3g} ({int(flagged.sum())} edges)"))
+    ax.figure.colorbar(lines, ax=ax, label="edge chi2 = e' Omega e")
+    ax.autoscale()
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    if title:
+        ax.set_title(title)
+    ax.legend(loc="best")
+    return ax

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from . import linalg
+from . import linalg, robust
 from .gauge import gauge_fix
 from .graph import PoseGraph
 from .linearize import NormalEquations, apply_increment, cost
@@ -79,6 +79,9 @@ class SolverResult:
         Which initial guess was used.
     time : float
         Wall time in seconds (for display; never asserted).
+    weights : ndarray, shape (M,), or None
+        With a robust ``kernel``: each edge's final IRLS weight ``rho'(s)`` (1 on quadratic edges);
+        None for plain least squares.
     """
 
     poses: Array
@@ -90,6 +93,7 @@ class SolverResult:
     method: str = ""
     init: str = "file"
     time: float = 0.0
+    weights: Array | None = None
 
     @property
     def converged(self) -> bool:
@@ -132,18 +136,20 @@ def _log(verbose: bool, k: int, F: float, step: float, lam: float | None) -> Non
         print(f"iter={k:02d} chi2={F:.6f} |dx|={step:.3e}{extra}")
 
 
-def _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, require_gauge):
+def _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, require_gauge, robust_opts):
     x = _initial_poses(graph, poses, init)
     if not np.all(np.isfinite(x)):
         raise ValueError("the initial guess contains NaN or inf")
     fixed, priors = gauge_fix(graph, x, gauge, anchor, prior_info, require=require_gauge)
-    ne = NormalEquations(graph, fixed, priors, error)
+    ne = robust.robustify(NormalEquations(graph, fixed, priors, error), *robust_opts)
     return x, fixed, ne, linalg.make_solver(linear_solver)
 
 
 def _edge_cost(ne: NormalEquations, x: Array, F: float) -> float:
     """F of the edges alone at x (what SolverResult reports), from ``F`` (priors included) when there are none."""
-    return F if not ne.priors else cost(ne.graph, x, error=ne.error)
+    if not ne.priors:
+        return F
+    return ne.edge_cost(x) if hasattr(ne, "edge_cost") else cost(ne.graph, x, error=ne.error)
 
 
 def _solve(solver: linalg.LinearSolver, H, g: Array, what: str, upper: bool = False) -> Array:
@@ -205,6 +211,9 @@ def gauss_newton(
     rate_tol: float = 1e-10,
     linear_solver: str = "auto",
     verbose: bool = False,
+    kernel: str | None = None,
+    kernel_scale: float | None = None,
+    robust_edges: str | ArrayLike = "loop_closures",
 ) -> SolverResult:
     """Gauss-Newton: solve ``H dx = -g`` and take the full step, until a stopping criterion holds.
 
@@ -238,13 +247,23 @@ def gauss_newton(
         ``"auto"`` or a name from :data:`posegraph_lesson.linalg.SOLVERS`.
     verbose : bool
         Print the lesson's ``iter=00 chi2=... |dx|=...`` line per iteration.
+    kernel : {"huber", "cauchy", "geman_mcclure", "dcs"}, optional
+        A robust kernel (:mod:`posegraph_lesson.robust`), applied by iteratively reweighted least
+        squares: each assembly scales edge k's information by ``rho'(s_k)`` at the current poses.
+        With a kernel every cost reported (history, ``cost``, ``initial_cost``) is the robust cost
+        ``sum rho(s_k)``, and ``result.weights`` holds each edge's final weight.
+    kernel_scale : float, optional
+        The kernel's scale (:data:`posegraph_lesson.robust.DEFAULT_SCALES` by default).
+    robust_edges : {"loop_closures", "all"} or bool array (M,)
+        Edges that get the kernel; by default the loop closures (``|i - j| != 1``), odometry stays quadratic.
 
     Returns
     -------
     SolverResult
     """
     t0 = time.perf_counter()
-    x, fixed, ne, solver = _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, True)
+    x, fixed, ne, solver = _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, True,
+                                  (kernel, kernel_scale, robust_edges))
     upper = bool(getattr(solver, "prefers_upper", False))
     assemble = ne.assemble_upper if upper else ne.assemble
     H, g, F = assemble(x)
@@ -279,7 +298,7 @@ def gauss_newton(
         last_decrease = decrease
     return SolverResult(
         x, _edge_cost(ne, x, F_new if history else F), F0, len(history), reason, history, "gauss_newton", init,
-        time.perf_counter() - t0,
+        time.perf_counter() - t0, robust.final_weights(ne, x),
     )
 
 
@@ -301,6 +320,9 @@ def levenberg_marquardt(
     rate_tol: float = 1e-10,
     linear_solver: str = "auto",
     verbose: bool = False,
+    kernel: str | None = None,
+    kernel_scale: float | None = None,
+    robust_edges: str | ArrayLike = "loop_closures",
     try_gauss_newton: bool = True,
 ) -> SolverResult:
     """Levenberg-Marquardt: solve ``(H + lambda D) dx = -g``, keep the step only if F decreases.
@@ -341,7 +363,7 @@ def levenberg_marquardt(
         steps say nothing about how far the minimum is (on intel they creep along a valley with small
         relative decreases, and ``cost_tol=1e-5`` stops there 1.2e-4 above the optimum).
 
-    Other parameters are as for :func:`gauss_newton`.
+    Other parameters (``kernel``, ``kernel_scale``, ``robust_edges`` included) are as for :func:`gauss_newton`.
 
     Returns
     -------
@@ -350,7 +372,8 @@ def levenberg_marquardt(
     """
     t0 = time.perf_counter()
     x, fixed, ne, solver = _setup(
-        graph, poses, init, gauge, anchor, prior_info, error, linear_solver, gauge != "none"
+        graph, poses, init, gauge, anchor, prior_info, error, linear_solver, gauge != "none",
+        (kernel, kernel_scale, robust_edges),
     )
     damping_diagonal(np.zeros(0), damping)  # reject an unknown damping before any work
     upper = bool(getattr(solver, "prefers_upper", False))
@@ -433,5 +456,5 @@ def levenberg_marquardt(
                 break
     return SolverResult(
         x, _edge_cost(ne, x, F_x), F0, len(history), reason, history, "levenberg_marquardt", init,
-        time.perf_counter() - t0,
+        time.perf_counter() - t0, robust.final_weights(ne, x),
     )
