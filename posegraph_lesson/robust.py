@@ -266,3 +266,30 @@ def robustify(ne, kernel: str | Kernel | None, kernel_scale: float | None = None
 def final_weights(ne, poses: ArrayLike) -> Array | None:
     """Each edge's IRLS weight at the solution (M,), or None for plain least squares."""
     return ne.edge_weights(poses) if isinstance(ne, RobustNormalEquations) else None
+
+
+def rejection_scores(weights: ArrayLike, outliers: ArrayLike, threshold: float = 0.1) -> tuple[float, float]:
+    """Precision and recall of the edges a kernel turned off (weight below ``threshold``) as outlier detection.
+
+    Parameters
+    ----------
+    weights : array_like, shape (M,)
+        Final IRLS weights (``SolverResult.weights``).
+    outliers : array_like of bool, shape (M,)
+        Which edges are wrong (``synthetic.add_outliers``' mask).
+
+    Returns
+    -------
+    precision : float
+        Share of the turned-off edges that are wrong (1 when none is turned off and none is wrong, else 0).
+    recall : float
+        Share of the wrong edges turned off (1 when there are none).
+    """
+    w, out = np.asarray(weights, dtype=float), np.asarray(outliers, dtype=bool)
+    if w.shape != out.shape:
+        raise ValueError(f"weights {w.shape} and outlier mask {out.shape} differ in shape")
+    off = w < threshold
+    hit = int((off & out).sum())
+    precision = hit / int(off.sum()) if off.any() else float(not out.any())
+    recall = hit / int(out.sum()) if out.any() else 1.0
+    return precision, recall

@@ -1,0 +1,265 @@
+"""Benchmark: robust kernels against wrong loop closures, beside GTSAM's ``noiseModel.Robust``.
+
+For each map (M3500, ring, a seeded manhattan world like Vertigo's cityRing, intel, city10000) and
+each outlier setting (1, 10, 100, 1000 random wrong closures; 10 and 100 grouped ones in groups of
+10; :func:`posegraph_lesson.synthetic.add_outliers`) and seed, every solver starts from the
+**odometry** guess (which the outliers do not move) and reports:
+
+* ``rms opt``: position RMS [m] against the same solver family's optimum of the outlier-free graph
+  (ours: LM with the lesson's error; GTSAM: its LM with its log-map error), anchored at pose 0;
+* ``rms truth``: position RMS against the ground truth (ring, M3500, the synthetic world), pose 0
+  aligned; the outlier-free optimum's own value is in the reference line;
+* ``precision`` / ``recall`` of the loop closures the kernel turned off (final weight < 0.1);
+* iterations (linear solves) and wall time.
+
+Kernels use their default scales (:data:`posegraph_lesson.robust.DEFAULT_SCALES`) on the loop closures
+(odometry quadratic), GTSAM the same kernel with the same scale (its mEstimators share our
+conventions; its weights are recomputed from its final poses with the log-map error). Least squares is
+LM capped at ``--ls-iterations``. A second table compares the time per iteration of LM with each kernel
+to plain LM, side by side: ``(T(k + 1 solves) - T(1 solve)) / k`` with every tolerance off, medians of
+``--repeats`` alternating runs. The tables go to stdout and to a marked section of ``RESULTS.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+from posegraph_lesson import datasets, linearize, peers, robust, se2, synthetic  # noqa: E402
+from posegraph_lesson.initial import initial_guess  # noqa: E402
+from posegraph_lesson.solvers import levenberg_marquardt  # noqa: E402
+
+KERNELS = ("huber", "cauchy", "geman_mcclure", "dcs")
+GTSAM_KERNELS = {"huber": "Huber", "cauchy": "Cauchy", "dcs": "DCS"}
+SETTINGS = (("random", 1), ("random", 10), ("random", 100), ("random", 1000), ("grouped", 10), ("grouped", 100))
+BEGIN, END = "<!-- robust benchmark: begin -->", "<!-- robust benchmark: end -->"
+REJECTED = 0.1  # a weight below this counts as "turned off"
+
+
+def load_map(name: str) -> tuple[object, np.ndarray | None]:
+    """The graph and its ground truth (None when there is none)."""
+    if name == "world":
+        return synthetic.manhattan_world(2000, seed=0)
+    graph = datasets.load(name)
+    truth = datasets.ground_truth(name) if name in ("m3500", "ring") else None
+    return graph, truth
+
+
+def position_rms(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum((a[:, :2] - b[:, :2]) ** 2, axis=1))))
+
+
+def aligned_truth(truth: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """The truth moved rigidly so that its pose 0 is ``poses[0]`` (the anchor)."""
+    rel = se2.relative_pose(np.broadcast_to(truth[0], truth.shape), truth)
+    return se2.compose(np.broadcast_to(poses[0], truth.shape), rel)
+
+
+def precision_recall(weights: np.ndarray | None, outliers: np.ndarray) -> tuple[float, float]:
+    if weights is None:
+        return float("nan"), float("nan")
+    return robust.rejection_scores(weights, outliers, REJECTED)
+
+
+def gtsam_robust_lm(graph, poses: np.ndarray, kernel: str | None, mask: np.ndarray, max_iterations: int):
+    """GTSAM LM with ``noiseModel.Robust`` on the masked edges; (poses, iterations, seconds)."""
+    gtsam = peers.gtsam_module()
+    fg = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for k, p in enumerate(poses.tolist()):
+        values.insert(k, gtsam.Pose2(*p))
+    scale = robust.DEFAULT_SCALES.get(kernel or "", 0.0)
+    for m in range(graph.n_edges):
+        noise = gtsam.noiseModel.Gaussian.Information(np.ascontiguousarray(graph.info[m]))
+        if kernel is not None and mask[m]:
+            est = getattr(gtsam.noiseModel.mEstimator, GTSAM_KERNELS[kernel]).Create(scale)
+            noise = gtsam.noiseModel.Robust.Create(est, noise)
+        fg.add(gtsam.BetweenFactorPose2(int(graph.i[m]), int(graph.j[m]), gtsam.Pose2(*graph.z[m].tolist()), noise))
+    fg.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*poses[0].tolist()), gtsam.noiseModel.Isotropic.Sigma(3, 1e-4)))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(0.0)
+    t0 = time.perf_counter()
+    opt = gtsam.LevenbergMarquardtOptimizer(fg, values, params)
+    result = opt.optimize()
+    dt = time.perf_counter() - t0
+    return peers.gtsam_poses(result, graph.n_poses), int(opt.iterations()), dt
+
+
+def run_ours(graph, kernel: str | None, max_iterations: int):
+    t0 = time.perf_counter()
+    r = levenberg_marquardt(graph, init="odometry", kernel=kernel, max_iterations=max_iterations)
+    return r.poses, r.weights, r.iterations, time.perf_counter() - t0, r.stop_reason
+
+
+def gtsam_weights(graph, poses: np.ndarray, kernel: str | None, mask: np.ndarray) -> np.ndarray | None:
+    if kernel is None:
+        return None
+    s = linearize.edge_costs(graph, poses, error="logmap")
+    w = np.ones(graph.n_edges)
+    w[mask] = robust.make_kernel(kernel).weight(s[mask])
+    return w
+
+
+def bench_map(name: str, args, rows: list[dict]) -> dict:
+    graph, truth = load_map(name)
+    ref = levenberg_marquardt(graph, init="odometry")
+    refs = {"ours": ref.poses}
+    x0 = initial_guess(graph, "odometry")  # what init="odometry" starts ours from
+    use_gtsam = peers.have_gtsam() and not args.no_gtsam
+    if use_gtsam:
+        refs["gtsam"] = gtsam_robust_lm(graph, x0, None, np.zeros(graph.n_edges, bool), args.max_iterations)[0]
+    line = {"map": name, "poses": graph.n_poses, "edges": graph.n_edges,
+            "ref_truth": position_rms(ref.poses, aligned_truth(truth, ref.poses)) if truth is not None else None}
+    print(f"## {name}: {graph.n_poses} poses, {graph.n_edges} edges; outlier-free LM optimum F = {ref.cost:.6g}"
+          + (f", {line['ref_truth']:.4f} m RMS from the truth" if truth is not None else ""), flush=True)
+    for kind, count in SETTINGS:
+        if kind == "grouped" and count > graph.n_poses // 4:
+            continue
+        for seed in args.seeds:
+            go, out = synthetic.add_outliers(graph, count, kind=kind, seed=seed)
+            mask = robust.loop_closure_mask(go)
+            for kernel in (None, *KERNELS):
+                cap = args.ls_iterations if kernel is None else args.max_iterations
+                poses, w, its, dt, stop = run_ours(go, kernel, cap)
+                rows.append(row(name, kind, count, seed, "ours", kernel, poses, w, out, its, dt, refs["ours"], truth,
+                                stop == "max_iterations"))
+                if use_gtsam and (kernel is None or kernel in GTSAM_KERNELS):
+                    gp, gits, gdt = gtsam_robust_lm(go, x0, kernel, mask, cap)
+                    rows.append(row(name, kind, count, seed, "gtsam", kernel, gp, gtsam_weights(go, gp, kernel, mask),
+                                    out, gits, gdt, refs["gtsam"], truth, gits >= cap))
+                r = rows[-1 - (use_gtsam and (kernel is None or kernel in GTSAM_KERNELS))]
+                print(f"  {kind} {count} seed {seed} {kernel or 'LS'}: rms {r['rms']:.4g} m, "
+                      f"P/R {r['precision']:.2f}/{r['recall']:.2f}, {its} it, {dt:.2f} s", flush=True)
+    return line
+
+
+def row(name, kind, count, seed, who, kernel, poses, w, out, its, dt, ref, truth, capped) -> dict:
+    p, r = precision_recall(w, out)
+    return {
+        "map": name, "kind": kind, "count": count, "seed": seed, "who": who, "kernel": kernel or "LS",
+        "rms": position_rms(poses, ref),
+        "rms_truth": position_rms(poses, aligned_truth(truth, poses)) if truth is not None else float("nan"),
+        "precision": p, "recall": r, "iterations": its, "time": dt, "capped": capped,
+        "min_inlier_w": float(w[~out].min()) if w is not None else float("nan"),
+        "max_outlier_w": float(w[out].max()) if w is not None and out.any() else float("nan"),
+    }
+
+
+def per_iteration(name: str, args) -> list[str]:
+    """Time per LM iteration with each kernel vs plain LM on the map with 100 random outliers."""
+    graph, _ = load_map(name)
+    go, _ = synthetic.add_outliers(graph, 100, kind="random", seed=0)
+    k = args.timing_iterations
+    opts = dict(init="odometry", cost_tol=0.0, step_tol=0.0, rate_tol=0.0, try_gauss_newton=False)
+    times: dict[str, list[float]] = {lab: [] for lab in ("LS", *KERNELS)}
+    for _ in range(args.repeats):
+        for lab in times:
+            kern = None if lab == "LS" else lab
+            t = []
+            for n in (1, k + 1):
+                t0 = time.perf_counter()
+                r = levenberg_marquardt(go, kernel=kern, max_iterations=n, **opts)
+                t.append(time.perf_counter() - t0)
+                assert r.iterations == n, (lab, r.iterations, r.stop_reason)
+            times[lab].append((t[1] - t[0]) / k)
+    med = {lab: float(np.median(v)) for lab, v in times.items()}
+    return [f"| {name} | {lab} | {1e3 * med[lab]:.1f} | {med[lab] / med['LS']:.2f} |" for lab in times]
+
+
+def fmt(v: float, spec: str = ".3g") -> str:
+    return "-" if not np.isfinite(v) else format(v, spec)
+
+
+def table_row(sel: list[dict], count: int, kind: str, label: str) -> str:
+    """One Markdown row: medians over the seeds, the worst seed's rms, P/R and weights."""
+    rms = np.array([r["rms"] for r in sel])
+    cap = " (cap)" if any(r["capped"] for r in sel) else ""
+    pr = f"{fmt(min(r['precision'] for r in sel), '.2f')} / {fmt(min(r['recall'] for r in sel), '.2f')}"
+    w = f"{fmt(min(r['min_inlier_w'] for r in sel), '.2g')} / {fmt(max(r['max_outlier_w'] for r in sel), '.2g')}"
+    its = int(np.median([r["iterations"] for r in sel]))
+    return (f"| {count} {kind} | {label} | {fmt(np.median(rms))} / {fmt(rms.max())} | "
+            f"{fmt(np.median([r['rms_truth'] for r in sel]))} | {pr} | {w} | {its}{cap} | "
+            f"{np.median([r['time'] for r in sel]):.2f} |")
+
+
+def tables(rows: list[dict], lines: list[dict], timing: list[str], args) -> list[str]:
+    out = [BEGIN, "", "## Robust kernels against wrong loop closures (`benchmarks/robust.py`)", "",
+           f"- Date: {_dt.datetime.now(_dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}; command: "
+           f"`python benchmarks/robust.py {' '.join(sys.argv[1:])}`".rstrip(),
+           "- Every run starts from the **odometry** guess (the files' own vertices; the synthetic world's chained "
+           "odometry), which the outliers do not move; anchored pose 0 (GTSAM: a prior of sigma 1e-4).",
+           f"- Default scales {robust.DEFAULT_SCALES} on the loop closures; odometry quadratic. LS = plain LM, "
+           f"capped at {args.ls_iterations} solves; kernels capped at {args.max_iterations}.",
+           "- Medians over seeds " + ", ".join(map(str, args.seeds)) + "; 'worst' = the worst seed. "
+           "rms opt: position RMS [m] against the outlier-free optimum of the same software; "
+           f"P/R: precision/recall of the closures with final weight < {REJECTED}; "
+           "'w in' = smallest inlier weight, 'w out' = largest outlier weight (worst seed).", ""]
+    for line in lines:
+        name = line["map"]
+        head = f"### {name}: {line['poses']} poses, {line['edges']} edges"
+        if line["ref_truth"] is not None:
+            head += f" (outlier-free optimum: {line['ref_truth']:.4f} m RMS from the ground truth)"
+        out += [head, "", "| outliers | solver | rms opt (median / worst) | rms truth | P / R (worst) | w in / w out | "
+                "iterations | time [s] |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+        for kind, count in SETTINGS:
+            for who, kernel in [("ours", k) for k in ("LS", *KERNELS)] + [("gtsam", k) for k in ("LS", *GTSAM_KERNELS)]:
+                sel = [r for r in rows if r["map"] == name and r["kind"] == kind and r["count"] == count
+                       and r["who"] == who and r["kernel"] == kernel]
+                if not sel:
+                    continue
+                out.append(table_row(sel, count, kind, ("GTSAM " if who == "gtsam" else "") + kernel))
+        out.append("")
+    if timing:
+        out += ["### Time per LM iteration, kernels beside plain LM (100 random outliers, odometry guess)", "",
+                f"`(T({args.timing_iterations} + 1 solves) - T(1 solve)) / {args.timing_iterations}`, tolerances off, "
+                f"median of {args.repeats} alternating runs.", "",
+                "| map | solver | ms / iteration | / LS |", "|---|---|---:|---:|", *timing, ""]
+    out.append(END)
+    return out
+
+
+def write_section(path: Path, section: list[str]) -> None:
+    """Replace (or append) the marked robust section of RESULTS.md, leaving the rest as it is."""
+    text = path.read_text() if path.exists() else ""
+    block = "\n".join(section)
+    if BEGIN in text and END in text:
+        text = text[: text.index(BEGIN)] + block + text[text.index(END) + len(END):]
+    else:
+        text = text.rstrip("\n") + "\n\n" + block + "\n"
+    path.write_text(text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--maps", default="m3500,ring,world,intel,city10000")
+    ap.add_argument("--seeds", default="0,1,2", type=lambda s: [int(v) for v in s.split(",")])
+    ap.add_argument("--ls-iterations", type=int, default=300)
+    ap.add_argument("--max-iterations", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--timing-iterations", type=int, default=5)
+    ap.add_argument("--timing-maps", default="m3500,city10000")
+    ap.add_argument("--no-gtsam", action="store_true")
+    ap.add_argument("--out", default=str(HERE / "RESULTS.md"), help="Markdown file whose robust section to write")
+    args = ap.parse_args(argv)
+    rows: list[dict] = []
+    lines = [bench_map(name, args, rows) for name in args.maps.split(",") if name]
+    timing = [t for name in args.timing_maps.split(",") if name for t in per_iteration(name, args)]
+    section = tables(rows, lines, timing, args)
+    print("\n".join(section))
+    if args.out:
+        write_section(Path(args.out), section)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
