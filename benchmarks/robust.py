@@ -122,10 +122,12 @@ def bench_map(name: str, args, rows: list[dict]) -> dict:
             "ref_truth": position_rms(ref.poses, aligned_truth(truth, ref.poses)) if truth is not None else None}
     print(f"## {name}: {graph.n_poses} poses, {graph.n_edges} edges; outlier-free LM optimum F = {ref.cost:.6g}"
           + (f", {line['ref_truth']:.4f} m RMS from the truth" if truth is not None else ""), flush=True)
+    big = graph.n_poses >= 5000
     for kind, count in SETTINGS:
-        if kind == "grouped" and count > graph.n_poses // 4:
+        if (kind == "grouped" and count > graph.n_poses // 4) or (big and count > args.big_max_outliers):
             continue
-        for seed in args.seeds:
+        # 1000 random closures fill the factor of H (each joins two far places): fewer seeds there.
+        for seed in (args.big_seeds if big or count >= 1000 else args.seeds):
             go, out = synthetic.add_outliers(graph, count, kind=kind, seed=seed)
             mask = robust.loop_closure_mask(go)
             for kernel in (None, *KERNELS):
@@ -200,7 +202,9 @@ def tables(rows: list[dict], lines: list[dict], timing: list[str], args) -> list
            "odometry), which the outliers do not move; anchored pose 0 (GTSAM: a prior of sigma 1e-4).",
            f"- Default scales {robust.DEFAULT_SCALES} on the loop closures; odometry quadratic. LS = plain LM, "
            f"capped at {args.ls_iterations} solves; kernels capped at {args.max_iterations}.",
-           "- Medians over seeds " + ", ".join(map(str, args.seeds)) + "; 'worst' = the worst seed. "
+           "- Medians over seeds " + ", ".join(map(str, args.seeds)) + " (maps of 5000 poses or more, and 1000 "
+           "outliers: seeds " + ", ".join(map(str, args.big_seeds)) + "; those maps stop at "
+           f"{args.big_max_outliers} outliers); 'worst' = the worst seed. "
            "rms opt: position RMS [m] against the outlier-free optimum of the same software; "
            f"P/R: precision/recall of the closures with final weight < {REJECTED}; "
            "'w in' = smallest inlier weight, 'w out' = largest outlier weight (worst seed).", ""]
@@ -243,8 +247,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--maps", default="m3500,ring,world,intel,city10000")
     ap.add_argument("--seeds", default="0,1,2", type=lambda s: [int(v) for v in s.split(",")])
-    ap.add_argument("--ls-iterations", type=int, default=300)
-    ap.add_argument("--max-iterations", type=int, default=300)
+    ap.add_argument("--big-seeds", default="0,1", type=lambda s: [int(v) for v in s.split(",")],
+                    help="seeds on maps of 5000 poses or more")
+    ap.add_argument("--big-max-outliers", type=int, default=100, help="largest outlier count on those maps")
+    ap.add_argument("--ls-iterations", type=int, default=100)
+    ap.add_argument("--max-iterations", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--timing-iterations", type=int, default=5)
     ap.add_argument("--timing-maps", default="m3500,city10000")

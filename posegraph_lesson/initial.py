@@ -1,7 +1,7 @@
 """Initial guesses for pose-graph optimization, behind one interface: :func:`initial_guess`.
 
 Gauss-Newton and Levenberg-Marquardt only find the minimum of the basin they start in (lesson,
-section 4). Four guesses, by name:
+section 4). Five guesses, by name:
 
 ``"file"``
     The poses as read (for the public maps: odometry composed by whoever wrote the file).
@@ -18,6 +18,12 @@ section 4). Four guesses, by name:
     ``2 pi`` ambiguity of each edge resolved along a spanning tree; then all positions by linear
     least squares given those headings (the lesson's error is affine in the positions once the
     headings are fixed).
+``"chordal"``
+    Rotation synchronization on the unit circle: each heading a unit vector, all of them by one
+    linear least-squares solve of the relaxed problem (the connection Laplacian), projected back
+    to unit length; then the positions as for ``"orientation_first"``. No ``2 pi`` unwrapping
+    and no spanning tree, so heading drift along a tree path cannot give an edge the wrong turn
+    count (Carlone et al., "Initialization techniques for 3D SLAM", ICRA 2015, in the plane).
 
 Conventions shared by all builders:
 
@@ -43,12 +49,15 @@ from numpy.typing import NDArray
 
 from . import linalg, se2
 from .graph import PoseGraph
+from .problem import default_anchors
 
 __all__ = [
     "INITS",
     "TREES",
     "InitialGuessWarning",
     "SpanningTree",
+    "chordal",
+    "chordal_headings",
     "compose_along_tree",
     "estimate_headings",
     "estimate_positions",
@@ -64,7 +73,7 @@ Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 #: Names accepted by :func:`initial_guess` (and the solvers' ``init=``, the CLI's ``--init``).
-INITS = ("file", "odometry", "spanning_tree", "orientation_first")
+INITS = ("file", "odometry", "spanning_tree", "orientation_first", "chordal")
 #: Trees accepted by :func:`spanning_tree`.
 TREES = ("bfs", "dfs", "odometry")
 
@@ -124,8 +133,9 @@ class SpanningTree:
 
 
 def _root_of(graph: PoseGraph, root: int | None) -> int:
+    """The root row: ``root`` if given, else the problem's default anchor (the first FIX pose, else 0)."""
     if root is None:
-        return int(graph.fixed[0]) if len(graph.fixed) else 0
+        return int(default_anchors(graph)[0])
     r = int(root)
     if not 0 <= r < graph.n_poses:
         raise ValueError(f"root {root} is outside the {graph.n_poses} poses")
@@ -256,19 +266,6 @@ def spanning_tree(graph: PoseGraph, *, tree: str = "bfs", root: int | None = Non
     )
 
 
-def _wrap_in_range(a: Array) -> Array:
-    """Headings wrapped to (-pi, pi], those already inside left bit-for-bit (so a root keeps its pose)."""
-    from .io import _wrap_out_of_range  # the reader's rule, in one place (io imports this module)
-
-    return _wrap_out_of_range(a)
-
-
-def _wrap_scalar(a: float) -> float:
-    """Python-float twin of :func:`se2.wrap` (same formula), for the per-pose loop."""
-    w = math.pi - (math.pi - a) % _TWO_PI
-    return math.pi if w <= -math.pi else w
-
-
 def compose_along_tree(graph: PoseGraph, tree: SpanningTree) -> Array:
     """Poses (N, 3) composed from the measurements along ``tree``: zero residual on every tree edge.
 
@@ -289,10 +286,11 @@ def compose_along_tree(graph: PoseGraph, tree: SpanningTree) -> Array:
         x, y, th = poses[a]
         c, s = math.cos(th), math.sin(th)
         dx, dy, dth = zf[edge[b]] if fwd[b] else zb[edge[b]]
-        # se2.compose(poses[a], d), written out for scalars (a NumPy call per pose is slow).
-        poses[b] = [x + c * dx - s * dy, y + s * dx + c * dy, _wrap_scalar(th + dth)]
+        # se2.compose(poses[a], d), written out for scalars (a NumPy call per pose is slow); the
+        # headings are wrapped once at the end (cos and sin do not need them in range).
+        poses[b] = [x + c * dx - s * dy, y + s * dx + c * dy, th + dth]
     out = np.array(poses, dtype=float).reshape(graph.n_poses, 3)
-    out[:, 2] = _wrap_in_range(out[:, 2])  # only a root given outside (-pi, pi] changes
+    out[:, 2] = se2.wrap(out[:, 2])  # in-range headings (a root's) are kept bit for bit
     return out
 
 
@@ -343,7 +341,9 @@ def heading_weights(graph: PoseGraph) -> Array:
     return info[:, 2, 2] - np.einsum("mi,mi->m", cross, np.linalg.solve(info[:, :2, :2], cross[..., None])[..., 0])
 
 
-def _solve_anchored(H: sp.spmatrix, rhs: Array, fixed_values: Array, fixed_mask: NDArray[np.bool_]) -> Array:
+def _solve_anchored(
+    H: sp.spmatrix, rhs: Array, fixed_values: Array, fixed_mask: NDArray[np.bool_], linear_solver: str = "auto"
+) -> Array:
     """Solve the SPD system ``H x = rhs`` with the entries ``fixed_mask`` held at ``fixed_values``."""
     x = np.where(fixed_mask, fixed_values, 0.0)
     free = np.flatnonzero(~fixed_mask)
@@ -352,7 +352,7 @@ def _solve_anchored(H: sp.spmatrix, rhs: Array, fixed_values: Array, fixed_mask:
     H = sp.csc_matrix(H)
     Hff = H[free][:, free]
     b = rhs[free] - H[free][:, np.flatnonzero(fixed_mask)] @ x[fixed_mask]
-    solver = linalg.make_solver("splu")
+    solver = linalg.make_solver(linear_solver)
     try:
         solver.factor(Hff)
         x[free] = solver.solve(b)
@@ -381,6 +381,18 @@ def estimate_headings(graph: PoseGraph, tree: SpanningTree) -> Array:
     fixed = np.zeros(n, bool)
     fixed[tree.roots] = True
     return _solve_anchored(H, A.T @ (w * d), theta_tree, fixed)
+
+
+def _block_normal_matrix(graph: PoseGraph, Bii: Array, Bjj: Array, Bij: Array) -> sp.csc_matrix:
+    """Sum over the edges of 2x2 blocks, (2N, 2N) sparse: Bii at (i, i), Bjj at (j, j), Bij at (i, j) and (j, i)^T."""
+    n = graph.n_poses
+    ii, jj = 2 * graph.i[:, None] + np.arange(2), 2 * graph.j[:, None] + np.arange(2)
+    r_idx, c_idx, vals = [], [], []
+    for p, q, B in ((ii, ii, Bii), (jj, jj, Bjj), (ii, jj, Bij), (jj, ii, np.swapaxes(Bij, 1, 2))):
+        r_idx.append(np.broadcast_to(p[:, :, None], B.shape).ravel())
+        c_idx.append(np.broadcast_to(q[:, None, :], B.shape).ravel())
+        vals.append(np.asarray(B).ravel())
+    return sp.csc_matrix((np.concatenate(vals), (np.concatenate(r_idx), np.concatenate(c_idx))), shape=(2 * n, 2 * n))
 
 
 def estimate_positions(graph: PoseGraph, headings: Array, *, anchors: IntArray | None = None) -> Array:
@@ -425,20 +437,15 @@ def estimate_positions(graph: PoseGraph, headings: Array, *, anchors: IntArray |
     b = np.einsum("mab,mb->ma", Ri, c)  # t_j - t_i should equal b
     Qb = np.einsum("mab,mb->ma", Q, b)
     # Block Laplacian: +Q on (i,i) and (j,j), -Q on (i,j) and (j,i); rhs -Qb at i, +Qb at j.
+    H = _block_normal_matrix(graph, Q, Q, -Q)
     ii, jj = 2 * i[:, None] + np.arange(2), 2 * j[:, None] + np.arange(2)
-    r_idx, c_idx, vals = [], [], []
-    for p, q, sgn in ((ii, ii, 1.0), (jj, jj, 1.0), (ii, jj, -1.0), (jj, ii, -1.0)):
-        r_idx.append(np.broadcast_to(p[:, :, None], Q.shape).ravel())
-        c_idx.append(np.broadcast_to(q[:, None, :], Q.shape).ravel())
-        vals.append(sgn * Q.ravel())
-    H = sp.csc_matrix((np.concatenate(vals), (np.concatenate(r_idx), np.concatenate(c_idx))), shape=(2 * n, 2 * n))
     rhs = np.zeros(2 * n)
     np.add.at(rhs, ii.ravel(), -Qb.ravel())
     np.add.at(rhs, jj.ravel(), Qb.ravel())
     fixed = np.zeros((n, 2), bool)
     fixed[anchors] = True
     t = _solve_anchored(H, rhs, graph.poses[:, :2].ravel(), fixed.ravel())
-    return np.column_stack([t.reshape(n, 2), _wrap_in_range(th)])
+    return np.column_stack([t.reshape(n, 2), se2.wrap(th)])
 
 
 def orientation_first(graph: PoseGraph, *, tree: str = "bfs", root: int | None = None) -> Array:
@@ -451,12 +458,59 @@ def orientation_first(graph: PoseGraph, *, tree: str = "bfs", root: int | None =
 
     The tree matters only through step 2: heading error accumulates along a tree path, and a
     loop closure whose path has drifted by more than ``pi`` gets the wrong ``k``. A breadth-first
-    tree keeps the paths short; on m3500a LM then ends at F = 912.2, against F = 8779 with the
-    odometry chain as the tree.
+    tree keeps the paths short (notebook 09 compares it with the odometry chain on m3500a);
+    :func:`chordal` needs no tree at all.
     """
     t = spanning_tree(graph, tree=tree, root=root)
     _warn_pieces(graph, t)
     return estimate_positions(graph, estimate_headings(graph, t), anchors=t.roots)
+
+
+def chordal_headings(graph: PoseGraph, *, roots: IntArray | None = None) -> Array:
+    """Headings (N,) by rotation synchronization on the unit circle (a chordal relaxation).
+
+    Each heading is a unit vector ``r_k = (cos theta_k, sin theta_k)`` (a unit complex number), and
+    each edge asks ``r_j = R(dtheta_ij) r_i``. The relaxed problem drops ``|r_k| = 1`` and minimises
+    ``sum w_ij ||r_j - R(dtheta_ij) r_i||^2`` (``w_ij`` from :func:`heading_weights`), a linear
+    least-squares problem whose normal matrix is the graph's connection Laplacian (2x2 blocks:
+    ``w I`` on the diagonal, ``-w R^T`` off it); the roots hold ``r = (cos, sin)`` of their
+    headings. One sparse solve, then ``theta_k = atan2(r_k)``: no ``2 pi`` ambiguity to resolve and
+    no spanning tree. On consistent (noise-free) measurements it recovers the headings exactly.
+
+    Parameters
+    ----------
+    graph : PoseGraph
+    roots : array of int, optional
+        Rows that keep their heading (``graph.poses[roots, 2]``); default the roots of the
+        breadth-first spanning forest (the first ``FIX`` pose, else row 0, and one per further piece).
+
+    Returns
+    -------
+    ndarray, shape (N,)
+        In (-pi, pi]; a root's heading as given (wrapped).
+    """
+    roots = spanning_tree(graph).roots if roots is None else np.atleast_1d(np.asarray(roots, dtype=np.int64))
+    w = heading_weights(graph)[:, None, None]
+    R = se2.rot(graph.z[:, 2])
+    eye = np.broadcast_to(np.eye(2), R.shape)
+    H = _block_normal_matrix(graph, w * eye, w * eye, -w * np.swapaxes(R, 1, 2))
+    n = graph.n_poses
+    th0 = graph.poses[:, 2]
+    fixed = np.zeros((n, 2), bool)
+    fixed[roots] = True
+    r = _solve_anchored(H, np.zeros(2 * n), np.column_stack([np.cos(th0), np.sin(th0)]).ravel(), fixed.ravel())
+    r = r.reshape(n, 2)
+    th = np.arctan2(r[:, 1], r[:, 0])
+    th[roots] = se2.wrap(th0[roots])  # exactly as given, not through cos and sin
+    return th
+
+
+def chordal(graph: PoseGraph, *, root: int | None = None) -> Array:
+    """The chordal initial guess, poses (N, 3): :func:`chordal_headings`, then the positions that
+    minimise F for them (:func:`estimate_positions`), both anchored at the spanning forest's roots."""
+    t = spanning_tree(graph, root=root)
+    _warn_pieces(graph, t)
+    return estimate_positions(graph, chordal_headings(graph, roots=t.roots), anchors=t.roots)
 
 
 def _warn_pieces(graph: PoseGraph, tree: SpanningTree) -> None:
@@ -477,7 +531,7 @@ def initial_guess(graph: PoseGraph, init: str = "file", *, tree: str = "bfs", ro
     Parameters
     ----------
     graph : PoseGraph
-    init : {"file", "odometry", "spanning_tree", "orientation_first"}
+    init : {"file", "odometry", "spanning_tree", "orientation_first", "chordal"}
         See the module docstring.
     tree : {"bfs", "dfs", "odometry"}
         The tree ``"spanning_tree"`` composes along and ``"orientation_first"`` unwraps the angles
@@ -504,6 +558,8 @@ def initial_guess(graph: PoseGraph, init: str = "file", *, tree: str = "bfs", ro
         x = graph.poses.copy()
     elif init == "orientation_first":
         x = orientation_first(graph, tree=tree, root=root)
+    elif init == "chordal":
+        x = chordal(graph, root=root)
     else:
         t = spanning_tree(graph, tree="odometry" if init == "odometry" else tree, root=root)
         _warn_pieces(graph, t)

@@ -1,9 +1,15 @@
 """Gauss-Newton and Levenberg-Marquardt for SE(2) pose graphs (lesson sections 3 and 4).
 
 Both minimise the lesson's ``F(x) = sum e^T Omega e`` from an initial guess, anchored at the
-first pose (or the file's FIX poses) unless told otherwise, and stop on the lesson's criteria:
-a small step ``||dx|| < step_tol``, a small relative decrease ``|F_k - F_k+1| / F_k < cost_tol``,
-or the iteration cap. Each returns a :class:`SolverResult` with a per-iteration history.
+first pose (or the file's FIX poses) unless told otherwise, and stop on the lesson's criteria
+(:mod:`posegraph_lesson.stopping`): a small step ``||dx|| < step_tol``, a small relative decrease
+``|F_k - F_k+1| / F_k < cost_tol``, a rate rule, or the iteration cap. Each returns a
+:class:`SolverResult` that carries its :class:`~posegraph_lesson.problem.Problem` and a
+per-iteration history.
+
+The objective is built once per run from the problem (:class:`~posegraph_lesson.objective.Objective`):
+every solver assembles H and g, evaluates F and applies a step through it. Powell's dogleg is in
+:mod:`posegraph_lesson.trust_region`.
 """
 
 from __future__ import annotations
@@ -13,14 +19,32 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from . import linalg, robust
-from .gauge import gauge_fix
+from . import linalg
 from .graph import PoseGraph
-from .linearize import NormalEquations, apply_increment, cost
+from .objective import Objective, resolve_problem
+from .problem import Problem
+from .stopping import StoppingTest, remaining_decrease
 
 Array = NDArray[np.float64]
+
+__all__ = [
+    "GaussNewtonTrials",
+    "IterationRecord",
+    "Objective",
+    "SolverResult",
+    "damped_step",
+    "damping_diagonal",
+    "gauss_newton",
+    "gauss_newton_lookahead",
+    "history_lines",
+    "log_line",
+    "levenberg_marquardt",
+    "remaining_decrease",
+    "resolve_problem",
+]
 
 
 @dataclass
@@ -31,7 +55,8 @@ class IterationRecord:
     ----------
     iteration : int
     cost : float
-        F at the start of the iteration (the lesson's printed ``chi2``), priors included.
+        F at the point the step was taken from (the lesson's printed ``chi2``), priors included: the
+        solver's current estimate, or a Gauss-Newton lookahead point (see :func:`gauss_newton_lookahead`).
     step_norm : float
         ``||dx||`` of the step solved for.
     new_cost : float
@@ -39,7 +64,7 @@ class IterationRecord:
     gain_ratio : float
         Actual over predicted decrease, ``(F - F_new) / (F - L(dx))``.
     lam : float
-        LM damping used for this step (0 for Gauss-Newton).
+        LM damping used for this step (0 for Gauss-Newton); the trust radius for dogleg.
     accepted : bool
         Whether the step was kept (always True for Gauss-Newton).
     """
@@ -66,17 +91,24 @@ class SolverResult:
     initial_cost : float
         F at the initial guess.
     iterations : int
-        Number of iterations run (linear solves).
+        Number of iterations run (records in ``history``).
     stop_reason : str
         ``"step"`` (||dx|| < step_tol), ``"cost"`` (relative decrease < cost_tol), ``"rate"`` (the
         decrease still to come, estimated from two Gauss-Newton steps, < rate_tol), ``"max_iterations"``,
-        ``"lambda"`` (LM damping grew past its cap without finding a better point) or ``"diverged"``
-        (the cost became non-finite).
+        ``"lambda"`` (LM damping grew past its cap without finding a better point; for dogleg, the
+        trust radius shrank below its floor) or ``"diverged"`` (the cost became non-finite).
     history : list of IterationRecord
     method : str
-        ``"gauss_newton"`` or ``"levenberg_marquardt"``.
-    init : str
-        Which initial guess was used.
+        ``"gauss_newton"``, ``"levenberg_marquardt"`` or ``"dogleg"``.
+    problem : Problem or None
+        The problem solved: graph, initial guess, error model and gauge (what covariances and
+        further runs reuse).
+    gradient_norm : float
+        ``max |g|`` at ``poses``, with ``g = J^T Omega e`` (half the gradient of F, priors included,
+        anchored poses left out): near zero at a minimum (nan when the run diverged).
+    solves : int
+        Number of linear solves (factorizations of H): ``iterations`` for Gauss-Newton and LM;
+        dogleg tries a smaller step after a rejected one without a new factorization.
     time : float
         Wall time in seconds (for display; never asserted).
     weights : ndarray, shape (M,), or None
@@ -91,9 +123,20 @@ class SolverResult:
     stop_reason: str
     history: list[IterationRecord] = field(default_factory=list)
     method: str = ""
-    init: str = "file"
+    problem: Problem | None = None
+    gradient_norm: float = float("nan")
+    solves: int = -1
     time: float = 0.0
     weights: Array | None = None
+
+    def __post_init__(self) -> None:
+        if self.solves < 0:
+            self.solves = self.iterations
+
+    @property
+    def init(self) -> str:
+        """Which initial guess was used (``"given"`` for poses passed in)."""
+        return self.problem.init if self.problem is not None else "file"
 
     @property
     def converged(self) -> bool:
@@ -101,85 +144,54 @@ class SolverResult:
         return self.stop_reason in ("step", "cost", "rate")
 
     def costs(self) -> Array:
-        """F at the start of each iteration followed by the final F, shape (iterations + 1,)."""
-        return np.array([h.cost for h in self.history] + [self.cost_with_priors])
+        """F of the estimate held at the start of each iteration, then the final F, shape (iterations + 1,).
+
+        For Gauss-Newton every step is kept, so this is each record's ``cost``; for the descent
+        methods it is the F of the last accepted point (non-increasing), priors included.
+        """
+        return np.array(self._held_costs())
+
+    def _held_costs(self) -> list[float]:
+        held = self.history[0].cost if self.history else self.initial_cost
+        out = []
+        for h in self.history:
+            out.append(held)
+            if h.accepted:
+                held = h.new_cost
+        return out + [held]
 
     @property
     def cost_with_priors(self) -> float:
-        return self.history[-1].new_cost if self.history and self.history[-1].accepted else (
-            self.history[-1].cost if self.history else self.initial_cost
-        )
+        """F at ``poses`` with the prior terms (equals :attr:`cost` for an anchored problem)."""
+        return self._held_costs()[-1]
 
     def summary(self) -> str:
-        return (
-            f"{self.method}: F {self.initial_cost:.6f} -> {self.cost:.6f} in {self.iterations} "
-            f"iterations (stopped: {self.stop_reason})"
-        )
+        """One line: method, F at the start and the end (6 significant digits), iterations, stop reason.
+
+        The count is exact up to 20 iterations (or at the cap); a longer run says "more than 20",
+        since its exact length moves with rounding.
+        """
+        its = (str(self.iterations) if self.iterations <= 20 or self.stop_reason == "max_iterations"
+               else "more than 20")
+        return (f"{self.method}: F {self.initial_cost:.6g} -> {self.cost:.6g} in {its} iterations "
+                f"(stopped: {self.stop_reason})")
 
 
-def _initial_poses(graph: PoseGraph, poses: ArrayLike | None, init: str) -> Array:
-    if poses is not None:
-        x = np.array(poses, dtype=float)
-        if x.shape != graph.poses.shape:
-            raise ValueError(f"initial poses must have shape {graph.poses.shape}, got {x.shape}")
-        return x
-    if init == "file":
-        return graph.poses.copy()
-    from . import initial  # the initial-guess builders
-
-    return initial.initial_guess(graph, init)
+def log_line(k: int, F: float, step: float, lam: float | None, name: str = "lambda") -> str:
+    """The lesson's per-iteration line ``iter=00 chi2=... |dx|=...`` (with the damping or radius if given)."""
+    extra = f" {name}={lam:.3e}" if lam is not None else ""
+    return f"iter={k:02d} chi2={F:.6f} |dx|={step:.3e}{extra}"
 
 
-def _log(verbose: bool, k: int, F: float, step: float, lam: float | None) -> None:
+def history_lines(result: SolverResult) -> list[str]:
+    """The lines a ``verbose=True`` run printed, rebuilt from ``result.history``."""
+    name, lam = ("radius", True) if result.method == "dogleg" else ("lambda", result.method != "gauss_newton")
+    return [log_line(h.iteration, h.cost, h.step_norm, h.lam if lam else None, name) for h in result.history]
+
+
+def _log(verbose: bool, k: int, F: float, step: float, lam: float | None, name: str = "lambda") -> None:
     if verbose:
-        extra = f" lambda={lam:.3e}" if lam is not None else ""
-        print(f"iter={k:02d} chi2={F:.6f} |dx|={step:.3e}{extra}")
-
-
-def _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, require_gauge, robust_opts):
-    x = _initial_poses(graph, poses, init)
-    if not np.all(np.isfinite(x)):
-        raise ValueError("the initial guess contains NaN or inf")
-    fixed, priors = gauge_fix(graph, x, gauge, anchor, prior_info, require=require_gauge)
-    ne = robust.robustify(NormalEquations(graph, fixed, priors, error), *robust_opts)
-    return x, fixed, ne, linalg.make_solver(linear_solver)
-
-
-def _edge_cost(ne: NormalEquations, x: Array, F: float) -> float:
-    """F of the edges alone at x (what SolverResult reports), from ``F`` (priors included) when there are none."""
-    if not ne.priors:
-        return F
-    return ne.edge_cost(x) if hasattr(ne, "edge_cost") else cost(ne.graph, x, error=ne.error)
-
-
-def _solve(solver: linalg.LinearSolver, H, g: Array, what: str, upper: bool = False) -> Array:
-    try:
-        solver.factor(H, upper=upper)
-        dx = -solver.solve(g)
-    except linalg.SingularSystemError as exc:
-        raise ValueError(f"{what} is singular ({exc}); check the gauge fix and that every pose has an edge") from None
-    if not np.all(np.isfinite(dx)):
-        raise ValueError(f"{what} could not be solved: the step contains NaN or inf (singular or ill-posed system)")
-    return dx
-
-
-def remaining_decrease(previous: float, current: float) -> float:
-    """Estimated relative decrease still to come after two Gauss-Newton steps, ``d_k^2 / (d_{k-1} - d_k)``.
-
-    ``previous`` and ``current`` are the relative decreases ``d = (F_k - F_{k+1}) / F_k`` of two
-    consecutive accepted undamped steps. If the decreases shrink geometrically with ratio
-    ``c = d_k / d_{k-1}`` (Gauss-Newton's linear rate on a problem with residuals; faster than that
-    is quadratic convergence, for which this overestimates), the decreases still to come add up to
-    ``d_k c / (1 - c)``. Returns ``inf`` when the decreases do not shrink or one is unknown (inf).
-    """
-    if not (0.0 <= current < previous < np.inf):
-        return np.inf
-    return current * current / (previous - current)
-
-
-def _well_modelled(rho: float) -> bool:
-    # The quadratic model predicted the decrease (rho near 1): the rate estimate can be trusted.
-    return 0.5 <= rho <= 1.5
+        print(log_line(k, F, step, lam, name))
 
 
 def damping_diagonal(diag_H: ArrayLike, damping: str) -> Array:
@@ -196,8 +208,37 @@ def damping_diagonal(diag_H: ArrayLike, damping: str) -> Array:
     raise ValueError(f"unknown damping {damping!r}; use 'identity' or 'diagonal'")
 
 
+def damped_step(
+    H: sp.spmatrix, g: ArrayLike, lam: float, damping: str = "identity", linear_solver: str = "auto"
+) -> Array:
+    """The LM step: solve ``(H + lam D) dx = -g`` with ``D = I`` (the lesson's) or ``D = diag(H)``.
+
+    Parameters
+    ----------
+    H : sparse matrix, shape (n, n)
+        Gauss-Newton Hessian approximation (anchored: positive definite), both triangles.
+    g : array_like, shape (n,)
+        Gradient vector ``sum J^T Omega e``.
+    lam : float
+        Damping ``lambda >= 0`` (0 gives the Gauss-Newton step).
+    damping : {"identity", "diagonal"}
+    linear_solver : str
+        ``"auto"`` or a name from :data:`posegraph_lesson.linalg.SOLVERS`.
+
+    Returns
+    -------
+    dx : ndarray, shape (n,)
+    """
+    if not lam >= 0.0:
+        raise ValueError(f"lambda must be >= 0, got {lam}")
+    D = sp.diags(damping_diagonal(H.diagonal(), damping), format="csc")
+    solver = linalg.make_solver(linear_solver)
+    solver.factor(sp.csc_matrix(H + lam * D))
+    return -solver.solve(np.asarray(g, dtype=float))
+
+
 def gauss_newton(
-    graph: PoseGraph,
+    graph: PoseGraph | None = None,
     *,
     poses: ArrayLike | None = None,
     init: str = "file",
@@ -211,6 +252,7 @@ def gauss_newton(
     rate_tol: float = 1e-10,
     linear_solver: str = "auto",
     verbose: bool = False,
+    problem: Problem | None = None,
     kernel: str | None = None,
     kernel_scale: float | None = None,
     robust_edges: str | ArrayLike = "loop_closures",
@@ -222,8 +264,9 @@ def gauss_newton(
     graph : PoseGraph
     poses : array_like, shape (N, 3), optional
         Initial guess; overrides ``init``.
-    init : {"file", "odometry", "spanning_tree", "orientation_first"}
-        Which initial guess to build (``"file"``: the poses as read).
+    init : str
+        Which initial guess to build (a name of :data:`posegraph_lesson.initial.INITS`;
+        ``"file"``: the poses as read).
     gauge : {"anchor", "prior"}
         How the global frame is fixed (see :func:`posegraph_lesson.gauge.gauge_fix`).
     anchor : int or sequence of int, optional
@@ -240,13 +283,16 @@ def gauss_newton(
     rate_tol : float
         Stop when two consecutive Gauss-Newton steps, each decreasing F as the quadratic model
         predicted (gain ratio in [0.5, 1.5]), show a rate at which the decrease still to come,
-        :func:`remaining_decrease`, is below ``rate_tol`` (relative to F). This saves the one or two
-        iterations that ``cost_tol`` needs to confirm a converged run (M3500: 6 solves, not 8).
-        ``0`` turns it off.
+        :func:`~posegraph_lesson.stopping.remaining_decrease`, is below ``rate_tol`` (relative to
+        F). This saves the one or two iterations that ``cost_tol`` needs to confirm a converged
+        run. ``0`` turns it off.
     linear_solver : str
         ``"auto"`` or a name from :data:`posegraph_lesson.linalg.SOLVERS`.
     verbose : bool
         Print the lesson's ``iter=00 chi2=... |dx|=...`` line per iteration.
+    problem : Problem, optional
+        The problem itself, instead of ``graph`` and the options that define it
+        (``poses, init, gauge, anchor, prior_info, error``).
     kernel : {"huber", "cauchy", "geman_mcclure", "dcs"}, optional
         A robust kernel (:mod:`posegraph_lesson.robust`), applied by iteratively reweighted least
         squares: each assembly scales edge k's information by ``rho'(s_k)`` at the current poses.
@@ -262,48 +308,110 @@ def gauss_newton(
     SolverResult
     """
     t0 = time.perf_counter()
-    x, fixed, ne, solver = _setup(graph, poses, init, gauge, anchor, prior_info, error, linear_solver, True,
-                                  (kernel, kernel_scale, robust_edges))
-    upper = bool(getattr(solver, "prefers_upper", False))
-    assemble = ne.assemble_upper if upper else ne.assemble
-    H, g, F = assemble(x)
-    F0 = _edge_cost(ne, x, F)
+    problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
+                              prior_info=prior_info)
+    obj = Objective(problem, linear_solver, require_gauge=True, kernel=kernel, kernel_scale=kernel_scale,
+                    robust_edges=robust_edges)
+    stop = StoppingTest(step_tol, cost_tol, rate_tol)
+    x = problem.initial.copy()
+    H, g, F = obj.assemble(x)
+    F0 = obj.edge_cost(x)
     history: list[IterationRecord] = []
     reason = "max_iterations"
-    last_decrease = np.inf  # relative decrease of the previous well-modelled step
     for k in range(max_iterations):
-        dx = _solve(solver, H, g, "H", upper)
+        dx = obj.solve(H, g, "H")
         step = float(np.linalg.norm(dx))
         _log(verbose, k, F, step, None)
-        x = apply_increment(x, dx, fixed)
-        H_new, g_new, F_new = assemble(x)
+        x = obj.retract(x, dx)
+        H_new, g_new, F_new = obj.assemble(x)
         # Model decrease F - L(dx) = -(2 g^T dx + dx^T H dx) = -g^T dx, since H dx = -g.
         predicted = -float(g @ dx)
         rho = (F - F_new) / predicted if predicted > 0 else np.nan
-        history.append(IterationRecord(k, F, step, F_new, float(rho), 0.0, True))
+        history.append(IterationRecord(iteration=k, cost=F, step_norm=step, new_cost=F_new, gain_ratio=float(rho),
+                                       lam=0.0, accepted=True))
         if not np.isfinite(F_new):
             reason = "diverged"
             break
         F_old, (H, g, F) = F, (H_new, g_new, F_new)
-        if step < step_tol:
-            reason = "step"
+        reason = stop.after_accepted(step, F_old, F_new, float(rho), undamped=True) or reason
+        if reason != "max_iterations":
             break
-        if F_old <= 0.0 or abs(F_old - F_new) <= cost_tol * F_old:
-            reason = "cost"
-            break
-        decrease = (F_old - F_new) / F_old if _well_modelled(rho) else np.inf
-        if remaining_decrease(last_decrease, decrease) < rate_tol:
-            reason = "rate"
-            break
-        last_decrease = decrease
-    return SolverResult(
-        x, _edge_cost(ne, x, F_new if history else F), F0, len(history), reason, history, "gauss_newton", init,
-        time.perf_counter() - t0, robust.final_weights(ne, x),
-    )
+    if reason == "diverged":
+        g = np.full_like(g, np.nan)
+    return _result(obj, x, F_new if history else F, F0, reason, history, "gauss_newton", None, g, t0)
+
+
+@dataclass
+class GaussNewtonTrials:
+    """When a damped or trust-region solver tries the undamped Gauss-Newton step.
+
+    A trial is due after every accepted step (and at the start); after a failed trial the solver
+    waits 1, 2, 4, ... accepted steps of its own before the next one, so that where Gauss-Newton
+    fails the trials cost few solves, and where it works every step is one.
+    """
+
+    enabled: bool = True
+    wait: int = 0
+    backoff: int = 0
+
+    def due(self) -> bool:
+        """True when the next step should be the Gauss-Newton step."""
+        return self.enabled and self.wait <= 0
+
+    def succeeded(self) -> None:
+        self.wait = self.backoff = 0
+
+    def failed(self) -> None:
+        self.backoff = max(1, 2 * self.backoff)
+        self.wait = self.backoff
+
+    def own_step_accepted(self) -> None:
+        self.wait -= 1
+
+
+def gauss_newton_lookahead(
+    obj: Objective, y: Array, F_ref: float, depth: int, history: list[IterationRecord], max_solves: int,
+    verbose: bool = False,
+) -> tuple[Array, float, float, float] | None:
+    """Continue Gauss-Newton from a rejected trial point ``y`` for up to ``depth`` steps (a watchdog).
+
+    A Gauss-Newton step that raises F is often the first of a few that end far below where they
+    started (a rotation of a whole trajectory, linearized, overshoots its positions; the next step
+    puts them back). The solver holds its iterate meanwhile and accepts the first point below
+    ``F_ref`` (the F it holds), so its accepted iterates still decrease monotonically; if none is
+    found the excursion is dropped. Each step is one record in ``history`` (accepted only for the
+    point that is taken).
+
+    Returns
+    -------
+    (poses, F, step_norm, gain_ratio) of the accepted point, or None.
+    """
+    for _ in range(depth):
+        if len(history) >= max_solves:
+            return None
+        H, g, F = obj.assemble(y)
+        try:
+            dx = obj.solve(H, g, "H")
+        except ValueError:
+            return None
+        step = float(np.linalg.norm(dx))
+        _log(verbose, len(history), F, step, 0.0)
+        y = obj.retract(y, dx)
+        F_new = obj.cost(y)
+        predicted = -float(g @ dx)
+        rho = (F - F_new) / predicted if predicted > 0 else -np.inf
+        found = bool(np.isfinite(F_new) and F_new < F_ref)
+        history.append(IterationRecord(iteration=len(history), cost=F, step_norm=step, new_cost=F_new,
+                                       gain_ratio=float(rho), lam=0.0, accepted=found))
+        if found:
+            return y, F_new, step, float(rho)
+        if not np.isfinite(F_new):
+            return None
+    return None
 
 
 def levenberg_marquardt(
-    graph: PoseGraph,
+    graph: PoseGraph | None = None,
     *,
     poses: ArrayLike | None = None,
     init: str = "file",
@@ -320,10 +428,12 @@ def levenberg_marquardt(
     rate_tol: float = 1e-10,
     linear_solver: str = "auto",
     verbose: bool = False,
+    try_gauss_newton: bool = True,
+    lookahead: int = 2,
+    problem: Problem | None = None,
     kernel: str | None = None,
     kernel_scale: float | None = None,
     robust_edges: str | ArrayLike = "loop_closures",
-    try_gauss_newton: bool = True,
 ) -> SolverResult:
     """Levenberg-Marquardt: solve ``(H + lambda D) dx = -g``, keep the step only if F decreases.
 
@@ -331,122 +441,103 @@ def levenberg_marquardt(
     predicted decrease, with ``L(dx) = F + 2 g^T dx + dx^T H dx`` (Nielsen's rule): on success
     ``lambda *= max(1/3, 1 - (2 rho - 1)^3)``; on failure ``lambda *= nu`` and ``nu`` doubles.
 
-    With ``try_gauss_newton`` (the default), the first solve after each accepted step tries the
-    undamped Gauss-Newton step (``lambda = 0``, recorded with ``lam=0``) and keeps it if it lowers F;
-    otherwise the damped system is solved at the same point. Every kept step still lowers F, so this
-    is still a monotone (descent) LM, but near the optimum it takes Gauss-Newton's quadratically
-    convergent steps instead of waiting for lambda to shrink: on M3500 it needs about as many solves
-    as GN (8, not 15). It does not help on intel, where the damped steps crawl along a curved valley
-    for ~590 solves either way (GN, which accepts its first, uphill step, needs 7).
-    ``try_gauss_newton=False`` is classic LM. The GN trial is skipped with ``gauge="none"`` (H is
-    singular then).
+    With ``try_gauss_newton`` (the default), the first solve, and the first after each accepted
+    step, tries the undamped Gauss-Newton step (``lambda = 0``, recorded with ``lam=0``) and keeps
+    it if it lowers F; if it raises F, up to ``lookahead`` further Gauss-Newton steps are taken from
+    there and the first point below the current F is kept (:func:`gauss_newton_lookahead`);
+    otherwise the damped system is solved at the same point, and the next trial waits
+    (:class:`GaussNewtonTrials`). Every kept point has a lower F than the one before, so this is
+    still a monotone (descent) method, and where Gauss-Newton converges it takes Gauss-Newton's
+    steps. ``try_gauss_newton=False`` is classic LM; ``lookahead=0`` keeps only trials that lower F
+    at once. The trials are skipped with ``gauge="none"`` (H is singular then).
 
     Parameters
     ----------
     damping : {"diagonal", "identity"}
         ``D = diag(H)`` (Marquardt's scale-invariant form, the default) or ``D = I`` (the lesson's
-        ``H + lambda I``). On intel.g2o, whose information matrices span twelve orders of magnitude,
-        classic LM with ``D = I`` started at ``lambda_init=1`` stalls near F = 6241, while ``D = diag(H)``
-        reaches F = 215.83 (from the default ``lambda_init`` both reach it, ``D = I`` in more solves).
+        ``H + lambda I``), which suits maps whose information matrices span many orders of
+        magnitude less well.
     lambda_init : float
-        Starting damping (GTSAM's default, 1e-5); the first solve always uses it.
+        Damping of the first damped solve (GTSAM's default, 1e-5).
     lambda_max : float
         Give up (stop reason ``"lambda"``) when lambda exceeds this.
     gauge : {"anchor", "prior", "none"}
         ``"none"`` is allowed here: the damping makes the system solvable, but the gauge drifts.
     max_iterations : int
-        Cap on the number of linear solves (history records), GN trials included.
+        Cap on the number of linear solves (history records), Gauss-Newton trials included.
     try_gauss_newton : bool
-        Try the undamped step first after each accepted step (see above).
+        Try the undamped step first (see above).
+    lookahead : int
+        Gauss-Newton steps to try beyond a trial that raised F (0: none).
     rate_tol : float
         As for :func:`gauss_newton`, from consecutive accepted Gauss-Newton trials only: damped
-        steps say nothing about how far the minimum is (on intel they creep along a valley with small
-        relative decreases, and ``cost_tol=1e-5`` stops there 1.2e-4 above the optimum).
+        steps say nothing about how far the minimum is.
 
     Other parameters (``kernel``, ``kernel_scale``, ``robust_edges`` included) are as for :func:`gauss_newton`.
 
     Returns
     -------
     SolverResult
-        Its history has one record per linear solve, rejected steps (and GN trials) included.
+        Its history has one record per linear solve, rejected steps (and Gauss-Newton trials) included.
     """
     t0 = time.perf_counter()
-    x, fixed, ne, solver = _setup(
-        graph, poses, init, gauge, anchor, prior_info, error, linear_solver, gauge != "none",
-        (kernel, kernel_scale, robust_edges),
-    )
+    problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
+                              prior_info=prior_info)
     damping_diagonal(np.zeros(0), damping)  # reject an unknown damping before any work
-    upper = bool(getattr(solver, "prefers_upper", False))
-    assemble = ne.assemble_upper if upper else ne.assemble
-    dslots = ne.upper_diagonal_slots if upper else ne.diagonal_slots
-    H, g, F = assemble(x)
-    F_x = F  # F at x, priors included
-    F0 = _edge_cost(ne, x, F)
-    lam = float(lambda_init)
-    nu = 2.0
+    obj = Objective(problem, linear_solver, require_gauge=problem.gauge != "none", kernel=kernel,
+                    kernel_scale=kernel_scale, robust_edges=robust_edges)
+    stop = StoppingTest(step_tol, cost_tol, rate_tol)
+    trials = GaussNewtonTrials(enabled=try_gauss_newton and problem.gauge != "none")
+    x = problem.initial.copy()
+    H, g, F = obj.assemble(x)
+    F0 = obj.edge_cost(x)
+    lam, nu = float(lambda_init), 2.0
     history: list[IterationRecord] = []
-    reason = "max_iterations"
-    gn_trial = False  # the first solve is damped; after accepted steps GN is tried first
-    allow_gn = try_gauss_newton and gauge != "none"
-    gn_wait, gn_backoff = 0, 0  # accepted damped steps to wait before the next GN trial, and its growth
-    last_decrease = np.inf  # relative decrease of the previous accepted, well-modelled GN step
-    for k in range(max_iterations):
-        # H + lambda D has H's pattern: only the diagonal entries change (the factorization's
-        # ordering and symbolic analysis are reused by solvers that cache them).
-        if gn_trial:
-            lam_k, A = 0.0, H
-        else:
-            d = damping_diagonal(H.data[dslots], damping)
-            data = H.data.copy()
-            data[dslots] += lam * d
-            lam_k, A = lam, type(H)((data, H.indices, H.indptr), shape=H.shape)
+    reason, fresh = "max_iterations", True  # fresh: g is the gradient at x
+    while len(history) < max_iterations:
+        gn = trials.due()
+        d = None if gn else damping_diagonal(obj.diagonal(H), damping)
         try:
-            dx = _solve(solver, A, g, "H + lambda D", upper)
+            dx = obj.solve(H if gn else obj.plus_diagonal(H, lam * d), g, "H" if gn else "H + lambda D")
         except ValueError:
-            if not gn_trial:
+            if not gn:
                 raise
-            allow_gn = gn_trial = False  # H itself is singular here: damp from now on
+            trials.enabled = False  # H itself is singular here: damp from now on
             continue
         step = float(np.linalg.norm(dx))
-        _log(verbose, k, F, step, lam_k)
-        x_new = apply_increment(x, dx, fixed)
-        F_new = ne.cost(x_new)
+        _log(verbose, len(history), F, step, 0.0 if gn else lam)
+        x_new = obj.retract(x, dx)
+        F_new = obj.cost(x_new)
         # F - L(dx) = -(2 g^T dx + dx^T H dx) = -g^T dx + lambda dx^T D dx, since (H + lambda D) dx = -g.
-        predicted = -float(g @ dx) + (lam_k * float(dx @ (d * dx)) if lam_k else 0.0)
+        predicted = -float(g @ dx) + (0.0 if gn else lam * float(dx @ (d * dx)))
         rho = (F - F_new) / predicted if predicted > 0 else -np.inf
         accepted = bool(np.isfinite(F_new) and F_new < F)
-        history.append(IterationRecord(k, F, step, F_new, float(rho), lam_k, accepted))
+        history.append(IterationRecord(iteration=len(history), cost=F, step_norm=step, new_cost=F_new,
+                                       gain_ratio=float(rho), lam=0.0 if gn else lam, accepted=accepted))
+        undamped = gn
+        if gn and not accepted and lookahead > 0 and np.isfinite(F_new):
+            found = gauss_newton_lookahead(obj, x_new, F, lookahead, history, max_iterations, verbose)
+            if found is not None:
+                (x_new, F_new, step, rho), accepted, undamped = found, True, False
         if accepted:
-            F_old, x, F_x = F, x_new, F_new
-            # The stopping tests come before the assembly at the new point: a last H is not needed.
-            if step < step_tol:
-                reason = "step"
+            # The stopping test comes before the assembly at the new point: a last H is not needed.
+            found_reason = stop.after_accepted(step, F, F_new, float(rho), undamped=undamped)
+            x, F = x_new, F_new
+            if found_reason:
+                reason, fresh = found_reason, False
                 break
-            if F_old <= 0.0 or abs(F_old - F_new) <= cost_tol * F_old:
-                reason = "cost"
-                break
-            decrease = (F_old - F_new) / F_old if gn_trial and _well_modelled(rho) else np.inf
-            if remaining_decrease(last_decrease, decrease) < rate_tol:
-                reason = "rate"
-                break
-            last_decrease = decrease
-            H, g, F = assemble(x)
-            if gn_trial:
-                gn_backoff = 0  # GN works here: try it again after the next step too
+            H, g, _ = obj.assemble(x)
+            if gn:
+                trials.succeeded()
             else:
                 r = min(max(rho, 0.0), 1.0)  # a kept step whose model predicted no decrease: r = 0
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * r - 1.0) ** 3)
                 nu = 2.0
-                gn_wait -= 1
-            gn_trial = allow_gn and gn_wait <= 0
-        elif gn_trial:
-            # The GN step failed: solve the damped system at the same point, and wait longer
-            # (1, 2, 4, ... accepted steps) before the next trial, so failing trials cost few solves.
-            gn_trial = False
-            gn_backoff = max(1, 2 * gn_backoff)
-            gn_wait = gn_backoff
+                trials.own_step_accepted()
+        elif gn:
+            trials.failed()  # solve the damped system at the same point next
         else:
-            if step < step_tol:
+            if stop.small_step(step):
                 reason = "step"
                 break
             lam *= nu
@@ -454,7 +545,15 @@ def levenberg_marquardt(
             if lam > lambda_max:
                 reason = "lambda"
                 break
+    return _result(obj, x, F, F0, reason, history, "levenberg_marquardt", None, g if fresh else None, t0)
+
+
+def _result(obj: Objective, x: Array, F: float, F0: float, reason: str, history: list[IterationRecord],
+            method: str, solves: int | None, g: Array | None, t0: float) -> SolverResult:
+    """The SolverResult of a run that ended at x with F (priors included); g: the gradient at x if at hand."""
+    grad = float(np.max(np.abs(g), initial=0.0)) if g is not None else obj.gradient_norm(x)
     return SolverResult(
-        x, _edge_cost(ne, x, F_x), F0, len(history), reason, history, "levenberg_marquardt", init,
-        time.perf_counter() - t0, robust.final_weights(ne, x),
+        poses=x, cost=obj.edge_cost(x, F), initial_cost=F0, iterations=len(history), stop_reason=reason,
+        history=history, method=method, problem=obj.problem, gradient_norm=grad,
+        solves=len(history) if solves is None else solves, time=time.perf_counter() - t0, weights=obj.edge_weights(x),
     )

@@ -15,6 +15,7 @@ from posegraph_lesson import datasets, peers, robust, se2, synthetic
 from posegraph_lesson import linearize as L
 from posegraph_lesson.graph import PoseGraph
 from posegraph_lesson.solvers import gauss_newton, levenberg_marquardt
+from posegraph_lesson.trust_region import dogleg
 
 RNG = np.random.default_rng(2024)
 
@@ -150,7 +151,7 @@ def test_prior_gauge_keeps_the_prior_quadratic():
     assert r.cost == pytest.approx(float(s[~mask].sum() + k.rho(s[mask]).sum()), rel=1e-10)
 
 
-@pytest.mark.parametrize("solver", [gauss_newton, levenberg_marquardt])
+@pytest.mark.parametrize("solver", [gauss_newton, levenberg_marquardt, dogleg])
 @pytest.mark.parametrize("name", robust.KERNELS)
 def test_no_outliers_exact_data_every_kernel_finds_the_truth(solver, name):
     g, truth = synthetic.manhattan_world(200, seed=1, noise_xy=0.0, noise_theta=0.0)
@@ -179,7 +180,7 @@ def test_no_outliers_kernel_optimum_approaches_least_squares_as_the_scale_grows(
         assert moves[2] < 1e-4
 
 
-@pytest.mark.parametrize("solver", [gauss_newton, levenberg_marquardt])
+@pytest.mark.parametrize("solver", [gauss_newton, levenberg_marquardt, dogleg])
 def test_a_planted_outlier_is_turned_off(solver):
     g, truth = synthetic.manhattan_world(300, seed=7)
     ref = levenberg_marquardt(g)
