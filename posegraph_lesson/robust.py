@@ -169,12 +169,12 @@ class RobustNormalEquations:
 
     At each linearization point the squared errors ``s_k`` give the weights ``w_k = rho'(s_k)`` (1 on
     the edges outside the mask), and H and g are the lesson's with ``Omega_k`` scaled by ``w_k``:
-    one per-edge weight array handed to the one assembly, no loop over edges. The cost it reports,
-    :meth:`cost`, is the robust cost ``sum_k rho(s_k)`` (quadratic edges count ``s_k``), priors included.
+    one per-edge weight array handed to the one assembly (``NormalEquations.assemble(..., weights=w)``),
+    no loop over edges. The cost it reports, :meth:`cost`, is the robust cost ``sum_k rho(s_k)``
+    (quadratic edges count ``s_k``), priors included.
 
-    It offers what the solvers use of a ``NormalEquations`` (``assemble``, ``assemble_upper``,
-    ``cost``, ``edge_cost``, the diagonal slots, ``graph``, ``priors``, ``error``), so a solver takes
-    either.
+    It offers what the solvers use of a ``NormalEquations`` (``assemble``, ``cost``, ``residuals``,
+    the diagonal slots, ``graph``, ``priors``, ``error``; the rest is forwarded), so a solver takes either.
 
     Parameters
     ----------
@@ -191,10 +191,9 @@ class RobustNormalEquations:
         self.mask = np.asarray(mask, dtype=bool)
         if self.mask.shape != (ne.graph.n_edges,):
             raise ValueError(f"mask must have shape ({ne.graph.n_edges},), got {self.mask.shape}")
-        self.weights = np.ones(ne.graph.n_edges)  # of the last assembly
 
     def __getattr__(self, name: str):
-        # graph, priors, error, n, diagonal slots, patterns, ...: the least-squares assembly's.
+        # graph, priors, error, n, residuals, diagonal slots, patterns, ...: the least-squares assembly's.
         if name == "ne":
             raise AttributeError(name)
         return getattr(self.ne, name)
@@ -205,38 +204,35 @@ class RobustNormalEquations:
         rho[self.mask], w[self.mask] = self.kernel.rho_and_weight(s[self.mask])
         return rho, w
 
-    def edge_weights(self, poses: ArrayLike) -> Array:
+    def _squared_errors(self, poses: Array, residuals: ArrayLike | None) -> tuple[Array, Array]:
+        e = self.ne.residuals(poses) if residuals is None else np.asarray(residuals, dtype=float)
+        return e, np.einsum("mi,mij,mj->m", e, self.ne.graph.info, e)
+
+    def edge_weights(self, poses: ArrayLike, residuals: ArrayLike | None = None) -> Array:
         """The IRLS weights ``rho'(s_k)`` at ``poses`` (M,); 1 on quadratic edges."""
-        return self.rho_and_weight(self.ne.edge_costs(poses))[1]
+        return self.rho_and_weight(self._squared_errors(np.asarray(poses, dtype=float), residuals)[1])[1]
 
-    def _weigh(self, poses: ArrayLike) -> tuple[Array, float]:
+    def assemble(self, poses: ArrayLike, residuals: ArrayLike | None = None, *, upper: bool = False):
+        """Weighted H (csc; its upper triangle with ``upper``), g (n,) and the robust cost at ``poses``."""
         x = np.asarray(poses, dtype=float)
-        rho, w = self.rho_and_weight(self.ne.edge_costs(x))  # caches the residuals for the assembly
-        self.weights = w
-        return w, float(rho.sum())
+        e, s = self._squared_errors(x, residuals)
+        rho, w = self.rho_and_weight(s)
+        H, g, _ = self.ne.assemble(x, e, weights=w, upper=upper)
+        return H, g, float(rho.sum()) + self.prior_cost(x)
 
-    def _assembled(self, assemble, poses: ArrayLike):
-        x = np.asarray(poses, dtype=float)
-        w, F_edges = self._weigh(x)
-        H, g, _ = assemble(x, weights=w)
-        return H, g, F_edges + self.prior_cost(x)
+    def assemble_upper(self, poses: ArrayLike, residuals: ArrayLike | None = None):
+        """:meth:`assemble` with ``upper=True``."""
+        return self.assemble(poses, residuals, upper=True)
 
-    def assemble(self, poses: ArrayLike):
-        """Weighted H (csc, full), g (n,) and the robust cost at ``poses``."""
-        return self._assembled(self.ne.assemble, poses)
-
-    def assemble_upper(self, poses: ArrayLike):
-        """Weighted upper-triangle H (csc), g (n,) and the robust cost at ``poses``."""
-        return self._assembled(self.ne.assemble_upper, poses)
-
-    def cost(self, poses: ArrayLike) -> float:
+    def cost(self, poses: ArrayLike, residuals: ArrayLike | None = None) -> float:
         """The robust cost ``sum_k rho(s_k)`` at ``poses``, priors included."""
         x = np.asarray(poses, dtype=float)
-        return self._weigh(x)[1] + self.prior_cost(x)
+        return self.edge_cost(x, residuals) + self.prior_cost(x)
 
-    def edge_cost(self, poses: ArrayLike) -> float:
+    def edge_cost(self, poses: ArrayLike, residuals: ArrayLike | None = None) -> float:
         """The robust cost of the edges alone (what a solver result reports)."""
-        return float(self.rho_and_weight(self.ne.edge_costs(poses))[0].sum())
+        s = self._squared_errors(np.asarray(poses, dtype=float), residuals)[1]
+        return float(self.rho_and_weight(s)[0].sum())
 
     def prior_cost(self, poses: ArrayLike) -> float:
         """The prior terms at ``poses`` (they stay quadratic)."""

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import OPTIMA, needs_data
+from conftest import needs_data
 
 from posegraph_lesson import datasets, diagnostics, plotting, synthetic
 from posegraph_lesson import linearize as L
+from posegraph_lesson.datasets import OPTIMA
 from posegraph_lesson.graph import PoseGraph
 from posegraph_lesson.solvers import levenberg_marquardt
 
