@@ -37,7 +37,7 @@ from posegraph_lesson import datasets, linearize, peers, robust, se2, synthetic 
 from posegraph_lesson.initial import initial_guess  # noqa: E402
 from posegraph_lesson.solvers import levenberg_marquardt  # noqa: E402
 
-KERNELS = ("huber", "cauchy", "geman_mcclure", "dcs")
+KERNELS = ["huber", "cauchy", "geman_mcclure", "dcs"]  # --kernels narrows it
 GTSAM_KERNELS = {"huber": "Huber", "cauchy": "Cauchy", "dcs": "DCS"}
 SETTINGS = (("random", 1), ("random", 10), ("random", 100), ("random", 1000), ("grouped", 10), ("grouped", 100))
 BEGIN, END = "<!-- robust benchmark: begin -->", "<!-- robust benchmark: end -->"
@@ -256,8 +256,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timing-iterations", type=int, default=5)
     ap.add_argument("--timing-maps", default="m3500,city10000")
     ap.add_argument("--no-gtsam", action="store_true")
+    ap.add_argument("--kernels", default=",".join(KERNELS), help="kernels to run (LS always runs)")
+    ap.add_argument("--scale", action="append", default=[], metavar="KERNEL=VALUE",
+                    help="run a kernel at another scale than its default (repeatable)")
     ap.add_argument("--out", default=str(HERE / "RESULTS.md"), help="Markdown file whose robust section to write")
     args = ap.parse_args(argv)
+    KERNELS[:] = [k for k in args.kernels.split(",") if k]
+    for item in args.scale:
+        name, value = item.split("=")
+        robust.DEFAULT_SCALES[name] = float(value)  # what make_kernel(name) and the GTSAM runs read
     rows: list[dict] = []
     lines = [bench_map(name, args, rows) for name in args.maps.split(",") if name]
     timing = [t for name in args.timing_maps.split(",") if name for t in per_iteration(name, args)]
