@@ -240,3 +240,14 @@ def test_city10000_hundred_random_outliers_from_odometry():
     r = levenberg_marquardt(go, init="odometry", kernel="dcs")
     assert rms_against(r.poses, ref.poses) < 0.05
     assert r.weights[out].max() < 0.1 and r.weights[~out].min() > 0.5
+
+
+def test_rejection_scores():
+    w = np.array([1.0, 0.05, 0.01, 0.9, 0.02])
+    out = np.array([False, True, True, True, False])
+    p, r = robust.rejection_scores(w, out)
+    assert p == pytest.approx(2 / 3) and r == pytest.approx(2 / 3)
+    assert robust.rejection_scores(np.ones(3), np.zeros(3, bool)) == (1.0, 1.0)
+    assert robust.rejection_scores(np.ones(3), np.array([True, False, False])) == (0.0, 0.0)
+    with pytest.raises(ValueError, match="shape"):
+        robust.rejection_scores(np.ones(3), np.ones(2, bool))
