@@ -15,9 +15,9 @@ each outlier setting (1, 10, 100, 1000 random wrong closures; 10 and 100 grouped
 Kernels use their default scales (:data:`posegraph_lesson.robust.DEFAULT_SCALES`) on the loop closures
 (odometry quadratic), GTSAM the same kernel with the same scale (its mEstimators share our
 conventions; its weights are recomputed from its final poses with the log-map error). Least squares is
-LM capped at ``--ls-iterations``. A second table compares the time per iteration of LM with each kernel
-to plain LM, side by side: ``(T(k + 1 solves) - T(1 solve)) / k`` with every tolerance off, medians of
-``--repeats`` alternating runs. The tables go to stdout and to a marked section of ``RESULTS.md``.
+LM capped at ``--ls-iterations``. A second table compares the time of one iteration's work with each kernel
+to least squares, side by side, medians of ``--repeats`` rounds taking turns (see :func:`per_iteration`).
+The tables go to stdout and to a marked section of ``RESULTS.md``.
 """
 
 from __future__ import annotations
@@ -35,6 +35,8 @@ sys.path.insert(0, str(HERE.parent))
 
 from posegraph_lesson import datasets, linearize, peers, robust, se2, synthetic  # noqa: E402
 from posegraph_lesson.initial import initial_guess  # noqa: E402
+from posegraph_lesson.objective import Objective  # noqa: E402
+from posegraph_lesson.problem import Problem  # noqa: E402
 from posegraph_lesson.solvers import levenberg_marquardt  # noqa: E402
 
 KERNELS = ["huber", "cauchy", "geman_mcclure", "dcs"]  # --kernels narrows it
@@ -158,22 +160,30 @@ def row(name, kind, count, seed, who, kernel, poses, w, out, its, dt, ref, truth
 
 
 def per_iteration(name: str, args) -> list[str]:
-    """Time per LM iteration with each kernel vs plain LM on the map with 100 random outliers."""
+    """Time of one iteration's work with each kernel vs plain least squares, on the map with 100 random outliers.
+
+    One iteration = assemble H and g (weights included) + factor and solve + F at the new point, at the
+    odometry guess, through the solvers' own :class:`~posegraph_lesson.objective.Objective`: the same work
+    for every kernel (an LM run's time per solve would also count which steps it rejects).
+    """
     graph, _ = load_map(name)
     go, _ = synthetic.add_outliers(graph, 100, kind="random", seed=0)
-    k = args.timing_iterations
-    opts = dict(init="odometry", cost_tol=0.0, step_tol=0.0, rate_tol=0.0, try_gauss_newton=False)
-    times: dict[str, list[float]] = {lab: [] for lab in ("LS", *KERNELS)}
+    problem = Problem.build(go, init="odometry")
+    objs = {lab: Objective(problem, kernel=None if lab == "LS" else lab) for lab in ("LS", *KERNELS)}
+    x = problem.initial
+
+    def one(obj):
+        H, g, _ = obj.assemble(x)
+        dx = obj.solve(H, g)
+        return obj.cost(obj.retract(x, dx))
+
+    times: dict[str, list[float]] = {lab: [] for lab in objs}
     for _ in range(args.repeats):
-        for lab in times:
-            kern = None if lab == "LS" else lab
-            t = []
-            for n in (1, k + 1):
-                t0 = time.perf_counter()
-                r = levenberg_marquardt(go, kernel=kern, max_iterations=n, **opts)
-                t.append(time.perf_counter() - t0)
-                assert r.iterations == n, (lab, r.iterations, r.stop_reason)
-            times[lab].append((t[1] - t[0]) / k)
+        for lab, obj in objs.items():
+            t0 = time.perf_counter()
+            for _ in range(args.timing_iterations):
+                one(obj)
+            times[lab].append((time.perf_counter() - t0) / args.timing_iterations)
     med = {lab: float(np.median(v)) for lab, v in times.items()}
     return [f"| {name} | {lab} | {1e3 * med[lab]:.1f} | {med[lab] / med['LS']:.2f} |" for lab in times]
 
@@ -224,9 +234,9 @@ def tables(rows: list[dict], lines: list[dict], timing: list[str], args) -> list
                 out.append(table_row(sel, count, kind, ("GTSAM " if who == "gtsam" else "") + kernel))
         out.append("")
     if timing:
-        out += ["### Time per LM iteration, kernels beside plain LM (100 random outliers, odometry guess)", "",
-                f"`(T({args.timing_iterations} + 1 solves) - T(1 solve)) / {args.timing_iterations}`, tolerances off, "
-                f"median of {args.repeats} alternating runs.", "",
+        out += ["### Time per iteration, kernels beside least squares (100 random outliers, odometry guess)", "",
+                "One iteration's work (assemble + factor and solve + F at the new point) through the solvers' "
+                f"Objective, {args.timing_iterations} in a row, median of {args.repeats} rounds taking turns.", "",
                 "| map | solver | ms / iteration | / LS |", "|---|---|---:|---:|", *timing, ""]
     out.append(END)
     return out
@@ -253,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ls-iterations", type=int, default=100)
     ap.add_argument("--max-iterations", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--timing-iterations", type=int, default=5)
+    ap.add_argument("--timing-iterations", type=int, default=5, help="iterations per timing round")
     ap.add_argument("--timing-maps", default="m3500,city10000")
     ap.add_argument("--no-gtsam", action="store_true")
     ap.add_argument("--kernels", default=",".join(KERNELS), help="kernels to run (LS always runs)")
