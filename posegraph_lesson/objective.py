@@ -74,8 +74,9 @@ class Objective:
         self.fixed, priors = gauge_fix(problem.graph, problem.initial, problem.gauge, problem.anchors,
                                        problem.prior_info, require=require_gauge)
         self.has_priors = bool(priors)
-        self.equations = robust.robustify(NormalEquations(problem.graph, self.fixed, priors, problem.error),
-                                          kernel, kernel_scale, robust_edges)
+        self.equations = robust.robustify(
+            NormalEquations(problem.graph, self.fixed, priors, problem.error, problem.update),
+            kernel, kernel_scale, robust_edges)
         self.solver = linalg.make_solver(linear_solver)
         #: H is kept as its upper triangle with the diagonal: what every linear solver reads.
         self.upper = True
@@ -107,7 +108,7 @@ class Objective:
 
     def retract(self, x: Array, dx: Array) -> Array:
         """The poses (N, 3) after the step dx (n,) on the free poses."""
-        return apply_increment(x, dx, self.fixed)
+        return apply_increment(x, dx, self.fixed, self.problem.update)
 
     def diagonal(self, H: sp.csc_matrix) -> Array:
         """The diagonal of H (n,), read from :meth:`assemble`'s output."""

@@ -246,6 +246,7 @@ def gauss_newton(
     anchor: int | Sequence[int] | None = None,
     prior_info: ArrayLike | None = None,
     error: str = "lesson",
+    update: str = "additive",
     max_iterations: int = 50,
     step_tol: float = 1e-8,
     cost_tol: float = 1e-12,
@@ -275,6 +276,9 @@ def gauss_newton(
         Information of the prior when ``gauge="prior"`` (default identity).
     error : {"lesson", "logmap"}
         Residual definition.
+    update : {"additive", "manifold"}
+        How a step moves the poses: the lesson's ``x + dx``, or ``x ⊞ dx = x ∘ Exp(dx)`` with ``dx`` in each
+        pose's own frame (the Jacobians are then taken with respect to that local perturbation).
     max_iterations : int
     step_tol : float
         Stop when ``||dx|| < step_tol``.
@@ -292,7 +296,7 @@ def gauss_newton(
         Print the lesson's ``iter=00 chi2=... |dx|=...`` line per iteration.
     problem : Problem, optional
         The problem itself, instead of ``graph`` and the options that define it
-        (``poses, init, gauge, anchor, prior_info, error``).
+        (``poses, init, gauge, anchor, prior_info, error, update``).
     kernel : {"huber", "cauchy", "geman_mcclure", "dcs"}, optional
         A robust kernel (:mod:`posegraph_lesson.robust`), applied by iteratively reweighted least
         squares: each assembly scales edge k's information by ``rho'(s_k)`` at the current poses.
@@ -309,7 +313,7 @@ def gauss_newton(
     """
     t0 = time.perf_counter()
     problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
-                              prior_info=prior_info)
+                              prior_info=prior_info, update=update)
     obj = Objective(problem, linear_solver, require_gauge=True, kernel=kernel, kernel_scale=kernel_scale,
                     robust_edges=robust_edges)
     stop = StoppingTest(step_tol, cost_tol, rate_tol)
@@ -421,6 +425,7 @@ def levenberg_marquardt(
     anchor: int | Sequence[int] | None = None,
     prior_info: ArrayLike | None = None,
     error: str = "lesson",
+    update: str = "additive",
     damping: str = "diagonal",
     lambda_init: float = 1e-5,
     lambda_max: float = 1e16,
@@ -484,7 +489,7 @@ def levenberg_marquardt(
     """
     t0 = time.perf_counter()
     problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
-                              prior_info=prior_info)
+                              prior_info=prior_info, update=update)
     damping_diagonal(np.zeros(0), damping)  # reject an unknown damping before any work
     obj = Objective(problem, linear_solver, require_gauge=problem.gauge != "none", kernel=kernel,
                     kernel_scale=kernel_scale, robust_edges=robust_edges)

@@ -79,6 +79,7 @@ def dogleg(
     anchor: int | Sequence[int] | None = None,
     prior_info: ArrayLike | None = None,
     error: str = "lesson",
+    update: str = "additive",
     radius_init: float | None = None,
     max_iterations: int = 1000,
     step_tol: float = 1e-8,
@@ -118,7 +119,7 @@ def dogleg(
     """
     t0 = time.perf_counter()
     problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
-                              prior_info=prior_info)
+                              prior_info=prior_info, update=update)
     obj = Objective(problem, linear_solver, require_gauge=True, kernel=kernel, kernel_scale=kernel_scale,
                     robust_edges=robust_edges)
     stop = StoppingTest(step_tol, cost_tol, rate_tol)
