@@ -305,6 +305,6 @@ def test_unknown_names_are_clear_errors():
 def test_points_and_columns():
     assert {ex: exercises.max_points(ex) for ex in exercises.EXERCISES} == {
         "ex01_map_objective": 4, "ex02_between_error": 4, "ex03_jacobians": 4,
-        "ex04_normal_equations": 6, "ex05_gauge": 4, "ex06_lm": 5}
+        "ex04_normal_equations": 6, "ex05_gauge": 4, "ex06_lm": 5, "ex07_robust_kernels": 4}
     cols = [t.column for tasks in exercises.EXERCISES.values() for t in tasks]
     assert len(cols) == len(set(cols)) and cols[0] == "ex01.weighted_squared_error"
