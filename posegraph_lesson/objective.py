@@ -13,7 +13,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from . import linalg
+from . import linalg, robust
 from .gauge import gauge_fix
 from .graph import PoseGraph
 from .linearize import NormalEquations, apply_increment, cost
@@ -62,14 +62,21 @@ class Objective:
         ``"auto"`` or a name from :data:`posegraph_lesson.linalg.SOLVERS`.
     require_gauge : bool
         Raise when the problem leaves H singular (no anchor or prior on some piece).
+    kernel, kernel_scale, robust_edges
+        A robust kernel (:func:`posegraph_lesson.robust.robustify`): H, g and F become IRLS's, with
+        each edge's information scaled by its weight ``rho'(s)``, and F the robust cost.
     """
 
-    def __init__(self, problem: Problem, linear_solver: str = "auto", require_gauge: bool = True) -> None:
+    def __init__(self, problem: Problem, linear_solver: str = "auto", require_gauge: bool = True, *,
+                 kernel: str | None = None, kernel_scale: float | None = None,
+                 robust_edges="loop_closures") -> None:
         self.problem = problem
         self.fixed, priors = gauge_fix(problem.graph, problem.initial, problem.gauge, problem.anchors,
                                        problem.prior_info, require=require_gauge)
         self.has_priors = bool(priors)
-        self.equations = NormalEquations(problem.graph, self.fixed, priors, problem.error, problem.update)
+        self.equations = robust.robustify(
+            NormalEquations(problem.graph, self.fixed, priors, problem.error, problem.update),
+            kernel, kernel_scale, robust_edges)
         self.solver = linalg.make_solver(linear_solver)
         #: H is kept as its upper triangle with the diagonal: what every linear solver reads.
         self.upper = True
@@ -90,8 +97,14 @@ class Objective:
     def edge_cost(self, x: Array, F: float | None = None) -> float:
         """F of the edges alone at x (what SolverResult reports); ``F`` (priors included) is it when there are none."""
         if F is None or self.has_priors:
+            if isinstance(self.equations, robust.RobustNormalEquations):
+                return self.equations.edge_cost(x)
             return cost(self.problem.graph, x, error=self.problem.error)
         return F
+
+    def edge_weights(self, x: Array) -> Array | None:
+        """Each edge's IRLS weight at x (M,) with a robust kernel, else None."""
+        return robust.final_weights(self.equations, x)
 
     def retract(self, x: Array, dx: Array) -> Array:
         """The poses (N, 3) after the step dx (n,) on the free poses."""

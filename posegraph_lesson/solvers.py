@@ -111,6 +111,9 @@ class SolverResult:
         dogleg tries a smaller step after a rejected one without a new factorization.
     time : float
         Wall time in seconds (for display; never asserted).
+    weights : ndarray, shape (M,), or None
+        With a robust ``kernel``: each edge's final IRLS weight ``rho'(s)`` (1 on quadratic edges);
+        None for plain least squares.
     """
 
     poses: Array
@@ -124,6 +127,7 @@ class SolverResult:
     gradient_norm: float = float("nan")
     solves: int = -1
     time: float = 0.0
+    weights: Array | None = None
 
     def __post_init__(self) -> None:
         if self.solves < 0:
@@ -250,6 +254,9 @@ def gauss_newton(
     linear_solver: str = "auto",
     verbose: bool = False,
     problem: Problem | None = None,
+    kernel: str | None = None,
+    kernel_scale: float | None = None,
+    robust_edges: str | ArrayLike = "loop_closures",
 ) -> SolverResult:
     """Gauss-Newton: solve ``H dx = -g`` and take the full step, until a stopping criterion holds.
 
@@ -290,6 +297,15 @@ def gauss_newton(
     problem : Problem, optional
         The problem itself, instead of ``graph`` and the options that define it
         (``poses, init, gauge, anchor, prior_info, error, update``).
+    kernel : {"huber", "cauchy", "geman_mcclure", "dcs"}, optional
+        A robust kernel (:mod:`posegraph_lesson.robust`), applied by iteratively reweighted least
+        squares: each assembly scales edge k's information by ``rho'(s_k)`` at the current poses.
+        With a kernel every cost reported (history, ``cost``, ``initial_cost``) is the robust cost
+        ``sum rho(s_k)``, and ``result.weights`` holds each edge's final weight.
+    kernel_scale : float, optional
+        The kernel's scale (:data:`posegraph_lesson.robust.DEFAULT_SCALES` by default).
+    robust_edges : {"loop_closures", "all"} or bool array (M,)
+        Edges that get the kernel; by default the loop closures (``|i - j| != 1``), odometry stays quadratic.
 
     Returns
     -------
@@ -298,7 +314,8 @@ def gauss_newton(
     t0 = time.perf_counter()
     problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
                               prior_info=prior_info, update=update)
-    obj = Objective(problem, linear_solver, require_gauge=True)
+    obj = Objective(problem, linear_solver, require_gauge=True, kernel=kernel, kernel_scale=kernel_scale,
+                    robust_edges=robust_edges)
     stop = StoppingTest(step_tol, cost_tol, rate_tol)
     x = problem.initial.copy()
     H, g, F = obj.assemble(x)
@@ -421,6 +438,9 @@ def levenberg_marquardt(
     try_gauss_newton: bool = True,
     lookahead: int = 2,
     problem: Problem | None = None,
+    kernel: str | None = None,
+    kernel_scale: float | None = None,
+    robust_edges: str | ArrayLike = "loop_closures",
 ) -> SolverResult:
     """Levenberg-Marquardt: solve ``(H + lambda D) dx = -g``, keep the step only if F decreases.
 
@@ -460,7 +480,7 @@ def levenberg_marquardt(
         As for :func:`gauss_newton`, from consecutive accepted Gauss-Newton trials only: damped
         steps say nothing about how far the minimum is.
 
-    Other parameters are as for :func:`gauss_newton`.
+    Other parameters (``kernel``, ``kernel_scale``, ``robust_edges`` included) are as for :func:`gauss_newton`.
 
     Returns
     -------
@@ -471,7 +491,8 @@ def levenberg_marquardt(
     problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
                               prior_info=prior_info, update=update)
     damping_diagonal(np.zeros(0), damping)  # reject an unknown damping before any work
-    obj = Objective(problem, linear_solver, require_gauge=problem.gauge != "none")
+    obj = Objective(problem, linear_solver, require_gauge=problem.gauge != "none", kernel=kernel,
+                    kernel_scale=kernel_scale, robust_edges=robust_edges)
     stop = StoppingTest(step_tol, cost_tol, rate_tol)
     trials = GaussNewtonTrials(enabled=try_gauss_newton and problem.gauge != "none")
     x = problem.initial.copy()
@@ -542,5 +563,5 @@ def _result(obj: Objective, x: Array, F: float, F0: float, reason: str, history:
     return SolverResult(
         poses=x, cost=obj.edge_cost(x, F), initial_cost=F0, iterations=len(history), stop_reason=reason,
         history=history, method=method, problem=obj.problem, gradient_norm=grad,
-        solves=len(history) if solves is None else solves, time=time.perf_counter() - t0,
+        solves=len(history) if solves is None else solves, time=time.perf_counter() - t0, weights=obj.edge_weights(x),
     )

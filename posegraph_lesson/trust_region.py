@@ -89,6 +89,9 @@ def dogleg(
     linear_solver: str = "auto",
     verbose: bool = False,
     problem: Problem | None = None,
+    kernel: str | None = None,
+    kernel_scale: float | None = None,
+    robust_edges: str | ArrayLike = "loop_closures",
 ) -> SolverResult:
     """Powell's dogleg (see the module docstring): keep a step only if F decreases.
 
@@ -105,7 +108,8 @@ def dogleg(
         (:func:`posegraph_lesson.solvers.gauss_newton_lookahead`); trials that fail wait 1, 2, 4, ...
         accepted steps before the next. ``0`` turns it off.
 
-    The other parameters are as for :func:`posegraph_lesson.solvers.gauss_newton`; ``gauge="none"``
+    The other parameters (the robust ``kernel`` options included) are as for
+    :func:`posegraph_lesson.solvers.gauss_newton`; ``gauge="none"``
     is refused (the Gauss-Newton point needs H to be regular).
 
     Returns
@@ -116,7 +120,8 @@ def dogleg(
     t0 = time.perf_counter()
     problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
                               prior_info=prior_info, update=update)
-    obj = Objective(problem, linear_solver, require_gauge=True)
+    obj = Objective(problem, linear_solver, require_gauge=True, kernel=kernel, kernel_scale=kernel_scale,
+                    robust_edges=robust_edges)
     stop = StoppingTest(step_tol, cost_tol, rate_tol)
     trials = GaussNewtonTrials(enabled=lookahead > 0)
     x = problem.initial.copy()
