@@ -3,8 +3,9 @@
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-# Optional extras to install besides the test tools: `make test EXTRAS=dev,peers` adds GTSAM and g2o.
-EXTRAS ?= dev
+# Optional extras to install besides the test tools: `make test EXTRAS=dev,book,peers` adds GTSAM and g2o.
+# book: the static book's tools (`make book`, tests/test_book.py).
+EXTRAS ?= dev,book
 comma := ,
 STAMP := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
 # Real maps: read from the shared folder next to the checkout when it exists (no network in tests/CI).
@@ -19,7 +20,7 @@ export PYDEVD_DISABLE_FILE_VALIDATION := 1
 
 NBVAL := --nbval-current-env --nbval-sanitize-with tests/nbval_sanitize.cfg --nbval-cell-timeout=600 -p no:cacheprovider
 
-.PHONY: lab test pytest nbval notebooks exercises bench lint clean venv
+.PHONY: lab test pytest nbval nbval-other-cpu notebooks exercises bench lint clean venv book
 
 venv: $(STAMP)
 
@@ -43,6 +44,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope tests
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope --nbval $(NBVAL) notebooks solutions
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope --nbval-lax $(NBVAL) exercises
+	$(MAKE) --no-print-directory nbval-other-cpu
 
 pytest: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope tests
@@ -50,20 +52,33 @@ pytest: $(STAMP)
 nbval: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope --nbval $(NBVAL) notebooks solutions
 
+# Strict nbval once more under another OpenBLAS kernel, as on a student's CPU: the committed outputs must not
+# depend on the rounding of the machine that executed them. Prescott (SSE3) rounds unlike the AVX2/AVX-512
+# kernels OpenBLAS picks on today's x86-64; `make nbval-other-cpu OTHER_CPU=Haswell` tries another one.
+# The first command checks that the variable reaches the kernels nbval starts and changes the BLAS kernel.
+OTHER_CPU ?= Prescott
+nbval-other-cpu: $(STAMP)
+	OPENBLAS_CORETYPE=$(OTHER_CPU) $(BIN)/python -m pytest -q -p no:cacheprovider tests/test_blas_kernel.py
+	OPENBLAS_CORETYPE=$(OTHER_CPU) $(BIN)/python -m pytest -q -n 2 --dist loadscope --nbval $(NBVAL) notebooks solutions
+
 # Re-execute the committed notebooks top to bottom (they are stored with outputs for nbval).
 notebooks: $(STAMP)
 	$(BIN)/python tools/execute_notebooks.py notebooks/*.ipynb solutions/*.ipynb
 
 # Regenerate the student exercises from the solutions (the single source).
 exercises: $(STAMP)
-	$(BIN)/python -m posegraph_lesson.exercise_gen solutions exercises
+	$(BIN)/python -m posegraph_lesson.exercises.generator solutions exercises
+
+# The course as a static HTML site: _build/book/html/index.html (BOOK_REPOSITORY_URL: see book/build.py).
+book: $(STAMP)
+	$(BIN)/python book/build.py --out _build/book
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py
 	$(BIN)/python benchmarks/grade_bench.py
 
 lint: $(STAMP)
-	$(BIN)/ruff check posegraph_lesson tests benchmarks tools notebooks solutions
+	$(BIN)/ruff check posegraph_lesson tests benchmarks tools notebooks solutions book
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) .pytest_cache _build
