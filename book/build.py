@@ -54,14 +54,10 @@ NOTEBOOK_NAME = re.compile(r"^(?P<number>\d{2})_[A-Za-z0-9_-]+\.ipynb$")
 #: An exercise's name, as ``posegraph_lesson.exercise_gen`` writes it.
 EXERCISE_NAME = re.compile(r"^ex\d{2}_[A-Za-z0-9_-]+\.ipynb$")
 
-#: Notebooks that the course's notebooks already link to but that are still being written (they are on their
-#: authors' branches). Until one arrives in notebooks/, a link to it shows as its plain text; any other link
-#: to a missing file fails the build. Delete an entry once its notebook has landed (an entry whose notebook
-#: exists changes nothing).
-PENDING_NOTEBOOKS = {
-    "notebooks/13_outliers_and_robust_kernels.ipynb",
-    "notebooks/17_incremental_smoothing.ipynb",
-}
+#: Notebooks that the course's notebooks may link to before they are written. Until one arrives in
+#: notebooks/, a link to it shows as its plain text; any other link to a missing file fails the build.
+#: Delete an entry once its notebook has landed (an entry whose notebook exists changes nothing).
+PENDING_NOTEBOOKS: set[str] = set()
 
 #: The MIME type of a displayed widget: a static page has no kernel to draw it.
 WIDGET_VIEW = "application/vnd.jupyter.widget-view+json"

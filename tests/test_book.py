@@ -240,14 +240,15 @@ def test_guide_page_takes_matching_sections_with_their_subsections():
         book.guide_page(readme, "None", ("nowhere",))
 
 
-def test_repository_links_point_outside_files_to_the_repository(tmp_path):
+def test_repository_links_point_outside_files_to_the_repository(tmp_path, monkeypatch):
     pages = {"notebooks/04_x.ipynb", "exercises/ex01_a.ipynb"}
     text = "[a](04_x.ipynb) [b](../exercises/ex01_a.ipynb) [c](../benchmarks/RESULTS.md#top) ![p](../docs/x.png) " \
            "[d](https://example.org) [e](#here)"
     out = book.repository_links(text, "notebooks", pages)
     repo = f"{book.REPOSITORY_URL}/blob/{book.REPOSITORY_BRANCH}"
     assert out == text.replace("../benchmarks/RESULTS.md#top", f"{repo}/benchmarks/RESULTS.md#top")
-    pending = sorted(book.PENDING_NOTEBOOKS)[0]
+    pending = "notebooks/98_still_being_written.ipynb"
+    monkeypatch.setattr(book, "PENDING_NOTEBOOKS", {pending})
     assert book.repository_links(f"see [the next one](../{pending})", "notebooks", pages, tmp_path) == \
         "see the next one"
     assert book.repository_links("[typo](../notebooks/99_nowhere.ipynb)", "notebooks", pages, tmp_path) == \

@@ -13,7 +13,7 @@ The skeleton (markdown cells, in this order):
 8. ``## Exercises`` (the exercise that goes with it, or a sentence saying there is none).
 
 One setup cell: the first code cell imports, then calls ``plotting.use_lesson_style()`` (and nothing
-imports after it). No developer text: tracker and issue talk, the test suite's internals, the machine the
+imports after it). No developer text: talk of the team's work items, the test suite's internals, the machine the
 notebooks were executed on. No compared output is a bare ``True`` / ``False``.
 """
 
