@@ -230,6 +230,56 @@ def test_gain_ratio_with_flipped_sign_is_diagnosed(solved):
     _one(failed("ex06_lm", "gain_ratio", lambda *a: -g(*a)), "sign is flipped")
 
 
+def _blocks(H, keep):
+    """A, B, C of H split into kept poses (in the order of keep) and the others."""
+    n = H.shape[0] // 3
+    k = (3 * np.asarray(keep)[:, None] + np.arange(3)).reshape(-1)
+    m = np.setdiff1d(np.arange(3 * n), k)
+    return H[np.ix_(k, k)], H[np.ix_(k, m)], H[np.ix_(m, m)]
+
+
+def test_schur_with_b_instead_of_b_transpose_fails_on_two_pose_systems():
+    from posegraph_lesson.exercises import ex08_schur_complement as ex08
+
+    def marginal_information(H, keep):
+        A, B, C = _blocks(H, keep)
+        S = A - B @ np.linalg.solve(C, B)  # B C^-1 B: only square for two poses
+        return 0.5 * (S + S.T)  # symmetrized, so that the oracle (not the symmetry check) must catch it
+
+    failed("ex08_schur_complement", "marginal_information", marginal_information)
+    cases = [c for c in ex08._cases(np.random.default_rng(3)) if c.kind == "random"]  # the 2-pose systems alone
+    lines = ex08._judge_information(cases, judging.run_cases(marginal_information, cases, 1))
+    assert not all(line.ok for line in lines)
+    assert any("H^-1" in line.what or "definite" in line.what for line in lines if not line.ok)
+
+
+def test_schur_without_the_inverse_fails():
+    def marginal_information(H, keep):
+        A, B, C = _blocks(H, keep)
+        return A - B @ C @ B.T
+
+    fail = failed("ex08_schur_complement", "marginal_information", marginal_information)
+    assert any("positive definite" in f or "H^-1" in f for f in fail), fail
+
+
+def test_schur_that_ignores_the_order_of_keep_fails(solved):
+    mi = solved["ex08_schur_complement"]["marginal_information"]
+    _one(failed("ex08_schur_complement", "marginal_information", lambda H, keep: mi(H, sorted(keep))),
+         "swaps the blocks")
+
+
+def test_conditional_covariance_is_not_the_marginal():
+    def marginal_covariance(H, keep):
+        return np.linalg.inv(_blocks(H, keep)[0])
+
+    _one(failed("ex08_schur_complement", "marginal_covariance", marginal_covariance), "not H_kk^-1")
+
+
+def test_marginal_covariance_without_the_inverse_fails(solved):
+    mi = solved["ex08_schur_complement"]["marginal_information"]
+    _one(failed("ex08_schur_complement", "marginal_covariance", mi), "block of H^-1")
+
+
 # --- robustness and the student-facing behaviour -------------------------------------------------
 
 
@@ -305,6 +355,7 @@ def test_unknown_names_are_clear_errors():
 def test_points_and_columns():
     assert {ex: exercises.max_points(ex) for ex in exercises.EXERCISES} == {
         "ex01_map_objective": 4, "ex02_between_error": 4, "ex03_jacobians": 4,
-        "ex04_normal_equations": 6, "ex05_gauge": 4, "ex06_lm": 5, "ex07_robust_kernels": 4}
+        "ex04_normal_equations": 6, "ex05_gauge": 4, "ex06_lm": 5, "ex07_robust_kernels": 4,
+        "ex08_schur_complement": 3}
     cols = [t.column for tasks in exercises.EXERCISES.values() for t in tasks]
     assert len(cols) == len(set(cols)) and cols[0] == "ex01.weighted_squared_error"
