@@ -67,6 +67,12 @@ PACKAGE_LM = (
     "    x = posegraph_lesson.levenberg_marquardt(graph, poses=poses, max_iterations=max_iterations).poses\n"
     "    return np.stack([poses, x])\n"
 )
+PACKAGE_SCHUR = (
+    "from posegraph_lesson import marginalization\n\n\n"
+    "def marginal_information(H, keep):\n"
+    "    k = (3 * np.asarray(keep)[:, None] + np.arange(3)).reshape(-1)\n"
+    "    return marginalization.schur_complement(H, k)[0]\n"
+)
 
 
 def _load(path: Path) -> dict:
@@ -104,6 +110,9 @@ def _add_package_wrappers(subs: Path) -> None:
     nb = _load(SOLUTIONS / "ex06_lm.ipynb")
     _set_source(nb, "ex06_lm-levenberg_marquardt-solution", PACKAGE_LM)
     _dump(nb, subs / "package_lm.ipynb")
+    nb = _load(SOLUTIONS / "ex08_schur_complement.ipynb")
+    _set_source(nb, "ex08_schur_complement-marginal_information-solution", PACKAGE_SCHUR)
+    _dump(nb, subs / "package_schur.ipynb")
 
 
 def _add_pasted_and_old_notebooks(subs: Path) -> None:
@@ -198,7 +207,7 @@ def test_csv_columns(graded):
     cols = [c for ex in exercises.CATALOGUE.values()
             for c in [t.column for t in ex.tasks] + [m.column for m in ex.manual]]
     assert header == ["submission", "exercise", *cols, "total", "max", "status"]
-    assert len(rows) == 2 * len(exercises.CATALOGUE) + 15  # solutions, untouched exercises, 15 special ones
+    assert len(rows) == 2 * len(exercises.CATALOGUE) + 16  # solutions, untouched exercises, 16 special ones
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in SOLUTIONS.glob("*.ipynb")))
@@ -334,6 +343,8 @@ def test_calling_the_package_implementation_earns_nothing(graded):
     row = graded[1]["package_lm.ipynb"]
     assert (row["ex06.lm_step"], row["ex06.levenberg_marquardt"], row["total"]) == ("1", "0", "3")
     assert "posegraph_lesson.solvers.levenberg_marquardt" in _feedback(graded, "package_lm.ipynb")
+    assert graded[1]["package_schur.ipynb"]["ex08.marginal_information"] == "0"
+    assert "posegraph_lesson.marginalization.schur_complement" in _feedback(graded, "package_schur.ipynb")
 
 
 def test_a_reloaded_reference_is_caught_too(graded):
