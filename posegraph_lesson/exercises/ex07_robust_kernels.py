@@ -125,10 +125,20 @@ def _cases_step(rng: np.random.Generator) -> list[Case]:
         cases.append(Case((scaled(g, 9.0), g.poses.copy(), 3.0), "scaled"))  # Omega * 9 and c * 3: same step
         cases.append(Case((g, g.poses.copy(), 1e6), "huge_c"))
     g, _ = random_graph(rng, n=8, loops=2, offset=0.0)
+    # Well-measured edges (every Omega >= 100 I): the wrong closure, 36 m off, is then unmistakable, and a correct
+    # Cauchy step is held by the good edges (a random weak Omega could let even a down-weighted closure pull).
+    g = scaled(g, max(1.0, 100.0 / float(np.linalg.eigvalsh(g.info).min())))
     clean_opt = _reference_step(g, g.poses, 1e6)  # a step towards the clean optimum
     bad = _with_outlier(g.with_poses(clean_opt), rng)
     cases.append(Case((bad, clean_opt, 1.0), "outlier", {"clean": g}))
     return cases
+
+
+def _pose_gap(a: Array, b: Array) -> float:
+    """Largest difference between two pose arrays (N, 3), headings compared modulo 2 pi."""
+    d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+    d[:, 2] = se2.wrap(d[:, 2])
+    return float(np.abs(d).max())
 
 
 def _judge_step(cases: list[Case], outputs: list[Output]) -> list[Line]:
@@ -150,8 +160,8 @@ def _judge_step(cases: list[Case], outputs: list[Output]) -> list[Line]:
             continue
         bad, x, cs = c.args
         clean = c.meta["clean"].with_poses(x)
-        pull = float(np.abs(o[0] - _reference_step(clean, x, cs)).max())  # what the wrong closure did
-        ls_pull = float(np.abs(_reference_step(bad, x, 1e12) - _reference_step(clean, x, 1e12)).max())
+        pull = _pose_gap(o[0], _reference_step(clean, x, cs))  # what the wrong closure did
+        ls_pull = _pose_gap(_reference_step(bad, x, 1e12), _reference_step(clean, x, 1e12))
         ok = pull < 0.01 * ls_pull
         lines.append(Line("a planted wrong loop closure pulls the step by under 1% of its pull on least squares", ok,
                           "" if ok else "the step follows the wrong closure: is its weight computed from its error?"))
