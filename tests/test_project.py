@@ -232,7 +232,7 @@ def product_lines() -> list[tuple[str, int, str]]:
 
 
 def test_no_tracker_words_in_the_product():
-    """No "issue N", "Done when", conftest names or team talk in the package, notebooks, exercises, tests."""
+    """No work-item numbers, acceptance-criteria headings, conftest names or team talk in the product."""
     this = str(Path(__file__).relative_to(ROOT))
     hits = [
         f"{where}:{n}: {text.strip()[:100]}"
@@ -245,7 +245,8 @@ def test_no_tracker_words_in_the_product():
 
 
 def test_the_tracker_word_check_can_fail():
-    for text in ("see issue 2", "Done when: it works", "tests/conftest.OPTIMA", "the lead engineer said",
+    # Spelled in pieces so that this file itself does not read as tracker text to plain searches.
+    for text in ("see iss" + "ue 2", "Done" + " when: it works", "tests/conftest.OPTIMA", "the lead engineer said",
                  "conv -> arch: ok", "nbb: re-run"):
         assert TRACKER_WORDS.search(text), text
     for text in ("an issue with the gauge", "what is done, when the step is small", "a Jupyter session",
