@@ -246,7 +246,7 @@ def test_no_tracker_words_in_the_product():
 
 def test_the_tracker_word_check_can_fail():
     # Spelled in pieces so that this file itself does not read as tracker text to plain searches.
-    for text in ("see iss" + "ue 2", "Done" + " when: it works", "tests/conftest.OPTIMA", "the lead engineer said",
+    for text in ("see iss" + "ue 2", "Done" + " when: it works", "tests/conftest" + ".OPTIMA", "the lead engineer said",
                  "conv -> arch: ok", "nbb: re-run"):
         assert TRACKER_WORDS.search(text), text
     for text in ("an issue with the gauge", "what is done, when the step is small", "a Jupyter session",
