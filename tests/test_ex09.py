@@ -121,4 +121,4 @@ def test_untouched_stub_is_not_written_yet(task):
              "estimate_headings": lambda g: np.zeros(g.n_poses),
              "estimate_positions": lambda g, h: np.zeros((g.n_poses, 3))}[task]
     r = result(task, n_out, 0)
-    assert r.points == 0 and [line.why for line in r.lines] == [ex._NOT_WRITTEN.why]
+    assert r.points == 0 and len(r.lines) == 1 and r.lines[0].why.startswith("not written yet")
