@@ -1,0 +1,209 @@
+"""Exercise 12: updates on the manifold (notebook 14): the SE(2) exponential and the local Jacobians.
+
+Tasks: ``exp_se2`` (the pose reached by a constant body velocity ``v`` in unit time) and ``local_jacobians``
+(the Jacobians of the lesson's between error with respect to right perturbations ``x_i o Exp(d_i)``,
+``x_j o Exp(d_j)`` at ``d = 0``). Judged by properties: ``Exp(0)``, pure turns and pure moves, the
+one-parameter subgroup ``Exp(s v) o Exp(t v) = Exp((s + t) v)``, the derivative at 0, small angles without
+a division by zero; central finite differences taken on the manifold (with the package's ``Exp``, not the
+student's), and invariance of the local Jacobians under a rigid motion of the whole edge.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import se2
+from .judging import Array, Case, Exercise, Line, Output, Task, angle_close, close, count_failed, random_pose
+from .judging import shape_line as _shape_line
+
+
+def _untouched(outputs: list[Output]) -> bool:
+    return all(not isinstance(o, str) and all(not np.any(p) for p in o) for o in outputs)
+
+
+_NOT_WRITTEN = Line("the function is written", False, "not written yet: it still returns the placeholder zeros")
+
+
+def _pose_close(a: Array, b: Array, rtol: float = 1e-9, atol: float = 1e-10) -> bool:
+    return close(a[..., :2], b[..., :2], rtol, atol) and angle_close(a[..., 2], b[..., 2], atol)
+
+
+# --------------------------------------------------------------------------------------------------
+# Task 1: Exp
+# --------------------------------------------------------------------------------------------------
+
+
+def _cases_exp(rng: np.random.Generator) -> list[Case]:
+    cases = [Case((np.zeros(3),), "zero")]
+    w = float(rng.uniform(0.5, 3.0))
+    cases.append(Case((np.array([0.0, 0.0, w]),), "turn"))
+    cases.append(Case((np.r_[rng.uniform(-2.0, 2.0, 2), 0.0],), "move"))
+    cases.append(Case((np.r_[rng.uniform(-2.0, 2.0, 2), 1e-9],), "tiny_turn"))
+    for k in range(3):  # s v, t v and (s + t) v in a row: the subgroup property
+        v = np.r_[rng.uniform(-2.0, 2.0, 2), rng.uniform(-2.5, 2.5)]
+        s, t = rng.uniform(0.2, 1.0, 2)
+        cases += [Case((s * v,), "s", {"group": k}), Case((t * v,), "t", {"group": k}),
+                  Case(((s + t) * v,), "sum", {"group": k})]
+    v = np.r_[rng.uniform(-2.0, 2.0, 2), rng.uniform(-2.5, 2.5)]
+    cases += [Case((1e-6 * v,), "small", {"v": v})]
+    cases += [Case((np.r_[rng.uniform(-2.0, 2.0, 2), rng.uniform(-3.0, 3.0)],), "random") for _ in range(4)]
+    return cases
+
+
+def _exp_variants(v: Array) -> dict[str, Array]:
+    """Exp with the classic slips, for the hints."""
+    w = v[2]
+    a, b = (np.sin(w) / w, (1.0 - np.cos(w)) / w) if abs(w) > 1e-12 else (1.0, 0.0)
+    V = np.array([[a, -b], [b, a]])
+    return {"chart": np.array(v, float), "transpose": np.r_[V.T @ v[:2], w],
+            "rotate": np.r_[se2.rot(w) @ v[:2], w], "halfway": np.r_[se2.rot(0.5 * w) @ v[:2], w]}
+
+
+_EXP_HINTS = {
+    "chart": "Exp(v) = v is only its first-order part: a constant body velocity moves along a circular arc, "
+             "t = V(w) [v_x, v_y]",
+    "transpose": "V(w) is transposed: V = [[sin w / w, -(1 - cos w) / w], [(1 - cos w) / w, sin w / w]]",
+    "rotate": "R(w) [v_x, v_y] moves straight along the final heading; the arc is V(w) [v_x, v_y]",
+    "halfway": "R(w/2) [v_x, v_y] has the arc's direction but not its length (the chord is shorter): V(w)",
+}
+
+
+def _judge_exp(cases: list[Case], outputs: list[Output]) -> list[Line]:
+    if _untouched(outputs):
+        return [_NOT_WRITTEN]
+    lines = [_shape_line(outputs, [[(3,)]] * len(cases), "returns a pose (3,), finite (no division by w = 0)")]
+    if not lines[0].ok:
+        return lines
+    got = {k: o[0] for k, o in enumerate(outputs)}
+    by = {c.kind: got[k] for k, c in enumerate(cases)}
+    ok = close(by["zero"], np.zeros(3), 0.0, 1e-15)
+    lines.append(Line("Exp(0) is the identity pose", ok, "" if ok else "Exp(0) must be (0, 0, 0)"))
+    w = next(c.args[0][2] for c in cases if c.kind == "turn")
+    ok = _pose_close(by["turn"], np.array([0.0, 0.0, w]))
+    lines.append(Line("a pure turn (0, 0, w) turns on the spot", ok, "" if ok else "with v_x = v_y = 0 the robot "
+                      "does not move"))
+    ok = all(_pose_close(by[k], next(c.args[0] for c in cases if c.kind == k), 1e-8, 1e-9) for k in ("move",
+                                                                                                        "tiny_turn"))
+    lines.append(Line("a pure move (v_x, v_y, 0), or a turn of a billionth of a radian, goes straight", ok,
+                      "" if ok else "for w -> 0, V(w) -> I: use the limit (a Taylor series) for tiny w"))
+    groups = sorted({c.meta["group"] for c in cases if "group" in c.meta})
+    sub = []
+    for grp in groups:
+        part = {c.kind: got[k] for k, c in enumerate(cases) if c.meta.get("group") == grp}
+        sub.append(_pose_close(se2.compose(part["s"], part["t"]), part["sum"], 1e-8, 1e-9))
+    why = ""
+    if not all(sub):
+        k = next(k for k, c in enumerate(cases) if c.kind == "random")
+        why = next((_EXP_HINTS[n] for n, v in _exp_variants(cases[k].args[0]).items()
+                    if _pose_close(got[k], v, 1e-8, 1e-9)), f"the property fails ({count_failed(sub)} velocities)")
+    lines.append(Line("Exp(s v) o Exp(t v) = Exp((s + t) v) (a constant velocity for s, then for t)", all(sub), why))
+    small = next(k for k, c in enumerate(cases) if c.kind == "small")
+    v = cases[small].meta["v"]
+    ok = bool(np.all(np.abs(got[small] / 1e-6 - v) <= 1e-5 * (1.0 + np.linalg.norm(v))))  # Exp(h v) = h v + O(h^2)
+    lines.append(Line("its derivative at 0 is the identity: Exp(h v) ~ h v", ok,
+                      "" if ok else "Exp(h v) / h must tend to v"))
+    return lines
+
+
+# --------------------------------------------------------------------------------------------------
+# Task 2: the local Jacobians
+# --------------------------------------------------------------------------------------------------
+
+
+def _manifold_fd(xi: Array, xj: Array, z: Array, h: float = 1e-6) -> tuple[Array, Array]:
+    """Central differences of e(xi o Exp(d_i), xj o Exp(d_j)) at d = 0 (the package's Exp)."""
+    out = []
+    for which in (0, 1):
+        J = np.zeros((3, 3))
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = h
+            if which == 0:
+                ep, em = se2.between_error(se2.boxplus(xi, d), xj, z), se2.between_error(se2.boxplus(xi, -d), xj, z)
+            else:
+                ep, em = se2.between_error(xi, se2.boxplus(xj, d), z), se2.between_error(xi, se2.boxplus(xj, -d), z)
+            J[:, k] = (ep - em) / (2 * h)
+        out.append(J)
+    return out[0], out[1]
+
+
+def _cases_local(rng: np.random.Generator) -> list[Case]:
+    cases = []
+    while len(cases) < 8:
+        xi, xj, z = random_pose(rng), random_pose(rng), random_pose(rng, spread=1.0)
+        if abs(float(se2.between_error(xi, xj, z)[2])) < 3.0:  # finite differences stay off the +-pi seam
+            cases.append(Case((xi, xj, z), "random"))
+    for k in range(2):  # an edge, then the same edge moved rigidly: the local Jacobians do not change
+        T = np.r_[rng.uniform(-5.0, 5.0, 2), rng.uniform(0.5, 2 * np.pi - 0.5)]
+        xi, xj, z = cases[k].args
+        cases.append(Case((se2.compose(T, xi), se2.compose(T, xj), z.copy()), "moved", {"of": k}))
+    return cases
+
+
+def _local_variants(xi: Array, xj: Array, z: Array) -> dict[str, tuple[Array, Array]]:
+    A, B = se2.between_jacobians(xi, xj, z)
+    Mi, Mj = se2.retract_jacobian(xi[2]), se2.retract_jacobian(xj[2])
+    return {"global": (A, B), "transpose": (A @ Mi.T, B @ Mj.T), "left": _left_fd(xi, xj, z)}
+
+
+def _left_fd(xi: Array, xj: Array, z: Array, h: float = 1e-6) -> tuple[Array, Array]:
+    """Jacobians for left perturbations Exp(d) o x (the slip), by central differences."""
+    out = []
+    for which in (0, 1):
+        J = np.zeros((3, 3))
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = h
+            p = [se2.compose(se2.exp(d), (xi, xj)[which]), se2.compose(se2.exp(-d), (xi, xj)[which])]
+            e = [se2.between_error(q, xj, z) if which == 0 else se2.between_error(xi, q, z) for q in p]
+            J[:, k] = (e[0] - e[1]) / (2 * h)
+        out.append(J)
+    return out[0], out[1]
+
+
+_LOCAL_HINTS = {
+    "global": "these are the global Jacobians de/dx (exercise 3): a local step d moves x by M(theta) d, so "
+              "multiply by M = blockdiag(R(theta), 1) of that pose",
+    "transpose": "the chain rule multiplies by M(theta) = d(x o Exp(d))/dd on the right, not by M^T",
+    "left": "that perturbs on the left, Exp(d) o x (a step in the world frame); the update is x o Exp(d)",
+}
+
+
+def _judge_local(cases: list[Case], outputs: list[Output]) -> list[Line]:
+    if _untouched(outputs):
+        return [_NOT_WRITTEN]
+    lines = [_shape_line(outputs, [[(3, 3), (3, 3)]] * len(cases), "returns A and B, each 3x3")]
+    if not lines[0].ok:
+        return lines
+    fd = [_manifold_fd(*c.args) for c in cases]
+    for m, name in ((0, "A = de/dd_i"), (1, "B = de/dd_j")):
+        ok = [bool(np.all(np.abs(o[m] - f[m]) <= 1e-5 * (1.0 + np.abs(f[m])))) for o, f in zip(outputs, fd,
+                                                                                                   strict=True)]
+        why = ""
+        if not all(ok):
+            k = ok.index(False)
+            why = next((_LOCAL_HINTS[n] for n, v in _local_variants(*cases[k].args).items()
+                        if close(outputs[k][m], v[m], 1e-5, 1e-7)),
+                       f"differs from finite differences on the manifold ({count_failed(ok)} edges)")
+        lines.append(Line(f"{name} matches central differences of e(x_i o Exp(d_i), x_j o Exp(d_j)) at d = 0",
+                          all(ok), why))
+    ref = [se2.between_jacobians_local(*c.args) for c in cases]
+    ok = [close(o[0], r[0], 1e-8, 1e-9) and close(o[1], r[1], 1e-8, 1e-9) for o, r in zip(outputs, ref,
+                                                                                             strict=True)]
+    lines.append(Line("both equal the lesson's Jacobians times blockdiag(R(theta), 1) of their pose", all(ok),
+                      "" if all(ok) else f"not A M(theta_i), B M(theta_j) ({count_failed(ok)} edges)"))
+    moved = [close(outputs[k][0], outputs[c.meta["of"]][0], 1e-8, 1e-9)
+             and close(outputs[k][1], outputs[c.meta["of"]][1], 1e-8, 1e-9) for k, c in enumerate(cases)
+             if c.kind == "moved"]
+    lines.append(Line("moving the whole edge rigidly leaves A and B unchanged (a local step turns with its pose)",
+                      all(moved), "" if all(moved) else "the local Jacobians may not depend on where the edge is"))
+    return lines
+
+
+EXERCISE = Exercise("ex12_manifold_jacobians", (
+    Task("exp_se2", 1, 1, _cases_exp, _judge_exp,
+         references=("posegraph_lesson.se2.exp", "posegraph_lesson.se2.boxplus")),
+    Task("local_jacobians", 2, 2, _cases_local, _judge_local,
+         references=("posegraph_lesson.se2.between_jacobians_local", "posegraph_lesson.se2.retract_jacobian",
+                     "posegraph_lesson.linearize.error_model")),
+))
