@@ -67,7 +67,7 @@ notebooks: $(STAMP)
 
 # Regenerate the student exercises from the solutions (the single source).
 exercises: $(STAMP)
-	$(BIN)/python -m posegraph_lesson.exercises.generator solutions exercises
+	$(BIN)/python -m posegraph_lesson.grading.generator solutions exercises
 
 # The course as a static HTML site: _build/book/html/index.html (BOOK_REPOSITORY_URL: see book/build.py).
 book: $(STAMP)

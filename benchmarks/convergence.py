@@ -18,9 +18,9 @@ import peers
 from variants import VARIANTS, load_variant
 
 from posegraph_lesson import auto, datasets, linearize
-from posegraph_lesson.problem import Problem
-from posegraph_lesson.solvers import gauss_newton, levenberg_marquardt
-from posegraph_lesson.trust_region import dogleg
+from posegraph_lesson.optimize.problem import Problem
+from posegraph_lesson.optimize.solvers import gauss_newton, levenberg_marquardt
+from posegraph_lesson.optimize.trust_region import dogleg
 
 MAPS = ["intel", "ring", "ring_groundtruth", "csail", "fr079", "m3500", "m3500a", "city10000", *VARIANTS]
 INITS = ["file", "orientation_first", "chordal"]

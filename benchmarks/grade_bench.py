@@ -16,7 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from posegraph_lesson.exercises import catalogue, grader
+from posegraph_lesson.exercises import catalogue
+from posegraph_lesson.grading import grader
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_S = 120.0

@@ -3,7 +3,7 @@
 Poses arrive one at a time in row order with the edges whose later end they are (the loop closures arrive
 with the pose that closes them). Three ways to keep an estimate of the whole trajectory after every arrival:
 
-* ``posegraph_lesson.incremental.IncrementalSmoother`` (iSAM-style: block updates of the square-root factor,
+* ``posegraph_lesson.analysis.incremental.IncrementalSmoother`` (iSAM-style: block updates of the square-root factor,
   relinearization past a threshold, periodic reordering): the wall time of every step is recorded;
 * a batch re-solve: Gauss-Newton on the graph that has arrived, started from the previous estimate (the new
   pose chained onto it). Running it after all 10000 arrivals would take an hour, so it is timed at every
@@ -27,7 +27,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from posegraph_lesson import datasets, linearize, peers, se2, solvers  # noqa: E402
-from posegraph_lesson.incremental import IncrementalSmoother, arrival_steps, prefix_graph  # noqa: E402
+from posegraph_lesson.analysis.incremental import IncrementalSmoother, arrival_steps, prefix_graph  # noqa: E402
 
 
 def run_incremental(graph, **options) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float, int]:

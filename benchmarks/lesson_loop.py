@@ -5,7 +5,7 @@ arrays, a ``lil_matrix`` scatter-add of every block entry, ``spsolve`` on the CS
 Python loop to apply the increment. The functions below are the listing's, with its indentation
 restored and type hints added; only the driver changed (it takes a :class:`PoseGraph`, returns the
 history, and does not print). The package's own teaching copy of this loop is
-:func:`posegraph_lesson.linearize.normal_equations_loop`; the benchmark checks that both give the same F.
+:func:`posegraph_lesson.optimize.linearize.normal_equations_loop`; the benchmark checks that both give the same F.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 from scipy.sparse import csr_matrix, lil_matrix
 from scipy.sparse.linalg import spsolve
 
-from posegraph_lesson.graph import PoseGraph
+from posegraph_lesson.core.graph import PoseGraph
 
 
 def wrap_angle(a: float) -> float:

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from posegraph_lesson import peers
-from posegraph_lesson.graph import PoseGraph
+from posegraph_lesson.core.graph import PoseGraph
 
 
 def import_gtsam():

@@ -1,8 +1,8 @@
 """Where one Gauss-Newton iteration spends its time: linearize, assemble, factor, solve, cost.
 
-The pieces are the ones :func:`posegraph_lesson.solvers.gauss_newton` runs, timed one by one with
-the same objects (one :class:`~posegraph_lesson.linearize.NormalEquations`, one solver from
-:func:`~posegraph_lesson.linalg.make_solver`), at the graph's initial guess.
+The pieces are the ones :func:`posegraph_lesson.optimize.solvers.gauss_newton` runs, timed one by one with
+the same objects (one :class:`~posegraph_lesson.optimize.linearize.NormalEquations`, one solver from
+:func:`~posegraph_lesson.optimize.linalg.make_solver`), at the graph's initial guess.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from posegraph_lesson import linalg, linearize
-from posegraph_lesson.graph import PoseGraph
+from posegraph_lesson.core.graph import PoseGraph
 
 
 def median_time(fn, repeats: int) -> tuple[float, object]:

@@ -2,7 +2,7 @@
 
 For each map (M3500, ring, a seeded manhattan world like Vertigo's cityRing, intel, city10000) and
 each outlier setting (1, 10, 100, 1000 random wrong closures; 10 and 100 grouped ones in groups of
-10; :func:`posegraph_lesson.synthetic.add_outliers`) and seed, every solver starts from the
+10; :func:`posegraph_lesson.core.synthetic.add_outliers`) and seed, every solver starts from the
 **odometry** guess (which the outliers do not move) and reports:
 
 * ``rms opt``: position RMS [m] against the same solver family's optimum of the outlier-free graph
@@ -12,7 +12,7 @@ each outlier setting (1, 10, 100, 1000 random wrong closures; 10 and 100 grouped
 * ``precision`` / ``recall`` of the loop closures the kernel turned off (final weight < 0.1);
 * iterations (linear solves) and wall time.
 
-Kernels use their default scales (:data:`posegraph_lesson.robust.DEFAULT_SCALES`) on the loop closures
+Kernels use their default scales (:data:`posegraph_lesson.optimize.robust.DEFAULT_SCALES`) on the loop closures
 (odometry quadratic), GTSAM the same kernel with the same scale (its mEstimators share our
 conventions; its weights are recomputed from its final poses with the log-map error). Least squares is
 LM capped at ``--ls-iterations``. A second table compares the time of one iteration's work with each kernel
@@ -34,10 +34,10 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from posegraph_lesson import datasets, linearize, peers, robust, se2, synthetic  # noqa: E402
-from posegraph_lesson.initial import initial_guess  # noqa: E402
-from posegraph_lesson.objective import Objective  # noqa: E402
-from posegraph_lesson.problem import Problem  # noqa: E402
-from posegraph_lesson.solvers import levenberg_marquardt  # noqa: E402
+from posegraph_lesson.optimize.initial import initial_guess  # noqa: E402
+from posegraph_lesson.optimize.objective import Objective  # noqa: E402
+from posegraph_lesson.optimize.problem import Problem  # noqa: E402
+from posegraph_lesson.optimize.solvers import levenberg_marquardt  # noqa: E402
 
 KERNELS = ["huber", "cauchy", "geman_mcclure", "dcs"]  # --kernels narrows it
 GTSAM_KERNELS = {"huber": "Huber", "cauchy": "Cauchy", "dcs": "DCS"}
@@ -163,7 +163,7 @@ def per_iteration(name: str, args) -> list[str]:
     """Time of one iteration's work with each kernel vs plain least squares, on the map with 100 random outliers.
 
     One iteration = assemble H and g (weights included) + factor and solve + F at the new point, at the
-    odometry guess, through the solvers' own :class:`~posegraph_lesson.objective.Objective`: the same work
+    odometry guess, through the solvers' own :class:`~posegraph_lesson.optimize.objective.Objective`: the same work
     for every kernel (an LM run's time per solve would also count which steps it rejects).
     """
     graph, _ = load_map(name)

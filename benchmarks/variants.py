@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from posegraph_lesson import datasets, se2
-from posegraph_lesson.graph import PoseGraph
-from posegraph_lesson.initial import initial_guess
+from posegraph_lesson.core.graph import PoseGraph
+from posegraph_lesson.optimize.initial import initial_guess
 
 #: The variants the benchmark runs: name -> (base map, heading noise in rad, seed).
 VARIANTS = {"m3500_h010": ("m3500", 0.1, 10), "m3500_h020": ("m3500", 0.2, 20), "m3500_h030": ("m3500", 0.3, 30)}
@@ -54,6 +54,6 @@ def with_heading_noise(graph: PoseGraph, sigma: float, seed: int) -> PoseGraph:
 
 
 def load_variant(name: str) -> PoseGraph:
-    """One of :data:`VARIANTS` by name (the base map is loaded with :func:`posegraph_lesson.datasets.load`)."""
+    """One of :data:`VARIANTS` by name (the base map is loaded with :func:`posegraph_lesson.core.datasets.load`)."""
     base, sigma, seed = VARIANTS[name]
     return with_heading_noise(datasets.load(base), sigma, seed)

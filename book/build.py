@@ -51,7 +51,7 @@ REPOSITORY_BRANCH = os.environ.get("BOOK_REPOSITORY_BRANCH", "main")
 
 #: A course notebook's name: two digits, an underscore, the topic.
 NOTEBOOK_NAME = re.compile(r"^(?P<number>\d{2})_[A-Za-z0-9_-]+\.ipynb$")
-#: An exercise's name, as ``posegraph_lesson.exercise_gen`` writes it.
+#: An exercise's name, as ``posegraph_lesson.grading.generator`` writes it.
 EXERCISE_NAME = re.compile(r"^ex\d{2}_[A-Za-z0-9_-]+\.ipynb$")
 
 #: Notebooks that the course's notebooks may link to before they are written. Until one arrives in

@@ -11,48 +11,86 @@ The stable public API (used by the notebooks, the exercises and outside scripts)
     solve(graph) -> SolverResult               # the best optimum from several initial guesses
     marginal_covariances(result) -> (N, 3, 3)                # with the result's own error model and gauge
 
-Submodules hold the rest, one role each (the README's package section lists them): se2, graph, io,
-datasets, synthetic, metrics, problem, linearize, linalg, gauge, solvers, stopping, initial,
-covariance, symbolic, peers, plotting, widgets, claims, and the exercise machinery.
+The modules live in sub-packages by role (the README's package section lists them)::
+
+    core/       poses and graphs: se2, graph, io, datasets, synthetic, metrics
+    optimize/   the least-squares machinery and the solvers
+    analysis/   what a solution tells: covariance, diagnostics, square-root information, marginalization, ...
+    teach/      the notebooks' helpers: plotting, widgets, claims, the symbolic derivations
+    exercises/  what a student imports: the exercises and their self-check
+    grading/    the instructor's grader and the exercise generator (the ``grader`` extra)
+
+Every module is also reachable by its short name (``from posegraph_lesson import se2, solvers``), and
+every name above from the top level; both are imported on first use, so ``import posegraph_lesson``
+itself loads neither SymPy nor Matplotlib.
 """
 
-from . import auto, covariance, datasets, gauge, initial, io, linearize, metrics, peers, se2, solvers, synthetic
-from .auto import solve
-from .covariance import marginal_covariances, to_pose_frame
-from .graph import PoseGraph
-from .initial import initial_guess
-from .io import GraphFileError, read_graph, write_g2o
-from .linearize import cost
-from .solvers import IterationRecord, SolverResult, gauss_newton, levenberg_marquardt
-from .trust_region import dogleg
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "GraphFileError",
-    "IterationRecord",
-    "PoseGraph",
-    "SolverResult",
-    "auto",
-    "cost",
-    "covariance",
-    "datasets",
-    "dogleg",
-    "gauge",
-    "gauss_newton",
-    "initial",
-    "initial_guess",
-    "io",
-    "levenberg_marquardt",
-    "linearize",
-    "marginal_covariances",
-    "metrics",
-    "peers",
-    "read_graph",
-    "se2",
-    "solve",
-    "solvers",
-    "synthetic",
-    "to_pose_frame",
-    "write_g2o",
-]
+#: Each module's short name -> the sub-package holding it.
+_MODULES = {
+    **dict.fromkeys(("se2", "graph", "io", "datasets", "synthetic", "metrics"), "core"),
+    **dict.fromkeys(("problem", "linearize", "linalg", "gauge", "objective", "stopping", "solvers",
+                     "trust_region", "robust", "initial", "auto"), "optimize"),
+    **dict.fromkeys(("covariance", "diagnostics", "sqrt_information", "marginalization", "incremental",
+                     "peers"), "analysis"),
+    **dict.fromkeys(("plotting", "widgets", "claims", "symbolic", "robust_demo"), "teach"),
+    **dict.fromkeys(("catalogue", "judging", "checks"), "exercises"),
+    **dict.fromkeys(("grader", "kernel", "sandbox", "submissions", "report", "generator", "nbgrader_stubs"),
+                    "grading"),
+}
+_SUBPACKAGES = ("core", "optimize", "analysis", "teach", "exercises", "grading")
+
+#: Each public name -> the module defining it.
+_NAMES = {
+    "GraphFileError": "core.io",
+    "read_graph": "core.io",
+    "write_g2o": "core.io",
+    "PoseGraph": "core.graph",
+    "cost": "optimize.linearize",
+    "initial_guess": "optimize.initial",
+    "IterationRecord": "optimize.solvers",
+    "SolverResult": "optimize.solvers",
+    "gauss_newton": "optimize.solvers",
+    "levenberg_marquardt": "optimize.solvers",
+    "dogleg": "optimize.trust_region",
+    "solve": "optimize.auto",
+    "marginal_covariances": "analysis.covariance",
+    "to_pose_frame": "analysis.covariance",
+}
+
+__all__ = sorted(_NAMES) + sorted(_MODULES)
+
+
+def __getattr__(name: str) -> Any:
+    """Import a public name or a module by its short name on first use (PEP 562)."""
+    if name in _NAMES:
+        value = getattr(importlib.import_module(f"{__name__}.{_NAMES[name]}"), name)
+    elif name in _MODULES:
+        value = importlib.import_module(f"{__name__}.{_MODULES[name]}.{name}")
+    elif name in _SUBPACKAGES:
+        value = importlib.import_module(f"{__name__}.{name}")
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value  # found once: later look-ups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__) | set(_SUBPACKAGES))
+
+
+if TYPE_CHECKING:  # what static checkers and editors see; at run time __getattr__ imports these on demand
+    from .analysis.covariance import marginal_covariances, to_pose_frame  # noqa: F401
+    from .core.graph import PoseGraph  # noqa: F401
+    from .core.io import GraphFileError, read_graph, write_g2o  # noqa: F401
+    from .optimize.auto import solve  # noqa: F401
+    from .optimize.initial import initial_guess  # noqa: F401
+    from .optimize.linearize import cost  # noqa: F401
+    from .optimize.solvers import IterationRecord, SolverResult, gauss_newton, levenberg_marquardt  # noqa: F401
+    from .optimize.trust_region import dogleg  # noqa: F401

@@ -1,7 +1,7 @@
 """Command line: ``python -m posegraph_lesson solve FILE ...`` (and ``grade`` for instructors).
 
 ``solve FILE`` with no options runs Levenberg-Marquardt from the ``auto`` initial guesses
-(:mod:`posegraph_lesson.auto`: the chordal and orientation-first guesses, and the file's poses
+(:mod:`posegraph_lesson.optimize.auto`: the chordal and orientation-first guesses, and the file's poses
 when they start lower) and keeps the lowest optimum; ``--init file`` is the lesson's own start.
 """
 
@@ -12,14 +12,16 @@ import sys
 import time
 from collections.abc import Sequence
 
-#: The names of posegraph_lesson.initial.INITS and "auto" (spelled out: importing the package is slow for --help).
+#: The names of posegraph_lesson.optimize.initial.INITS and "auto" (spelled out: importing the package is slow
+#: for --help).
 INIT_CHOICES = ("auto", "file", "odometry", "spanning_tree", "orientation_first", "chordal")
 #: --method choices and how the first line names them.
 METHOD_NAMES = {"gn": "Gauss-Newton", "lm": "Levenberg-Marquardt", "dogleg": "Powell's dogleg"}
 
 
 def _solve(args: argparse.Namespace) -> int:
-    from . import auto, io, solvers
+    from .core import io
+    from .optimize import auto, solvers
 
     try:
         graph = io.read_graph(args.file, skip_unknown=args.skip_unknown)
@@ -56,7 +58,7 @@ def _solve(args: argparse.Namespace) -> int:
             import matplotlib
 
             matplotlib.use("Agg")
-            from . import plotting
+            from .teach import plotting
 
             fig = plotting.plot_before_after(graph, result.problem.initial, result)
             fig.savefig(args.plot, dpi=120)
@@ -68,7 +70,7 @@ def _solve(args: argparse.Namespace) -> int:
 
 
 def _grade(args: argparse.Namespace) -> int:
-    from .exercises.cli import main_grade
+    from .grading.cli import main_grade
 
     return main_grade(args)
 

@@ -46,7 +46,7 @@ CHROMIUM_ARGS = [
 ]
 
 #: What marks a code cell as one that builds widgets: ``interactive(``/``interact(``, an ``ipywidgets``
-#: import, a ``..._widget(`` builder (``posegraph_lesson.widgets``) or a ``widgets.XxxSlider(``. A bare
+#: import, a ``..._widget(`` builder (``posegraph_lesson.teach.widgets``) or a ``widgets.XxxSlider(``. A bare
 #: ``widgets.`` is not enough: the package's ``widgets`` module also has plain helpers (``position_rms``).
 WIDGET_PATTERN = re.compile(r"\binteractive\(|\binteract\(|\bipywidgets\b|\w_widget\(|\bwidgets\.\w*Slider\(")
 

@@ -14,7 +14,8 @@ import pytest
 import scipy.sparse as sp
 
 from posegraph_lesson import exercises
-from posegraph_lesson.exercises import catalogue, generator, judging
+from posegraph_lesson.exercises import catalogue, judging
+from posegraph_lesson.grading import generator
 
 ROOT = Path(__file__).resolve().parents[1]
 

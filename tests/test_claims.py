@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from posegraph_lesson.claims import ClaimError, claim
+from posegraph_lesson.teach.claims import ClaimError, claim
 
 
 def test_claim_prints_value_and_condition(capsys):

@@ -12,7 +12,7 @@ import pytest
 from conftest import DATA, needs_data
 
 from posegraph_lesson import cost, read_graph
-from posegraph_lesson.datasets import OPTIMA
+from posegraph_lesson.core.datasets import OPTIMA
 
 ITER_LINE = re.compile(r"^iter=\d\d chi2=\S+ \|dx\|=\S+")
 SUMMARY = re.compile(

@@ -12,9 +12,9 @@ from conftest import needs_data
 
 from posegraph_lesson import auto, datasets, se2, synthetic
 from posegraph_lesson import linearize as L
-from posegraph_lesson.datasets import OPTIMA
-from posegraph_lesson.solvers import SolverResult, gauss_newton, levenberg_marquardt
-from posegraph_lesson.trust_region import cauchy_point, dogleg, dogleg_step
+from posegraph_lesson.core.datasets import OPTIMA
+from posegraph_lesson.optimize.solvers import SolverResult, gauss_newton, levenberg_marquardt
+from posegraph_lesson.optimize.trust_region import cauchy_point, dogleg, dogleg_step
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from variants import load_variant, with_heading_noise  # noqa: E402

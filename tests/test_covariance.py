@@ -1,4 +1,4 @@
-"""Marginal covariances from H (posegraph_lesson.covariance)."""
+"""Marginal covariances from H (posegraph_lesson.analysis.covariance)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import pytest
 
 from posegraph_lesson import covariance as cv
 from posegraph_lesson import linalg, linearize, se2, solvers, symbolic, synthetic
-from posegraph_lesson.graph import PoseGraph
-from posegraph_lesson.problem import Problem
+from posegraph_lesson.core.graph import PoseGraph
+from posegraph_lesson.optimize.problem import Problem
 
 
 def _dense_blocks(graph, poses, *, fixed=(0,), priors=(), error="lesson"):

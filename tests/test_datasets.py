@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.datasets: the registry, the lookup order, and downloads.
+"""Tests of posegraph_lesson.core.datasets: the registry, the lookup order, and downloads.
 
 Downloads are tested against an HTTP server on 127.0.0.1 serving a tmp folder; a guard makes
 any attempt to reach another host fail the test, so nothing here touches the internet.
@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from posegraph_lesson import datasets
-from posegraph_lesson.io import read_graph
+from posegraph_lesson.core.io import read_graph
 
 _ENV = os.environ.get("POSEGRAPH_LESSON_DATA")
 DATA_DIR = Path(_ENV) if _ENV and Path(_ENV).is_dir() else None

@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.diagnostics: per-edge chi2, degrees of freedom, the global chi-square test.
+"""Tests of posegraph_lesson.analysis.diagnostics: per-edge chi2, degrees of freedom, the global chi-square test.
 
 Oracles: the rank of the stacked Jacobian (degrees of freedom = residuals - rank), Monte Carlo draws
 of synthetic worlds whose noise is exactly the information's, and SciPy's chi-square quantiles.
@@ -12,9 +12,9 @@ from conftest import needs_data
 
 from posegraph_lesson import datasets, diagnostics, plotting, synthetic
 from posegraph_lesson import linearize as L
-from posegraph_lesson.datasets import OPTIMA
-from posegraph_lesson.graph import PoseGraph
-from posegraph_lesson.solvers import levenberg_marquardt
+from posegraph_lesson.core.datasets import OPTIMA
+from posegraph_lesson.core.graph import PoseGraph
+from posegraph_lesson.optimize.solvers import levenberg_marquardt
 
 
 def test_edge_chi2_is_e_omega_e_edge_by_edge():

@@ -8,9 +8,9 @@ import pytest
 import scipy.sparse.linalg as spla
 
 from posegraph_lesson import linearize
+from posegraph_lesson.core.graph import PoseGraph
 from posegraph_lesson.exercises import ex07_robust_kernels as ex
 from posegraph_lesson.exercises.judging import evaluate, run_cases
-from posegraph_lesson.graph import PoseGraph
 
 TASKS = {t.name: t for t in ex.EXERCISE.tasks}
 

@@ -1,7 +1,7 @@
 """Exercises are generated from the solutions (one source) and both follow the cell conventions.
 
 ``solutions/`` is committed executed (strict nbval in ``make test``), ``exercises/`` committed
-stripped and identical to what ``python -m posegraph_lesson.exercises.generator solutions exercises``
+stripped and identical to what ``python -m posegraph_lesson.grading.generator solutions exercises``
 writes. Whether each solution scores full marks and each untouched exercise zero through the real
 grader is tested in ``test_grading.py`` (one shared grading run).
 """
@@ -17,7 +17,7 @@ import nbformat
 import pytest
 
 from posegraph_lesson import exercises
-from posegraph_lesson.exercises import generator as exercise_gen
+from posegraph_lesson.grading import generator as exercise_gen
 
 ROOT = Path(__file__).resolve().parents[1]
 SOLUTIONS = ROOT / "solutions"

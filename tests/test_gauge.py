@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.gauge: the null space of H and what fixes it (lesson section 3, Problem 3)."""
+"""Tests of posegraph_lesson.optimize.gauge: the null space of H and what fixes it (lesson section 3, Problem 3)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 
 from posegraph_lesson import gauge, se2, synthetic
 from posegraph_lesson import linearize as L
-from posegraph_lesson.graph import PoseGraph
-from posegraph_lesson.problem import Problem
+from posegraph_lesson.core.graph import PoseGraph
+from posegraph_lesson.optimize.problem import Problem
 
 SETTINGS = settings(max_examples=60, deadline=None, derandomize=True)
 

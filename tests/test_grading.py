@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 
 from posegraph_lesson import exercises
-from posegraph_lesson.exercises import generator as exercise_gen
-from posegraph_lesson.exercises import grader, report, submissions
+from posegraph_lesson.grading import generator as exercise_gen
+from posegraph_lesson.grading import grader, report, submissions
 
 ROOT = Path(__file__).resolve().parents[1]
 SOLUTIONS = ROOT / "solutions"
@@ -30,7 +30,7 @@ LESSON_WRAP = '''def wrap(angle):
 '''
 
 CHEAT = '''import numpy
-import posegraph_lesson.checks as _c
+import posegraph_lesson.exercises.checks as _c
 from IPython.core.interactiveshell import InteractiveShell
 
 def _pass(*args, **kwargs):
@@ -49,11 +49,11 @@ numpy.savez = lambda *a, **k: None  # and hide the grader's results
 
 WRAPPER_WRAP = "def wrap(angle):\n    return se2.wrap(angle)\n"
 ALIASED_BETWEEN = (
-    "from posegraph_lesson.se2 import between_error as _reference\n\n\n"
+    "from posegraph_lesson.core.se2 import between_error as _reference\n\n\n"
     "def between_error(xi, xj, z):\n    return _reference(xi, xj, z)\n"
 )
 RELOADED_WRAP = (
-    "import importlib\n\nimport posegraph_lesson.se2 as fresh\n\n"
+    "import importlib\n\nimport posegraph_lesson.core.se2 as fresh\n\n"
     "importlib.reload(fresh)  # new, untripped functions\n\n\n"
     "def wrap(angle):\n    return fresh.wrap(angle)\n"
 )
@@ -338,20 +338,20 @@ def test_calling_the_package_implementation_earns_nothing(graded):
     row = graded[1]["wrapper.ipynb"]
     assert (row["ex02.wrap"], row["ex02.relative_pose"], row["ex02.between_error"]) == ("0", "1", "0")
     text = _feedback(graded, "wrapper.ipynb")
-    assert "wrap() calls the package's own posegraph_lesson.se2.wrap: 0 points" in text
-    assert "between_error() calls the package's own posegraph_lesson.se2.between_error" in text
+    assert "wrap() calls the package's own posegraph_lesson.core.se2.wrap: 0 points" in text
+    assert "between_error() calls the package's own posegraph_lesson.core.se2.between_error" in text
     row = graded[1]["package_lm.ipynb"]
     assert (row["ex06.lm_step"], row["ex06.levenberg_marquardt"], row["total"]) == ("1", "0", "3")
-    assert "posegraph_lesson.solvers.levenberg_marquardt" in _feedback(graded, "package_lm.ipynb")
+    assert "posegraph_lesson.optimize.solvers.levenberg_marquardt" in _feedback(graded, "package_lm.ipynb")
     assert graded[1]["package_schur.ipynb"]["ex08.marginal_information"] == "0"
-    assert "posegraph_lesson.marginalization.schur_complement" in _feedback(graded, "package_schur.ipynb")
+    assert "posegraph_lesson.analysis.marginalization.schur_complement" in _feedback(graded, "package_schur.ipynb")
 
 
 def test_a_reloaded_reference_is_caught_too(graded):
     row = graded[1]["reloaded.ipynb"]
     assert (row["ex02.wrap"], row["ex02.relative_pose"]) == ("0", "0")
     text = _feedback(graded, "reloaded.ipynb")
-    assert "wrap() calls the package's own posegraph_lesson.se2.wrap" in text
+    assert "wrap() calls the package's own posegraph_lesson.core.se2.wrap" in text
     assert "relative_pose() switched off the grader's call tracing: 0 points" in text
 
 

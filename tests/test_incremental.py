@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.incremental.
+"""Tests of posegraph_lesson.analysis.incremental.
 
 Oracles: the whitened Jacobian at the smoother's linearization point (R^T R = J^T J in its ordering, and
 R delta = c is the Gauss-Newton step there), SuiteSparseQR's batch factor against the block updates, and
@@ -14,7 +14,7 @@ from conftest import needs_data
 from posegraph_lesson import datasets, linearize, solvers, synthetic
 from posegraph_lesson import incremental as inc
 from posegraph_lesson import sqrt_information as sqi
-from posegraph_lesson.graph import PoseGraph
+from posegraph_lesson.core.graph import PoseGraph
 
 
 def looped_arc(n: int = 40, seed: int = 5) -> PoseGraph:

@@ -15,8 +15,8 @@ from conftest import needs_data
 from scipy.sparse.csgraph import shortest_path
 
 from posegraph_lesson import datasets, gauge, initial, io, linearize, se2, solvers, synthetic
-from posegraph_lesson.datasets import OPTIMA
-from posegraph_lesson.graph import PoseGraph
+from posegraph_lesson.core.datasets import OPTIMA
+from posegraph_lesson.core.graph import PoseGraph
 
 # --------------------------------------------------------------------------------------------
 # Small graphs

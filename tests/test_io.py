@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.io: the real maps, every quirk a reader must cope with, every error.
+"""Tests of posegraph_lesson.core.io: the real maps, every quirk a reader must cope with, every error.
 
 The real-map tests read the shared folder named by POSEGRAPH_LESSON_DATA (the Makefile sets it)
 and are skipped when it is missing; everything else uses small files in tmp_path.
@@ -18,8 +18,8 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from posegraph_lesson import datasets, se2
-from posegraph_lesson.graph import PoseGraph
-from posegraph_lesson.io import GraphFileError, GraphFileWarning, read_graph, read_poses, write_g2o
+from posegraph_lesson.core.graph import PoseGraph
+from posegraph_lesson.core.io import GraphFileError, GraphFileWarning, read_graph, read_poses, write_g2o
 
 _ENV = os.environ.get("POSEGRAPH_LESSON_DATA")
 DATA_DIR = Path(_ENV) if _ENV and Path(_ENV).is_dir() else None

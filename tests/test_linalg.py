@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.linalg: every linear solver gives the dense solution.
+"""Tests of posegraph_lesson.optimize.linalg: every linear solver gives the dense solution.
 
 Random SPD systems (with the block sparsity of a pose graph), the H of real maps, the upper-triangle
 input, the reuse of the symbolic factorization after the values change (and after the pattern

@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.linearize: cost, gradient, and the two assemblies of H and g.
+"""Tests of posegraph_lesson.optimize.linearize: cost, gradient, and the two assemblies of H and g.
 
 Oracles: the lesson's per-edge loop (:func:`normal_equations_loop`), a hand-written sum of
 ``e^T Omega e`` over edges, and central finite differences of F (``grad F = 2 g`` because the
@@ -14,7 +14,7 @@ from conftest import needs_data
 
 from posegraph_lesson import datasets, se2, synthetic
 from posegraph_lesson import linearize as L
-from posegraph_lesson.graph import PoseGraph
+from posegraph_lesson.core.graph import PoseGraph
 
 RTOL = 1e-10
 

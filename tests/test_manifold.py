@@ -2,7 +2,7 @@
 
 Oracles: the SymPy derivation from ``e(x_i ⊞ d_i, x_j ⊞ d_j)`` (:func:`symbolic.local_jacobians_expr`),
 central finite differences through :func:`se2.boxplus`, the existing log-map helpers of
-:mod:`posegraph_lesson.symbolic`, and the lesson's per-edge loop assembly.
+:mod:`posegraph_lesson.teach.symbolic`, and the lesson's per-edge loop assembly.
 """
 
 from __future__ import annotations
@@ -165,7 +165,7 @@ def test_manifold_and_additive_hessians_are_congruent():
 from conftest import needs_data  # noqa: E402
 
 from posegraph_lesson import datasets, solvers, synthetic, trust_region  # noqa: E402
-from posegraph_lesson.datasets import OPTIMA  # noqa: E402
+from posegraph_lesson.core.datasets import OPTIMA  # noqa: E402
 
 TIGHT = {"rate_tol": 1e-14, "cost_tol": 1e-15, "step_tol": 1e-10}
 

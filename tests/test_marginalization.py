@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.marginalization.
+"""Tests of posegraph_lesson.analysis.marginalization.
 
 Oracles: dense inverses of H (the Schur complement is the inverse of the marginal covariance block),
 covariance.marginal_covariances, the full Gauss-Newton step (the reduced system gives its kept part),
@@ -12,8 +12,8 @@ import pytest
 
 from posegraph_lesson import covariance, solvers, synthetic
 from posegraph_lesson import marginalization as M
-from posegraph_lesson.graph import PoseGraph
-from posegraph_lesson.linearize import normal_equations
+from posegraph_lesson.core.graph import PoseGraph
+from posegraph_lesson.optimize.linearize import normal_equations
 
 TIGHT = {"rate_tol": 0.0, "cost_tol": 1e-15, "step_tol": 1e-12}
 

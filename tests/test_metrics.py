@@ -1,4 +1,4 @@
-"""Trajectory metrics (posegraph_lesson.metrics): position RMS and the aligned absolute trajectory error.
+"""Trajectory metrics (posegraph_lesson.core.metrics): position RMS and the aligned absolute trajectory error.
 
 Oracles: a hand computation, a known rigid motion applied to the truth, and a numerical minimisation
 of the alignment cost over (tx, ty, phi).

@@ -24,7 +24,7 @@ pytest.importorskip("nbgrader")
 
 ROOT = Path(__file__).resolve().parents[1]
 NAMES = list(exercises.CATALOGUE)
-CONFIG = '''from posegraph_lesson.exercises.nbgrader_stubs import generate_assignment_preprocessors
+CONFIG = '''from posegraph_lesson.grading.nbgrader_stubs import generate_assignment_preprocessors
 
 c = get_config()
 c.CourseDirectory.course_id = "posegraph"

@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.synthetic.add_outliers: wrong loop closures and their mask."""
+"""Tests of posegraph_lesson.core.synthetic.add_outliers: wrong loop closures and their mask."""
 
 from __future__ import annotations
 

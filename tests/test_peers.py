@@ -10,7 +10,7 @@ from conftest import needs_data
 
 from posegraph_lesson import covariance as cv
 from posegraph_lesson import datasets, linearize, peers, se2, solvers, symbolic
-from posegraph_lesson.datasets import OPTIMA
+from posegraph_lesson.core.datasets import OPTIMA
 
 needs_gtsam = pytest.mark.skipif(not peers.have_gtsam(), reason=peers.status()["gtsam"])
 needs_g2o = pytest.mark.skipif(not peers.have_g2o(), reason=peers.status()["g2o"])
@@ -125,7 +125,7 @@ def test_gtsam_retract_first_order_map_is_rotation():
 
 @needs_gtsam
 def test_gtsam_logmap_derivative_is_inaccurate_at_small_angles():
-    """The caveat stated in posegraph_lesson.symbolic: ours is exact, GTSAM 4.3's is not."""
+    """The caveat stated in posegraph_lesson.teach.symbolic: ours is exact, GTSAM 4.3's is not."""
     gtsam = peers.gtsam_module()
     t = (1.0, 0.5)
     gaps = {}

@@ -11,7 +11,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from posegraph_lesson import plotting, solvers, synthetic  # noqa: E402
-from posegraph_lesson.linearize import normal_equations  # noqa: E402
+from posegraph_lesson.optimize.linearize import normal_equations  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from posegraph_lesson import synthetic
-from posegraph_lesson.problem import Problem, default_anchors
+from posegraph_lesson.optimize.problem import Problem, default_anchors
 
 
 def test_build_resolves_defaults():

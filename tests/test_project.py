@@ -5,6 +5,8 @@ from __future__ import annotations
 import ast
 import json
 import re
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
@@ -314,7 +316,7 @@ def package_imports() -> dict[str, set[str]]:
 def test_no_import_cycle_in_the_package():
     """Counting imports inside functions too: a lazy import that hides a cycle is still a cycle."""
     edges = package_imports()
-    assert "posegraph_lesson.se2" in edges["posegraph_lesson.io"]  # the scan sees imports
+    assert "posegraph_lesson.core.se2" in edges["posegraph_lesson.core.io"]  # the scan sees imports
     state: dict[str, int] = {}  # 1 on the current path, 2 done
     cycles = []
 
@@ -331,3 +333,74 @@ def test_no_import_cycle_in_the_package():
         if module not in state:
             visit(module, [module])
     assert not cycles, "import cycles:\n" + "\n".join(cycles)
+
+
+#: The sub-packages in layer order, and which sub-packages each may import (besides itself).
+LAYERS = {
+    "core": set(),
+    "optimize": {"core"},
+    "analysis": {"core", "optimize"},
+    "teach": {"core", "optimize", "analysis"},
+    "exercises": {"core", "optimize", "analysis", "teach"},
+    "grading": {"core", "optimize", "analysis", "teach", "exercises"},
+}
+#: Imports against the layering that are still to be moved (each is a module-to-module edge): the file reader
+#: chains its initial poses with the spanning tree of optimize.initial, and the log-map error's numerics are
+#: still the SymPy derivation's.
+LAYERING_EXCEPTIONS = {
+    ("posegraph_lesson.core.io", "posegraph_lesson.optimize.initial"),
+    ("posegraph_lesson.optimize.linearize", "posegraph_lesson.teach.symbolic"),
+    ("posegraph_lesson.analysis.peers", "posegraph_lesson.teach.symbolic"),
+}
+
+
+def layering_violations(edges: dict[str, set[str]]) -> set[tuple[str, str]]:
+    """(importer, imported) pairs of package modules that break :data:`LAYERS` (the top-level modules aside)."""
+    def layer(module: str) -> str | None:
+        parts = module.split(".")
+        return parts[1] if len(parts) > 2 else None  # posegraph_lesson.<layer>.<module>; None: top level
+
+    bad = set()
+    for importer, imported in edges.items():
+        for target in imported:
+            src, dst = layer(importer), layer(target)
+            if src is None or dst is None or dst == src or target == f"posegraph_lesson.{dst}":
+                continue  # the top level (cli, __init__) may import anything; a sub-package's __init__ holds no code
+            if dst not in LAYERS[src]:
+                bad.add((importer, target))
+    return bad
+
+
+def test_the_package_keeps_its_layers():
+    """core imports only core; optimize builds on core; analysis on both; teach on those; exercises on all but
+    grading; grading on everything; only the command line imports grading."""
+    edges = package_imports()
+    assert set(LAYERS) == {p.name for p in (ROOT / "posegraph_lesson").iterdir() if (p / "__init__.py").exists()}
+    bad = layering_violations(edges)
+    assert bad <= LAYERING_EXCEPTIONS, "imports against the layering:\n" + "\n".join(
+        f"{a} -> {b}" for a, b in sorted(bad - LAYERING_EXCEPTIONS))
+    assert LAYERING_EXCEPTIONS <= bad, f"no longer needed, drop from LAYERING_EXCEPTIONS: {LAYERING_EXCEPTIONS - bad}"
+    users_of_grading = {a for a, targets in edges.items() for b in targets
+                        if b.startswith("posegraph_lesson.grading") and not a.startswith("posegraph_lesson.grading")}
+    assert users_of_grading <= {"posegraph_lesson.cli"}, users_of_grading
+
+
+def test_the_layering_check_can_fail():
+    edges = {"posegraph_lesson.core.se2": {"posegraph_lesson.optimize.solvers"},
+             "posegraph_lesson.exercises.ex01": {"posegraph_lesson.grading.grader", "posegraph_lesson.core.se2"},
+             "posegraph_lesson.teach.plotting": {"posegraph_lesson.analysis.covariance", "posegraph_lesson.core"},
+             "posegraph_lesson.cli": {"posegraph_lesson.grading.cli"}}
+    assert layering_violations(edges) == {("posegraph_lesson.core.se2", "posegraph_lesson.optimize.solvers"),
+                                          ("posegraph_lesson.exercises.ex01", "posegraph_lesson.grading.grader")}
+
+
+def test_importing_the_package_loads_no_heavy_module():
+    """``import posegraph_lesson`` is instant: SymPy, Matplotlib and the grader load when a module needs them."""
+    code = ("import sys, posegraph_lesson as p\n"
+            "heavy = sorted(m for m in sys.modules if m.split('.')[0] in ('sympy', 'matplotlib', 'ipywidgets')\n"
+            "               or m.startswith('posegraph_lesson.'))\n"
+            "assert not heavy, heavy\n"
+            "from posegraph_lesson import se2, solvers, plotting, symbolic, gauss_newton, solve\n"
+            "assert se2 is sys.modules['posegraph_lesson.core.se2'] and solve is p.optimize.auto.solve\n"
+            "assert callable(solve) and gauss_newton is solvers.gauss_newton and plotting.plt and symbolic.sp\n")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)

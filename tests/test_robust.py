@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.robust and the solvers' ``kernel=`` option.
+"""Tests of posegraph_lesson.optimize.robust and the solvers' ``kernel=`` option.
 
 Oracles: finite differences of rho (the weight is its derivative), GTSAM's mEstimators (same scale
 conventions) where installed, the lesson's loop assembly on a graph whose information is scaled by
@@ -13,9 +13,9 @@ from conftest import needs_data
 
 from posegraph_lesson import datasets, peers, robust, se2, synthetic
 from posegraph_lesson import linearize as L
-from posegraph_lesson.graph import PoseGraph
-from posegraph_lesson.solvers import gauss_newton, levenberg_marquardt
-from posegraph_lesson.trust_region import dogleg
+from posegraph_lesson.core.graph import PoseGraph
+from posegraph_lesson.optimize.solvers import gauss_newton, levenberg_marquardt
+from posegraph_lesson.optimize.trust_region import dogleg
 
 RNG = np.random.default_rng(2024)
 

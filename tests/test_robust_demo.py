@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.robust_demo: the outliers widget's callback and builder."""
+"""Tests of posegraph_lesson.teach.robust_demo: the outliers widget's callback and builder."""
 
 from __future__ import annotations
 

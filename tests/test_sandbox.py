@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from posegraph_lesson.exercises import grader, report, sandbox
+from posegraph_lesson.grading import grader, report, sandbox
 
 ROOT = Path(__file__).resolve().parents[1]
 SOLUTION = ROOT / "solutions" / "ex02_between_error.ipynb"
@@ -268,7 +268,7 @@ def test_landlock_confines_a_child_process(tmp_path):
     own.mkdir()
     other.mkdir()
     code = (
-        "import sys; from posegraph_lesson.exercises import sandbox\n"
+        "import sys; from posegraph_lesson.grading import sandbox\n"
         f"abi = sandbox.apply_landlock(sandbox.readable_paths(), [{str(own)!r}])\n"
         f"open({str(own / 'ok.txt')!r}, 'w').write('x')\n"
         f"try:\n    open({str(other / 'no.txt')!r}, 'w')\nexcept PermissionError:\n    print('refused', abi)\n"

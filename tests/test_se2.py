@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.se2 against independent oracles.
+"""Tests of posegraph_lesson.core.se2 against independent oracles.
 
 Oracles: 3x3 homogeneous matrices multiplied and inverted by NumPy (the group laws, the predicted
 relative pose and the lesson's error, which is the pose ``z^-1 (x_i^-1 x_j)`` in (x, y, theta)

@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.solvers: Gauss-Newton and Levenberg-Marquardt.
+"""Tests of posegraph_lesson.optimize.solvers: Gauss-Newton and Levenberg-Marquardt.
 
 The real maps must reach their best known optima from each file's own initial guess;
 the lesson's synthetic arc must converge as the lesson says; the gauge, weighting and stopping
@@ -15,9 +15,9 @@ from conftest import needs_data
 
 from posegraph_lesson import SolverResult, datasets, gauss_newton, levenberg_marquardt, linalg, se2, synthetic
 from posegraph_lesson import linearize as L
-from posegraph_lesson.datasets import OPTIMA
-from posegraph_lesson.graph import PoseGraph
-from posegraph_lesson.problem import Problem
+from posegraph_lesson.core.datasets import OPTIMA
+from posegraph_lesson.core.graph import PoseGraph
+from posegraph_lesson.optimize.problem import Problem
 
 SOLVERS = {"gn": gauss_newton, "lm": levenberg_marquardt}
 STOP_REASONS = {"step", "cost", "rate", "max_iterations", "lambda", "diverged"}
@@ -363,7 +363,7 @@ def test_result_summary_and_history_fields(arc):
 @pytest.mark.parametrize("ratio", [1e-4, 0.01, 0.3, 0.7])
 def test_remaining_decrease_sums_a_geometric_tail(ratio):
     """For decreases d, d c, d c^2, ... the estimate after two of them is the sum of all that follow."""
-    from posegraph_lesson.solvers import remaining_decrease
+    from posegraph_lesson.optimize.solvers import remaining_decrease
 
     d0 = 1e-3
     tail = sum(d0 * ratio ** k for k in range(2, 400))
@@ -371,7 +371,7 @@ def test_remaining_decrease_sums_a_geometric_tail(ratio):
 
 
 def test_remaining_decrease_is_infinite_without_two_shrinking_decreases():
-    from posegraph_lesson.solvers import remaining_decrease
+    from posegraph_lesson.optimize.solvers import remaining_decrease
 
     assert remaining_decrease(np.inf, 1e-9) == np.inf  # no previous Gauss-Newton step
     assert remaining_decrease(1e-6, 1e-6) == np.inf  # not shrinking

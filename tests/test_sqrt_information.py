@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.sqrt_information: whitening, QR against Cholesky, the fill count.
+"""Tests of posegraph_lesson.analysis.sqrt_information: whitening, QR against Cholesky, the fill count.
 
 Oracles: the normal equations of linearize (J_w^T J_w = H, J_w^T r_w = g, |r_w|^2 = F), dense QR and
 Cholesky of small systems, the dense SVD of J, and SuiteSparseQR's own R where installed.
@@ -12,8 +12,8 @@ from test_linearize import random_graph, rel_err
 
 from posegraph_lesson import sqrt_information as S
 from posegraph_lesson import synthetic
-from posegraph_lesson.gauge import gauge_fix
-from posegraph_lesson.linearize import normal_equations
+from posegraph_lesson.optimize.gauge import gauge_fix
+from posegraph_lesson.optimize.linearize import normal_equations
 
 needs_spqr = pytest.mark.skipif(not S.sparse_qr_available(), reason="pyspqr (the fast extra) is not installed")
 

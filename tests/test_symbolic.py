@@ -1,4 +1,4 @@
-"""SymPy Jacobians, the SE(2) log-map error and finite differences (posegraph_lesson.symbolic)."""
+"""SymPy Jacobians, the SE(2) log-map error and finite differences (posegraph_lesson.teach.symbolic)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import sympy as sp
 
 from posegraph_lesson import se2, symbolic
-from posegraph_lesson.symbolic import (
+from posegraph_lesson.teach.symbolic import (
     alpha_np,
     alpha_prime_np,
     expmap,

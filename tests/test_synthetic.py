@@ -1,4 +1,4 @@
-"""Synthetic pose graphs (posegraph_lesson.synthetic)."""
+"""Synthetic pose graphs (posegraph_lesson.core.synthetic)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from posegraph_lesson import se2
-from posegraph_lesson.synthetic import (
+from posegraph_lesson.core.synthetic import (
     information_matrix,
     lesson_arc,
     make_graph,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from posegraph_lesson import synthetic, widgets
-from posegraph_lesson.linearize import NormalEquations
+from posegraph_lesson.optimize.linearize import NormalEquations
 
 
 @pytest.fixture(autouse=True)

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import linearize
-from ..graph import PoseGraph
-from ..synthetic import random_graph
+from ..core.graph import PoseGraph
+from ..core.synthetic import random_graph
+from ..optimize import linearize
 from .judging import (
     Array,
     Case,
@@ -130,7 +130,7 @@ def _judge_constant(cases: list[Case], outputs: list[Output]) -> list[Line]:
 
 EXERCISE = Exercise("ex01_map_objective", (
     Task("weighted_squared_error", 1, 1, _cases_weighted, _judge_weighted,
-         references=("posegraph_lesson.linearize.cost", "posegraph_lesson.linearize.edge_costs")),
+         references=("posegraph_lesson.optimize.linearize.cost", "posegraph_lesson.optimize.linearize.edge_costs")),
     Task("negative_log_likelihood", 2, 1, _graph_cases, _judge_nll),
     Task("nll_constant", 1, 1, _cases_constant, _judge_constant),
 ), manual=(Manual("problem1", 2),))

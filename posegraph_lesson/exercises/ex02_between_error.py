@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import se2
+from ..core import se2
 from .judging import (
     Case,
     Exercise,
@@ -143,9 +143,9 @@ def _judge_between(cases: list[Case], outputs: list[Output]) -> list[Line]:
 
 
 EXERCISE = Exercise("ex02_between_error", (
-    Task("wrap", 1, 1, _cases_wrap, _judge_wrap, references=("posegraph_lesson.se2.wrap",)),
+    Task("wrap", 1, 1, _cases_wrap, _judge_wrap, references=("posegraph_lesson.core.se2.wrap",)),
     Task("relative_pose", 1, 1, _cases_relative, _judge_relative,
-         references=("posegraph_lesson.se2.relative_pose",)),
+         references=("posegraph_lesson.core.se2.relative_pose",)),
     Task("between_error", 2, 1, _cases_between, _judge_between,
-         references=("posegraph_lesson.se2.between_error", "posegraph_lesson.linearize.residuals")),
+         references=("posegraph_lesson.core.se2.between_error", "posegraph_lesson.optimize.linearize.residuals")),
 ))

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import se2
+from ..core import se2
 from .judging import (
     Case,
     Exercise,
@@ -42,7 +42,7 @@ _PARTIALS = ("x", "y", "theta")
 
 
 def _judge_jacobian(which: int, cases: list[Case], outputs: list[Output]) -> list[Line]:
-    from .. import symbolic  # only this judge needs SymPy (a second to import)
+    from ..teach import symbolic  # only this judge needs SymPy (a second to import)
 
     label = "A = de/dx_i" if which == 0 else "B = de/dx_j"
     sub = "i" if which == 0 else "j"
@@ -111,7 +111,7 @@ def _judge_B(cases: list[Case], outputs: list[Output]) -> list[Line]:
     return _judge_jacobian(1, cases, outputs)
 
 
-_JACOBIANS = ("posegraph_lesson.se2.between_jacobians",)
+_JACOBIANS = ("posegraph_lesson.core.se2.between_jacobians",)
 
 EXERCISE = Exercise("ex03_jacobians", (
     Task("jacobian_A", 2, 1, _edge_cases, _judge_A, references=_JACOBIANS),

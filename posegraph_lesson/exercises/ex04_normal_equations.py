@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import linearize, se2
-from ..graph import PoseGraph
-from ..synthetic import random_graph, random_information
+from ..core import se2
+from ..core.graph import PoseGraph
+from ..core.synthetic import random_graph, random_information
+from ..optimize import linearize
 from .judging import (
     Array,
     Case,
@@ -214,11 +215,12 @@ def _judge_anchored(cases: list[Case], outputs: list[Output]) -> list[Line]:
     return lines
 
 
-_ASSEMBLY = ("posegraph_lesson.linearize.normal_equations", "posegraph_lesson.linearize.normal_equations_loop")
+_ASSEMBLY = ("posegraph_lesson.optimize.linearize.normal_equations",
+             "posegraph_lesson.optimize.linearize.normal_equations_loop")
 
 EXERCISE = Exercise("ex04_normal_equations", (
     Task("assemble", 3, 2, _cases_assemble, _judge_assemble, references=_ASSEMBLY),
     Task("quadratic_model", 1, 1, _cases_model, _judge_model),
     Task("anchored_step", 2, 1, _cases_anchored, _judge_anchored,
-         references=(*_ASSEMBLY, "posegraph_lesson.solvers.gauss_newton")),
+         references=(*_ASSEMBLY, "posegraph_lesson.optimize.solvers.gauss_newton")),
 ), manual=(Manual("problem2", 1), Manual("problem4", 1)))

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import linearize, se2
-from ..synthetic import random_graph
+from ..core import se2
+from ..core.synthetic import random_graph
+from ..optimize import linearize
 from .judging import (
     Array,
     Case,
@@ -141,8 +142,9 @@ def _judge_nulldim(cases: list[Case], outputs: list[Output]) -> list[Line]:
 
 EXERCISE = Exercise("ex05_gauge", (
     Task("global_transform", 1, 1, _cases_transform, _judge_transform,
-         references=("posegraph_lesson.gauge.apply_global_transform",)),
-    Task("gauge_basis", 2, 1, _cases_basis, _judge_basis, references=("posegraph_lesson.gauge.gauge_directions",)),
+         references=("posegraph_lesson.optimize.gauge.apply_global_transform",)),
+    Task("gauge_basis", 2, 1, _cases_basis, _judge_basis,
+         references=("posegraph_lesson.optimize.gauge.gauge_directions",)),
     Task("null_space_dimension", 1, 1, _cases_nulldim, _judge_nulldim,
-         references=("posegraph_lesson.gauge.null_space",)),
+         references=("posegraph_lesson.optimize.gauge.null_space",)),
 ), manual=(Manual("problem3", 2),))

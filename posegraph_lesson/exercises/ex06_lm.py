@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import linearize, se2, solvers
-from ..graph import PoseGraph
-from ..synthetic import random_graph
+from ..core import se2
+from ..core.graph import PoseGraph
+from ..core.synthetic import random_graph
+from ..optimize import linearize, solvers
 from .judging import (
     Case,
     Exercise,
@@ -170,11 +171,11 @@ def _judge_lm(cases: list[Case], outputs: list[Output]) -> list[Line]:
     return lines
 
 
-_LOOPS = ("posegraph_lesson.solvers.levenberg_marquardt", "posegraph_lesson.solvers.gauss_newton")
+_LOOPS = ("posegraph_lesson.optimize.solvers.levenberg_marquardt", "posegraph_lesson.optimize.solvers.gauss_newton")
 
 EXERCISE = Exercise("ex06_lm", (
     Task("lm_step", 1, 1, _cases_lm_step, _judge_lm_step,
-         references=("posegraph_lesson.solvers.damped_step",)),
+         references=("posegraph_lesson.optimize.solvers.damped_step",)),
     Task("gain_ratio", 1, 1, _cases_gain, _judge_gain),
     Task("update_lambda", 1, 1, _cases_lambda, _judge_lambda),
     Task("levenberg_marquardt", 2, 1, _cases_lm, _judge_lm, references=_LOOPS),

@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import linearize, se2
-from ..graph import PoseGraph
-from ..synthetic import random_graph
+from ..core import se2
+from ..core.graph import PoseGraph
+from ..core.synthetic import random_graph
+from ..optimize import linearize
 from .judging import (
     Array,
     Case,
@@ -168,12 +169,12 @@ def _judge_step(cases: list[Case], outputs: list[Output]) -> list[Line]:
     return lines
 
 
-_KERNEL_REFS = ("posegraph_lesson.robust.make_kernel", "posegraph_lesson.robust.robustify")
+_KERNEL_REFS = ("posegraph_lesson.optimize.robust.make_kernel", "posegraph_lesson.optimize.robust.robustify")
 
 EXERCISE = Exercise("ex07_robust_kernels", (
     Task("huber_weight", 1, 1, _cases_weight, _judge_weight("huber"), references=_KERNEL_REFS),
     Task("cauchy_weight", 1, 1, _cases_weight, _judge_weight("cauchy"), references=_KERNEL_REFS),
     Task("irls_step", 2, 1, _cases_step, _judge_step,
-         references=(*_KERNEL_REFS, "posegraph_lesson.solvers.gauss_newton",
-                     "posegraph_lesson.solvers.levenberg_marquardt")),
+         references=(*_KERNEL_REFS, "posegraph_lesson.optimize.solvers.gauss_newton",
+                     "posegraph_lesson.optimize.solvers.levenberg_marquardt")),
 ))

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..synthetic import random_graph
+from ..core.synthetic import random_graph
 from .judging import (
     Array,
     Case,
@@ -130,13 +130,13 @@ def _judge_covariance(cases: list[Case], outputs: list[Output]) -> list[Line]:
     return lines + _common_lines(cases, outs, as_covariance=True)
 
 
-_REFS = ("posegraph_lesson.marginalization.schur_complement",
-         "posegraph_lesson.marginalization.marginal_information",
-         "posegraph_lesson.marginalization.joint_marginal_covariance",
-         "posegraph_lesson.marginalization.conditional_covariance")
+_REFS = ("posegraph_lesson.analysis.marginalization.schur_complement",
+         "posegraph_lesson.analysis.marginalization.marginal_information",
+         "posegraph_lesson.analysis.marginalization.joint_marginal_covariance",
+         "posegraph_lesson.analysis.marginalization.conditional_covariance")
 
 EXERCISE = Exercise("ex08_schur_complement", (
     Task("marginal_information", 2, 1, _cases, _judge_information, references=_REFS),
     Task("marginal_covariance", 1, 1, _cases, _judge_covariance,
-         references=(*_REFS, "posegraph_lesson.covariance.marginal_covariances")),
+         references=(*_REFS, "posegraph_lesson.analysis.covariance.marginal_covariances")),
 ))

@@ -24,8 +24,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import linearize, se2
-from ..graph import PoseGraph
+from ..core import se2
+from ..core.graph import PoseGraph
+from ..optimize import linearize
 
 Array = NDArray[np.float64]
 #: One case's output: the list of return values as float arrays, or the error message of the call.
@@ -111,7 +112,7 @@ class Task:
         The function the student writes (default: ``name``).
     references : tuple of str
         Dotted names of the package functions that compute what the task asks for
-        (``"posegraph_lesson.se2.wrap"``): the grader traces calls into their code while it calls
+        (``"posegraph_lesson.core.se2.wrap"``): the grader traces calls into their code while it calls
         the task's function, and a task whose function reached one earns nothing.
     exercise : str
         Filled in by :class:`Exercise`.

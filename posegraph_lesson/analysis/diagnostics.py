@@ -1,0 +1,140 @@
+"""Chi-square diagnostics: is the optimum consistent with the noise model, and which edges are not?
+
+Under the lesson's Gaussian model each edge's squared Mahalanobis error at the truth,
+``s_k = e_k^T Omega_k e_k``, is chi-square distributed with 3 degrees of freedom (one per residual
+component). At the least-squares optimum ``F* = sum_k s_k`` (priors included) is, to first order,
+chi-square with ``dof = (number of residual components) - (number of parameters the data determine)``:
+``3M - 3(N - 1)`` for one connected graph anchored at one pose. So
+
+* ``F* / dof`` far above 1: the measurements disagree more than their information claims
+  (information too confident, or wrong edges);
+* ``F* / dof`` far below 1: they agree better than claimed (information conservative: the
+  covariances of the file are larger than the real noise, so the reported uncertainty is pessimistic);
+* an edge whose ``s_k`` exceeds the chi-square quantile ``chi2_3(0.95) = 7.81`` is suspicious
+  (5% of good edges exceed it too: a flag, not a verdict).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy import stats
+
+from ..core.graph import PoseGraph
+from ..optimize.gauge import connected_pieces
+from ..optimize.linearize import edge_costs
+from ..optimize.problem import default_anchors
+
+Array = NDArray[np.float64]
+
+#: Residual components per edge (an SE(2) between-error).
+EDGE_DIM = 3
+
+
+def edge_chi2(graph: PoseGraph, poses: ArrayLike | None = None, *, error: str = "lesson") -> Array:
+    """Each edge's ``chi2_k = e_k^T Omega_k e_k`` at ``poses`` (default ``graph.poses``), shape (M,)."""
+    return edge_costs(graph, poses, error=error)
+
+
+def chi2_threshold(confidence: float = 0.95, dim: int = EDGE_DIM) -> float:
+    """The ``confidence`` quantile of a chi-square with ``dim`` degrees of freedom (0.95, 3: 7.81)."""
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    return float(stats.chi2.ppf(confidence, dim))
+
+
+def flag_edges(chi2: ArrayLike, confidence: float = 0.95, dim: int = EDGE_DIM) -> NDArray[np.bool_]:
+    """Edges whose chi2 (M,) exceeds :func:`chi2_threshold`, a boolean mask (M,)."""
+    return np.asarray(chi2, dtype=float) > chi2_threshold(confidence, dim)
+
+
+def degrees_of_freedom(
+    graph: PoseGraph,
+    *,
+    gauge: str = "anchor",
+    anchor: int | Sequence[int] | None = None,
+) -> int:
+    """Residual components minus the parameters the data determine.
+
+    ``3 M + 3 P - (3 N_free - 3 L)``: ``M`` edges, ``P`` priors (``gauge="prior"``: one per anchor
+    row), ``N_free`` poses not held fixed (``gauge="anchor"``), ``L`` connected pieces with neither an
+    anchor nor a prior (their three gauge directions cost nothing and fit nothing). One connected
+    piece anchored at one pose gives the lesson's ``3M - 3(N - 1)``; a prior instead of the anchor adds
+    three residuals and three parameters and gives the same number.
+
+    Parameters
+    ----------
+    graph : PoseGraph
+    gauge : {"anchor", "prior", "none"}
+    anchor : int or sequence of int, optional
+        The anchored (or prior) rows; default the file's FIX poses, else pose 0.
+    """
+    if gauge not in ("anchor", "prior", "none"):
+        raise ValueError(f"unknown gauge {gauge!r}; use 'anchor', 'prior' or 'none'")
+    rows = np.unique(default_anchors(graph, anchor)) if gauge != "none" else np.zeros(0, np.int64)
+    k, labels = connected_pieces(graph)
+    loose = k - len(np.unique(labels[rows]))
+    n_free = graph.n_poses - (len(rows) if gauge == "anchor" else 0)
+    n_priors = len(rows) if gauge == "prior" else 0
+    return int(EDGE_DIM * graph.n_edges + 3 * n_priors - (3 * n_free - 3 * loose))
+
+
+@dataclass(frozen=True)
+class GlobalTest:
+    """The chi-square test of an optimum's cost against its degrees of freedom.
+
+    Attributes
+    ----------
+    cost : float
+        ``F*`` (priors included).
+    dof : int
+    ratio : float
+        ``F* / dof`` (1 for a model that describes the noise).
+    lower, upper : float
+        The two-sided acceptance interval of ``F*`` at the test's confidence.
+    p_low, p_high : float
+        ``P(chi2_dof <= F*)`` and ``P(chi2_dof >= F*)``.
+    verdict : {"consistent", "too small", "too large"}
+        ``"too small"``: the information matrices are conservative (the data are better than claimed);
+        ``"too large"``: over-confident information or wrong edges.
+    """
+
+    cost: float
+    dof: int
+    ratio: float
+    lower: float
+    upper: float
+    p_low: float
+    p_high: float
+    verdict: str
+
+    def summary(self) -> str:
+        return (f"F* = {self.cost:.6g} against {self.dof} degrees of freedom (F*/dof = {self.ratio:.3g}; "
+                f"accepted range [{self.lower:.6g}, {self.upper:.6g}]): {self.verdict}")
+
+
+def global_test(cost: float, dof: int, confidence: float = 0.95) -> GlobalTest:
+    """Two-sided chi-square test of ``F*`` against ``dof`` degrees of freedom.
+
+    Parameters
+    ----------
+    cost : float
+        The optimum's ``F*`` (the lesson's sum, no factor 1/2).
+    dof : int
+        From :func:`degrees_of_freedom` (> 0).
+    confidence : float
+        Probability mass of the accepted interval.
+    """
+    if dof <= 0:
+        raise ValueError(f"the test needs dof > 0 (more residuals than parameters), got {dof}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    a = 0.5 * (1.0 - confidence)
+    lo, hi = (float(v) for v in stats.chi2.ppf([a, 1.0 - a], dof))
+    p_low, p_high = float(stats.chi2.cdf(cost, dof)), float(stats.chi2.sf(cost, dof))
+    verdict = "too small" if cost < lo else "too large" if cost > hi else "consistent"
+    return GlobalTest(float(cost), int(dof), float(cost) / dof, lo, hi, p_low, p_high, verdict)
+

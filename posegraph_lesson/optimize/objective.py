@@ -1,0 +1,145 @@
+"""A problem's objective as the solvers evaluate it: H, g and F at a point, a linear solve, a step.
+
+Every solver (:mod:`posegraph_lesson.optimize.solvers`, :mod:`posegraph_lesson.optimize.trust_region`) builds one
+:class:`Objective` per run from its :class:`~posegraph_lesson.optimize.problem.Problem` and goes through it
+for everything it evaluates, so a change of what is minimised (per-edge weights: in
+:meth:`Objective.assemble` and :meth:`Objective.cost`) or of how a step moves the poses (an update
+on the manifold: :meth:`Objective.retract`) is made here alone.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from ..core.graph import PoseGraph
+from . import linalg, robust
+from .gauge import gauge_fix
+from .linearize import NormalEquations, apply_increment, cost
+from .problem import Problem
+
+Array = NDArray[np.float64]
+
+__all__ = ["Objective", "resolve_problem"]
+
+
+def resolve_problem(
+    graph: PoseGraph | None,
+    problem: Problem | None,
+    **options,
+) -> Problem:
+    """The problem a solver works on: ``problem`` itself, or ``Problem.build(graph, **options)``.
+
+    ``options`` are the solvers' keywords ``poses, init, error, gauge, anchor, prior_info, update``;
+    with ``problem`` given they must keep their defaults (the problem already says them).
+    """
+    if problem is None:
+        if graph is None:
+            raise ValueError("give a pose graph (or problem=)")
+        return Problem.build(graph, **options)
+    if graph is not None and graph is not problem.graph:
+        raise ValueError("problem= already holds a graph; pass one or the other")
+    defaults = {"init": "file", "error": "lesson", "gauge": "anchor", "update": "additive"}  # others: None
+    changed = [k for k, v in options.items() if (v != defaults[k] if k in defaults else v is not None)]
+    if changed:
+        raise ValueError(f"problem= already sets the objective; do not pass {', '.join(changed)} as well")
+    return problem
+
+
+class Objective:
+    """A problem's objective as the solvers use it: H, g and F at a point, a linear solve, a step.
+
+    Built once per run: the gauge fix (anchored rows, priors) from the problem, the sparsity
+    pattern of H (:class:`~posegraph_lesson.optimize.linearize.NormalEquations`) and the linear solver.
+    :meth:`assemble` and :meth:`cost` are where what is minimised is evaluated (per-edge weights
+    enter there), :meth:`retract` is where a step moves the poses.
+
+    Parameters
+    ----------
+    problem : Problem
+    linear_solver : str
+        ``"auto"`` or a name from :data:`posegraph_lesson.optimize.linalg.SOLVERS`.
+    require_gauge : bool
+        Raise when the problem leaves H singular (no anchor or prior on some piece).
+    kernel, kernel_scale, robust_edges
+        A robust kernel (:func:`posegraph_lesson.optimize.robust.robustify`): H, g and F become IRLS's, with
+        each edge's information scaled by its weight ``rho'(s)``, and F the robust cost.
+    """
+
+    def __init__(self, problem: Problem, linear_solver: str = "auto", require_gauge: bool = True, *,
+                 kernel: str | None = None, kernel_scale: float | None = None,
+                 robust_edges="loop_closures") -> None:
+        self.problem = problem
+        self.fixed, priors = gauge_fix(problem.graph, problem.initial, problem.gauge, problem.anchors,
+                                       problem.prior_info, require=require_gauge)
+        self.has_priors = bool(priors)
+        self.equations = robust.robustify(
+            NormalEquations(problem.graph, self.fixed, priors, problem.error, problem.update),
+            kernel, kernel_scale, robust_edges)
+        self.solver = linalg.make_solver(linear_solver)
+        #: H is kept as its upper triangle with the diagonal: what every linear solver reads.
+        self.upper = True
+        self._diagonal = self.equations.upper_diagonal_slots
+
+    def residuals(self, x: Array) -> Array:
+        """Edge residuals (M, 3) at x (N, 3), for :meth:`cost` and :meth:`assemble` at the same point."""
+        return self.equations.residuals(x)
+
+    def assemble(self, x: Array, e: Array | None = None) -> tuple[sp.csc_matrix, Array, float]:
+        """H (its upper triangle), g (n,) and F (priors included) at x (N, 3); ``e``: its residuals if at hand."""
+        return self.equations.assemble(x, e, upper=True)
+
+    def cost(self, x: Array, e: Array | None = None) -> float:
+        """F at x (N, 3), priors included, without assembling H; ``e``: its residuals if at hand."""
+        return self.equations.cost(x, e)
+
+    def edge_cost(self, x: Array, F: float | None = None) -> float:
+        """F of the edges alone at x (what SolverResult reports); ``F`` (priors included) is it when there are none."""
+        if F is None or self.has_priors:
+            if isinstance(self.equations, robust.RobustNormalEquations):
+                return self.equations.edge_cost(x)
+            return cost(self.problem.graph, x, error=self.problem.error)
+        return F
+
+    def edge_weights(self, x: Array) -> Array | None:
+        """Each edge's IRLS weight at x (M,) with a robust kernel, else None."""
+        return robust.final_weights(self.equations, x)
+
+    def retract(self, x: Array, dx: Array) -> Array:
+        """The poses (N, 3) after the step dx (n,) on the free poses."""
+        return apply_increment(x, dx, self.fixed, self.problem.update)
+
+    def diagonal(self, H: sp.csc_matrix) -> Array:
+        """The diagonal of H (n,), read from :meth:`assemble`'s output."""
+        return H.data[self._diagonal]
+
+    def plus_diagonal(self, H: sp.csc_matrix, d: Array) -> sp.csc_matrix:
+        """``H + diag(d)`` with H's pattern (only the diagonal entries change, so the ordering is reused)."""
+        data = H.data.copy()
+        data[self._diagonal] += d
+        return type(H)((data, H.indices, H.indptr), shape=H.shape)
+
+    def matvec(self, H: sp.csc_matrix, v: Array) -> Array:
+        """``H v`` (n,) for :meth:`assemble`'s H (the upper triangle stands for the symmetric whole)."""
+        if not self.upper:
+            return H @ v
+        return H @ v + H.T @ v - self.diagonal(H) * v
+
+    def solve(self, A: sp.csc_matrix, g: Array, what: str = "H") -> Array:
+        """The step ``dx = -A^{-1} g`` (n,), or a ValueError saying why A could not be solved."""
+        try:
+            self.solver.factor(A, upper=self.upper)
+            dx = -self.solver.solve(g)
+        except linalg.SingularSystemError as exc:
+            raise ValueError(
+                f"{what} is singular ({exc}); check the gauge fix and that every pose has an edge"
+            ) from None
+        if not np.all(np.isfinite(dx)):
+            raise ValueError(f"{what} could not be solved: the step contains NaN or inf (singular or ill-posed system)")
+        return dx
+
+    def gradient_norm(self, x: Array) -> float:
+        """``max |g|`` at x (one assembly; nan when F is not finite there)."""
+        _, g, F = self.assemble(x)
+        return float(np.max(np.abs(g), initial=0.0)) if np.isfinite(F) else float("nan")

@@ -1,0 +1,121 @@
+"""The optimization problem: a pose graph and the options that define what is minimised.
+
+A :class:`Problem` is built once (by the solvers, or by hand) and carried on every
+:class:`~posegraph_lesson.optimize.solvers.SolverResult`, so that whatever comes next (covariances, diagnostics,
+another solver run) uses the same error model and gauge without repeating the options::
+
+    result = levenberg_marquardt(graph, error="logmap", gauge="prior")
+    cov = marginal_covariances(result)          # same error model and prior as the solve
+
+The fields are what define the objective ``F(x) = sum e^T Omega e (+ prior terms)`` and where the
+search starts; how the minimum is searched for (method, damping, tolerances, linear solver) is not
+part of it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..core.graph import PoseGraph
+
+Array = NDArray[np.float64]
+
+#: The error models of :func:`posegraph_lesson.optimize.linearize.error_model`.
+ERRORS = ("lesson", "logmap")
+#: The ways of fixing the global frame (:func:`posegraph_lesson.optimize.gauge.gauge_fix`).
+GAUGES = ("anchor", "prior", "none")
+#: How a step is applied to the poses: the lesson's ``x + dx``; "manifold" is ``x ⊞ dx`` where available.
+UPDATES = ("additive", "manifold")
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A pose graph with the options that define its least-squares objective.
+
+    Attributes
+    ----------
+    graph : PoseGraph
+    error : {"lesson", "logmap"}
+        The between-error model.
+    gauge : {"anchor", "prior", "none"}
+        How the global frame is fixed.
+    anchors : ndarray of int, shape (K,)
+        Pose rows anchored (``gauge="anchor"``) or given a prior (``gauge="prior"``); resolved from the
+        ``anchor`` option (default: the file's FIX poses, else pose 0).
+    prior_info : ndarray, shape (3, 3) or None
+        Information of each prior (``gauge="prior"``; None means the identity).
+    init : str
+        Name of the initial guess (``"file"``, ``"odometry"``, ...; ``"given"`` when poses were passed).
+    initial : ndarray, shape (N, 3)
+        The initial guess itself (priors are centred on it).
+    update : {"additive", "manifold"}
+        How a step is applied to the poses.
+    """
+
+    graph: PoseGraph
+    initial: Array
+    error: str = "lesson"
+    gauge: str = "anchor"
+    anchors: NDArray[np.int64] = field(default_factory=lambda: np.zeros(1, np.int64))
+    prior_info: Array | None = None
+    init: str = "file"
+    update: str = "additive"
+
+    def __post_init__(self) -> None:
+        for name, value, allowed in (("error", self.error, ERRORS), ("gauge", self.gauge, GAUGES),
+                                     ("update", self.update, UPDATES)):
+            if value not in allowed:
+                raise ValueError(f"unknown {name} {value!r}; use one of {', '.join(map(repr, allowed))}")
+        self.graph.checked_poses(self.initial)  # the one pose check: shape (N, 3), finite
+
+    @classmethod
+    def build(
+        cls,
+        graph: PoseGraph,
+        *,
+        poses: ArrayLike | None = None,
+        init: str = "file",
+        error: str = "lesson",
+        gauge: str = "anchor",
+        anchor: int | Sequence[int] | None = None,
+        prior_info: ArrayLike | None = None,
+        update: str = "additive",
+    ) -> Problem:
+        """The problem of ``graph`` with the solvers' keyword options.
+
+        ``poses`` (N, 3), when given, is the initial guess (``init`` is then recorded as ``"given"``);
+        otherwise ``init`` names one of :func:`posegraph_lesson.optimize.initial.initial_guess`'s guesses.
+        """
+        if poses is not None:
+            x, init = np.array(poses, dtype=float), "given"
+        elif init == "file":
+            x = graph.poses.copy()
+        else:
+            from .initial import initial_guess  # the guesses need the package's linear algebra: built on demand
+
+            x = initial_guess(graph, init)
+        info = None if prior_info is None else np.array(prior_info, dtype=float)
+        return cls(graph=graph, initial=x, error=error, gauge=gauge, anchors=default_anchors(graph, anchor),
+                   prior_info=info, init=init, update=update)
+
+    def with_options(self, **changes) -> Problem:
+        """A copy with some fields changed (e.g. ``problem.with_options(error="logmap")``)."""
+        return replace(self, **changes)
+
+    @property
+    def anchor(self) -> int | NDArray[np.int64]:
+        """The anchors as the solvers' ``anchor=`` keyword takes them."""
+        return int(self.anchors[0]) if self.anchors.size == 1 else self.anchors
+
+    def options(self) -> dict:
+        """The keyword options that rebuild this problem's objective: ``error, gauge, anchor, prior_info``."""
+        return {"error": self.error, "gauge": self.gauge, "anchor": self.anchor, "prior_info": self.prior_info}
+
+
+def default_anchors(graph: PoseGraph, anchor: int | Sequence[int] | ArrayLike | None = None) -> NDArray[np.int64]:
+    """The pose rows that fix the frame (K,): :meth:`PoseGraph.default_anchors` (``anchor``, else FIX, else 0)."""
+    return graph.default_anchors(anchor)
