@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import initial, se2
-from ..graph import PoseGraph
+from ..core import se2
+from ..core.graph import PoseGraph
+from ..optimize import initial
 from .judging import Array, Case, Exercise, Line, Output, Task, angle_close, close, count_failed, shape_line
 
 _TWO_PI = 2.0 * np.pi
@@ -344,16 +345,17 @@ def _judge_positions(cases: list[Case], outputs: list[Output]) -> list[Line]:
     return lines
 
 
-_GUESSES = ("posegraph_lesson.initial.initial_guess", "posegraph_lesson.initial.orientation_first",
-            "posegraph_lesson.initial.chordal")
+_GUESSES = ("posegraph_lesson.optimize.initial.initial_guess", "posegraph_lesson.optimize.initial.orientation_first",
+            "posegraph_lesson.optimize.initial.chordal")
 
 EXERCISE = Exercise("ex09_initial_guesses", (
     Task("odometry_chain", 1, 1, _cases_chain, _judge_chain,
-         references=(*_GUESSES, "posegraph_lesson.synthetic.odometry_chain",
-                     "posegraph_lesson.initial.compose_along_tree")),
+         references=(*_GUESSES, "posegraph_lesson.core.synthetic.odometry_chain",
+                     "posegraph_lesson.optimize.initial.compose_along_tree")),
     Task("estimate_headings", 2, 1, _cases_headings, _judge_headings,
-         references=(*_GUESSES, "posegraph_lesson.initial.estimate_headings",
-                     "posegraph_lesson.initial.chordal_headings", "posegraph_lesson.initial.unwrap_edge_angles")),
+         references=(*_GUESSES, "posegraph_lesson.optimize.initial.estimate_headings",
+                     "posegraph_lesson.optimize.initial.chordal_headings",
+                     "posegraph_lesson.optimize.initial.unwrap_edge_angles")),
     Task("estimate_positions", 2, 1, _cases_positions, _judge_positions,
-         references=(*_GUESSES, "posegraph_lesson.initial.estimate_positions")),
+         references=(*_GUESSES, "posegraph_lesson.optimize.initial.estimate_positions")),
 ))

@@ -262,6 +262,6 @@ EXERCISE = Exercise("ex10_stopping_rules", (
     Task("small_step", 1, 1, _cases_step, _judge_step),
     Task("small_decrease", 1, 1, _cases_decrease, _judge_decrease),
     Task("run_until_stopped", 2, 3, _cases_run, _judge_run,
-         references=(
-                     "posegraph_lesson.solvers.gauss_newton", "posegraph_lesson.solvers.levenberg_marquardt")),
+         references=("posegraph_lesson.optimize.solvers.gauss_newton",
+                     "posegraph_lesson.optimize.solvers.levenberg_marquardt")),
 ))

@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import covariance, se2
-from ..synthetic import lesson_arc, random_graph
+from ..analysis import covariance
+from ..core import se2
+from ..core.synthetic import lesson_arc, random_graph
 from .judging import Array, Case, Exercise, Line, Output, Task, close, count_failed, dense_normal_equations, random_spd
 from .judging import shape_line as _shape_line
 
@@ -233,12 +234,14 @@ def _judge_frame(cases: list[Case], outputs: list[Output]) -> list[Line]:
     return lines
 
 
-_COV = ("posegraph_lesson.covariance.marginal_covariances", "posegraph_lesson.covariance.posterior_information",
-        "posegraph_lesson.marginalization.joint_marginal_covariance")
+_COV = ("posegraph_lesson.analysis.covariance.marginal_covariances",
+        "posegraph_lesson.analysis.covariance.posterior_information",
+        "posegraph_lesson.analysis.marginalization.joint_marginal_covariance")
 
 EXERCISE = Exercise("ex11_pose_covariances", (
     Task("marginal_blocks", 1, 1, _cases_blocks, _judge_blocks, references=_COV),
     Task("anchored_covariances", 2, 1, _cases_anchored, _judge_anchored, references=_COV),
     Task("to_pose_frame", 1, 1, _cases_frame, _judge_frame,
-         references=("posegraph_lesson.covariance.to_pose_frame", "posegraph_lesson.covariance.to_global_frame")),
+         references=("posegraph_lesson.analysis.covariance.to_pose_frame",
+                     "posegraph_lesson.analysis.covariance.to_global_frame")),
 ))

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import se2
+from ..core import se2
 from .judging import Array, Case, Exercise, Line, Output, Task, angle_close, close, count_failed, random_pose
 from .judging import shape_line as _shape_line
 
@@ -202,8 +202,8 @@ def _judge_local(cases: list[Case], outputs: list[Output]) -> list[Line]:
 
 EXERCISE = Exercise("ex12_manifold_jacobians", (
     Task("exp_se2", 1, 1, _cases_exp, _judge_exp,
-         references=("posegraph_lesson.se2.exp", "posegraph_lesson.se2.boxplus")),
+         references=("posegraph_lesson.core.se2.exp", "posegraph_lesson.core.se2.boxplus")),
     Task("local_jacobians", 2, 2, _cases_local, _judge_local,
-         references=("posegraph_lesson.se2.between_jacobians_local", "posegraph_lesson.se2.retract_jacobian",
-                     "posegraph_lesson.linearize.error_model")),
+         references=("posegraph_lesson.core.se2.between_jacobians_local", "posegraph_lesson.core.se2.retract_jacobian",
+                     "posegraph_lesson.optimize.linearize.error_model")),
 ))
