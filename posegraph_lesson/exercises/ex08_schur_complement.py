@@ -4,7 +4,8 @@ Tasks: ``marginal_information`` (the Schur complement ``H_kk - H_km H_mm^-1 H_mk
 not kept from a symmetric positive definite information matrix, 3 state entries per pose, pose-major) and
 ``marginal_covariance`` (its inverse). Both are checked on random SPD matrices and on a pose graph's H:
 symmetry, positive definiteness, agreement with the kept block of ``H^-1``, the order of the kept poses and
-of the eliminated ones, and keeping every pose.
+of the eliminated ones, and keeping every pose. Neither function may call an inverse function
+(:data:`INVERSES`): the exercise is the way around inverting all of ``H``.
 """
 
 from __future__ import annotations
@@ -135,8 +136,12 @@ _REFS = ("posegraph_lesson.analysis.marginalization.schur_complement",
          "posegraph_lesson.analysis.marginalization.joint_marginal_covariance",
          "posegraph_lesson.analysis.marginalization.conditional_covariance")
 
+#: The inverse functions: the task asks for the Schur complement instead of the inverse of all of H, so an
+#: answer built on any of them earns nothing (the call tracer's tripwires; solve or factor instead).
+INVERSES = ("numpy.linalg.inv", "numpy.linalg.pinv", "scipy.linalg.inv", "scipy.linalg.pinv", "scipy.linalg.pinvh")
+
 EXERCISE = Exercise("ex08_schur_complement", (
-    Task("marginal_information", 2, 1, _cases, _judge_information, references=_REFS),
+    Task("marginal_information", 2, 1, _cases, _judge_information, references=(*_REFS, *INVERSES)),
     Task("marginal_covariance", 1, 1, _cases, _judge_covariance,
-         references=(*_REFS, "posegraph_lesson.analysis.covariance.marginal_covariances")),
+         references=(*_REFS, "posegraph_lesson.analysis.covariance.marginal_covariances", *INVERSES)),
 ))
