@@ -84,3 +84,23 @@ def test_an_answer_built_on_an_inverse_scores_zero(task, fn, name):
     result = run_check(EX, task, fn)
     assert result.points == 0
     assert f"it calls {name}, which this task rules out" in result.report()
+
+
+def test_the_grader_gives_zero_to_an_answer_inverting_all_of_h(tmp_path):
+    """The same tripwire in the grader's cell, in a real kernel: the full inverse earns nothing, the rest stays."""
+    import json
+    from pathlib import Path
+
+    from posegraph_lesson.grading import grader
+
+    nb = json.loads((Path(__file__).resolve().parents[1] / "solutions" / f"{EX}.ipynb").read_text(encoding="utf-8"))
+    for cell in nb["cells"]:
+        if cell["id"] == f"{EX}-marginal_covariance-solution":
+            cell["source"] = ("def marginal_covariance(H, keep):\n"
+                              "    k = (3 * np.asarray(keep)[:, None] + np.arange(3)).reshape(-1)\n"
+                              "    return np.linalg.inv(H)[np.ix_(k, k)]\n")
+    path = tmp_path / "full_inverse.ipynb"
+    path.write_text(json.dumps(nb), encoding="utf-8")
+    result = grader.grade_notebook(path, timeout=60.0, work=tmp_path)
+    assert result.points == {"ex08.marginal_information": 2, "ex08.marginal_covariance": 0}
+    assert "numpy.linalg.inv" in "\n".join(t.report() for t in result.tasks)
