@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import stats
 
+from . import se2
 from .gauge import connected_pieces
 from .graph import PoseGraph
 from .linearize import edge_costs
@@ -138,3 +139,48 @@ def global_test(cost: float, dof: int, confidence: float = 0.95) -> GlobalTest:
     verdict = "too small" if cost < lo else "too large" if cost > hi else "consistent"
     return GlobalTest(float(cost), int(dof), float(cost) / dof, lo, hi, p_low, p_high, verdict)
 
+
+
+def standardized_chi2(result, edges: ArrayLike, *, chunk: int = 300) -> Array:
+    """Leverage-corrected chi2 of edges of the solved graph: ``e^T (Sigma_k - J_k H^-1 J_k^T)^-1 e`` (K,).
+
+    At an optimum an edge's own pull has moved the poses towards it, so its plain chi2 is deflated, the
+    more the larger its leverage (how much of the information about its two poses it carries alone): a
+    wrong closure between two loosely tied places can end with a small chi2 and still bend the map.
+    Dividing by the covariance the residual really has at the optimum, ``Sigma_k - J_k H^-1 J_k^T``,
+    undoes that, so the statistic is again chi-square with 3 dof for a right edge.
+
+    Parameters
+    ----------
+    result : SolverResult
+        A least-squares solve (its problem's graph, error model and gauge).
+    edges : array_like of int, shape (K,)
+        Edges of that graph.
+    chunk : int
+        Edges per block of right-hand sides (memory: ``3 chunk`` vectors of the state's size).
+    """
+    from .covariance import posterior_information
+    from .linalg import make_solver
+    from .linearize import residuals as edge_residuals
+
+    graph, x = result.problem.graph, result.poses
+    k = np.asarray(edges, dtype=np.int64).reshape(-1)
+    H, var = posterior_information(result)
+    solver = make_solver("auto")
+    solver.factor(H)
+    e = edge_residuals(graph, x, error=result.problem.error)[k]
+    A, B = se2.between_jacobians(x[graph.i[k]], x[graph.j[k]], graph.z[k])
+    out = np.empty(len(k))
+    for c0 in range(0, len(k), chunk):
+        rows = np.arange(c0, min(c0 + chunk, len(k)))
+        J = np.zeros((3 * len(rows), H.shape[0]))
+        for blk, ends in ((A, graph.i[k]), (B, graph.j[k])):
+            for r, m in enumerate(rows):
+                if var[ends[m]] >= 0:
+                    J[3 * r:3 * r + 3, var[ends[m]]:var[ends[m]] + 3] = blk[m]
+        X = solver.solve(J.T) if J.size else np.zeros((H.shape[0], 0))
+        for r, m in enumerate(rows):
+            JHJ = J[3 * r:3 * r + 3] @ X[:, 3 * r:3 * r + 3]
+            S = np.linalg.inv(graph.info[k[m]]) - 0.5 * (JHJ + JHJ.T)
+            out[m] = float(e[m] @ np.linalg.lstsq(S, e[m], rcond=1e-12)[0])
+    return out

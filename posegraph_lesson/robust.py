@@ -81,6 +81,22 @@ def dcs_scale(s: ArrayLike, phi: float) -> Array:
     return np.minimum(1.0, 2.0 * phi / (phi + s))
 
 
+def _gnc_tls(s: Array, c: float, mu: float) -> tuple[Array, Array]:
+    """Yang et al.'s (2020) surrogate of the truncated quadratic ``min(s, c^2)`` at control parameter ``mu``.
+
+    Quadratic for ``s <= mu / (mu + 1) c^2``, flat (``c^2``) for ``s >= (mu + 1) / mu c^2``, and in
+    between ``2 c sqrt(mu (mu + 1) s) - mu (c^2 + s)``, whose weight is ``c sqrt(mu (mu + 1) / s) - mu``.
+    Small ``mu``: nearly convex over the residuals at hand; ``mu -> inf``: the truncated quadratic.
+    """
+    c2 = c * c
+    lo, hi = mu / (mu + 1.0) * c2, (mu + 1.0) / mu * c2
+    r = np.sqrt(np.maximum(s, lo))
+    k = c * np.sqrt(mu * (mu + 1.0))
+    rho = np.where(s <= lo, s, np.where(s >= hi, c2, 2.0 * k * r - mu * (c2 + s)))
+    w = np.where(s <= lo, 1.0, np.where(s >= hi, 0.0, k / r - mu))
+    return rho, w
+
+
 _KERNELS: dict[str, Callable[[Array, float], tuple[Array, Array]]] = {
     "huber": _huber,
     "cauchy": _cauchy,
@@ -89,6 +105,8 @@ _KERNELS: dict[str, Callable[[Array, float], tuple[Array, Array]]] = {
 }
 #: The kernel names the solvers' ``kernel=`` takes.
 KERNELS = tuple(_KERNELS)
+#: Kernels with a control parameter ``mu`` besides the scale (graduated non-convexity, :mod:`gnc`).
+_SCHEDULED: dict[str, Callable[[Array, float, float], tuple[Array, Array]]] = {"gnc_tls": _gnc_tls}
 
 
 @dataclass(frozen=True)
@@ -97,25 +115,34 @@ class Kernel:
 
     Attributes
     ----------
-    name : {"huber", "cauchy", "geman_mcclure", "dcs"}
+    name : {"huber", "cauchy", "geman_mcclure", "dcs", "gnc_tls"}
     scale : float
         ``c`` (Mahalanobis-distance units) or, for DCS, ``Phi`` (chi-square units); see the module docstring.
+    mu : float, optional
+        The control parameter of a graduated kernel (``"gnc_tls"``; required there, refused elsewhere).
     """
 
     name: str
     scale: float
+    mu: float | None = None
 
     def __post_init__(self) -> None:
-        if self.name not in _KERNELS:
+        if self.name not in _KERNELS and self.name not in _SCHEDULED:
             raise ValueError(f"unknown kernel {self.name!r}; use one of {', '.join(map(repr, KERNELS))}")
         if not (np.isfinite(self.scale) and self.scale > 0):
             raise ValueError(f"kernel_scale must be a positive number, got {self.scale!r}")
+        if (self.name in _SCHEDULED) != (self.mu is not None):
+            raise ValueError(f"kernel {self.name!r}: mu is required by a graduated kernel and only there")
+        if self.mu is not None and not (np.isfinite(self.mu) and self.mu > 0):
+            raise ValueError(f"mu must be a positive number, got {self.mu!r}")
 
     def rho_and_weight(self, s: ArrayLike) -> tuple[Array, Array]:
         """``rho(s)`` and ``rho'(s)`` for squared errors ``s >= 0`` of any shape."""
         s = np.asarray(s, dtype=float)
         if np.any(s < 0):
             raise ValueError("squared errors s = e^T Omega e must be >= 0")
+        if self.mu is not None:
+            return _SCHEDULED[self.name](s, float(self.scale), float(self.mu))
         return _KERNELS[self.name](s, float(self.scale))
 
     def rho(self, s: ArrayLike) -> Array:
@@ -130,7 +157,7 @@ class Kernel:
 def make_kernel(kernel: str | Kernel, scale: float | None = None) -> Kernel:
     """A :class:`Kernel` from a name and an optional scale (default :data:`DEFAULT_SCALES`)."""
     if isinstance(kernel, Kernel):
-        return kernel if scale is None else Kernel(kernel.name, float(scale))
+        return kernel if scale is None else Kernel(kernel.name, float(scale), kernel.mu)
     if kernel not in _KERNELS:
         raise ValueError(f"unknown kernel {kernel!r}; use one of {', '.join(map(repr, KERNELS))}")
     return Kernel(kernel, float(DEFAULT_SCALES[kernel] if scale is None else scale))

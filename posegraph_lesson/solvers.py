@@ -114,6 +114,11 @@ class SolverResult:
     weights : ndarray, shape (M,), or None
         With a robust ``kernel``: each edge's final IRLS weight ``rho'(s)`` (1 on quadratic edges);
         None for plain least squares.
+    rejected : ndarray of bool, shape (M,), or None
+        From the outlier-rejecting solvers (:func:`posegraph_lesson.rejection.robust_solve`,
+        :func:`posegraph_lesson.gnc.gnc`): the loop closures judged wrong; None elsewhere.
+    details : dict or None
+        What a multi-stage solver found on the way (``robust_solve``: its stages).
     """
 
     poses: Array
@@ -128,6 +133,8 @@ class SolverResult:
     solves: int = -1
     time: float = 0.0
     weights: Array | None = None
+    rejected: NDArray[np.bool_] | None = None
+    details: dict | None = None
 
     def __post_init__(self) -> None:
         if self.solves < 0:

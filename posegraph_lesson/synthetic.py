@@ -4,7 +4,7 @@ Every generator returns ``(graph, truth)``: a :class:`~posegraph_lesson.graph.Po
 ``poses`` are the initial guess (odometry chained from the first pose, as in the lesson) and the
 ground-truth poses, shape ``(N, 3)``. Measurements are made in one place, :func:`measure`:
 ``z = relative_pose(truth_i, truth_j) + N(0, diag(s_xy^2, s_xy^2, s_th^2))``, angle wrapped.
-:func:`add_outliers` appends wrong loop closures to any graph.
+:func:`add_outliers` (from :mod:`posegraph_lesson.outliers`) appends wrong loop closures to any graph.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import se2
 from .graph import PoseGraph
+from .outliers import OUTLIER_KINDS, add_outliers  # noqa: F401  (the generators' public names)
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -369,133 +370,3 @@ def random_graph(rng: np.random.Generator, n: int = 6, loops: int = 2, *, noise:
     est = truth + offset * rng.normal(0.0, [0.1, 0.1, 0.05], (n, 3))
     est[:, 2] = se2.wrap(est[:, 2])
     return PoseGraph(est, ei_a, ej_a, z, random_information(rng, len(ei))), truth
-
-
-#: The kinds of wrong loop closures :func:`add_outliers` makes.
-OUTLIER_KINDS = ("random", "local", "grouped")
-
-
-def _outlier_pairs(n: int, count: int, kind: str, rng: np.random.Generator, window: int,
-                   group_size: int) -> tuple[IntArray, IntArray, IntArray]:
-    """Edge ends (count,) of wrong closures and their group label (all different unless ``kind="grouped"``)."""
-    if kind == "grouped":
-        n_groups = -(-count // group_size)
-        sizes = np.full(n_groups, group_size)
-        sizes[-1] = count - group_size * (n_groups - 1)
-        # Two places at least two poses apart; draws that are too close are dropped (oversampled).
-        i0 = rng.integers(0, n - group_size + 1, size=8 * n_groups + 16)
-        j0 = rng.integers(0, n - group_size + 1, size=i0.size)
-        far = np.flatnonzero(np.abs(i0 - j0) > 1)[:n_groups]
-        if far.size < n_groups:
-            raise ValueError(f"could not draw {n_groups} groups of {group_size} outliers among {n} poses")
-        i0, j0 = i0[far], j0[far]
-        off = np.concatenate([np.arange(s) for s in sizes])
-        label = np.repeat(np.arange(n_groups), sizes)
-        return i0[label] + off, j0[label] + off, label
-    i = rng.integers(0, n, size=4 * count + 16)
-    if kind == "random":
-        j = rng.integers(0, n, size=i.size)
-    else:  # "local": the second pose a few steps away along the trajectory
-        j = i + rng.choice([-1, 1], size=i.size) * rng.integers(2, window + 1, size=i.size)
-    keep = (j >= 0) & (j < n) & (np.abs(i - j) > 1)
-    i, j = i[keep], j[keep]
-    _, first = np.unique(np.minimum(i, j) * n + np.maximum(i, j), return_index=True)
-    first = np.sort(first)[:count]
-    if first.size < count:
-        raise ValueError(f"could not draw {count} distinct {kind} outlier pairs among {n} poses")
-    return i[first], j[first], np.arange(count)
-
-
-def add_outliers(
-    graph: PoseGraph,
-    count: int | None = None,
-    *,
-    fraction: float | None = None,
-    kind: str = "random",
-    seed: RngLike = None,
-    group_size: int = 10,
-    window: int = 50,
-    info: ArrayLike | None = None,
-) -> tuple[PoseGraph, NDArray[np.bool_]]:
-    """The graph with wrong loop closures appended, and the mask of which edges are wrong.
-
-    Kinds (after Suenderhauf and Protzel's protocol for the Vertigo datasets):
-
-    * ``"random"``: pose pairs drawn uniformly among non-adjacent pairs (``|i - j| > 1``), each a
-      false place recognition between two arbitrary places;
-    * ``"local"``: the second pose within ``window`` steps of the first along the trajectory
-      (plausible, nearby, so harder to spot);
-    * ``"grouped"``: groups of ``group_size`` consecutive wrong closures ``(i + k, j + k)`` between
-      two places, all claiming the same relative pose: mutually consistent, the hard case.
-
-    The claimed relative pose of a wrong closure is drawn as a nearby place: translation uniform in
-    ``[-r, r]^2`` with ``r`` the median odometry step length (1 if none), heading uniform in
-    ``[-pi, pi)``. Its information is ``info`` (default: the median, entry by entry, of the graph's loop
-    closures' information, or of all edges when there are none), so wrong closures look as certain as
-    the right ones. The poses (the graph's initial guess) are unchanged: an odometry guess does not
-    see the outliers.
-
-    Parameters
-    ----------
-    graph : PoseGraph
-    count : int, optional
-        Number of wrong closures (exactly one of ``count`` and ``fraction``).
-    fraction : float, optional
-        Number as a fraction of the graph's edge count (rounded, at least 1 when > 0).
-    kind : {"random", "local", "grouped"}
-    seed : int, numpy Generator or None
-    group_size : int
-        Closures per group (``"grouped"``); the last group takes the remainder.
-    window : int
-        Largest index distance of a ``"local"`` closure (>= 2).
-    info : array_like, shape (3, 3), optional
-
-    Returns
-    -------
-    graph : PoseGraph
-        The input's edges first (unchanged, in order), then the ``count`` wrong closures.
-    outliers : ndarray of bool, shape (M + count,)
-        True on the wrong closures.
-    """
-    if (count is None) == (fraction is None):
-        raise ValueError("give exactly one of count and fraction")
-    if kind not in OUTLIER_KINDS:
-        raise ValueError(f"unknown outlier kind {kind!r}; use one of {', '.join(map(repr, OUTLIER_KINDS))}")
-    if fraction is not None:
-        if not 0.0 <= fraction:
-            raise ValueError(f"fraction must be >= 0, got {fraction}")
-        count = max(1, int(round(fraction * graph.n_edges))) if fraction > 0 else 0
-    count = int(count)
-    n = graph.n_poses
-    if count < 0:
-        raise ValueError(f"count must be >= 0, got {count}")
-    if kind == "local" and window < 2:
-        raise ValueError(f"window must be >= 2, got {window}")
-    if kind == "grouped" and not 1 <= group_size <= n // 4:
-        raise ValueError(f"group_size must be in [1, {n // 4}] for {n} poses, got {group_size}")
-    if n < 4:
-        raise ValueError(f"add_outliers needs a graph of at least 4 poses, got {n}")
-    rng = np.random.default_rng(seed)
-    mask = np.concatenate([np.zeros(graph.n_edges, bool), np.ones(count, bool)])
-    if count == 0:
-        return graph.copy(), mask
-    oi, oj, label = _outlier_pairs(n, count, kind, rng, window, group_size)
-    odo = np.abs(graph.j - graph.i) == 1
-    steps = np.linalg.norm(graph.z[odo, :2], axis=1)
-    r = float(np.median(steps)) if steps.size else 1.0
-    n_claims = int(label.max()) + 1
-    claims = np.column_stack([rng.uniform(-r, r, (n_claims, 2)), rng.uniform(-np.pi, np.pi, n_claims)])
-    oz = claims[label]
-    if info is None:
-        pool = graph.info[~odo] if (~odo).any() else graph.info
-        om = np.median(pool, axis=0)
-    else:
-        om = np.asarray(info, dtype=float)
-        if om.shape != (3, 3):
-            raise ValueError(f"info must have shape (3, 3), got {om.shape}")
-    out = PoseGraph(
-        graph.poses.copy(), np.concatenate([graph.i, oi]), np.concatenate([graph.j, oj]),
-        np.concatenate([graph.z, oz]), np.concatenate([graph.info, np.broadcast_to(om, (count, 3, 3))]),
-        graph.vertex_ids.copy(), graph.fixed.copy(), f"{graph.name} + {count} {kind} outliers",
-    )
-    return out, mask

@@ -1,11 +1,15 @@
-"""Tests of posegraph_lesson.synthetic.add_outliers: wrong loop closures and their mask."""
+"""Tests of posegraph_lesson.synthetic.add_outliers: wrong loop closures and their mask.
+
+Oracles: the odometry composed pose by pose (an independent loop over se2.compose) for the consistent
+groups, and the chi-square law of the noise they carry.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from posegraph_lesson import synthetic
+from posegraph_lesson import se2, synthetic
 
 
 @pytest.fixture(scope="module")
@@ -43,14 +47,70 @@ def test_local_outliers_stay_within_the_window(world):
     assert np.all((d >= 2) & (d <= 8))
 
 
-def test_grouped_outliers_are_consecutive_and_mutually_consistent(world):
-    g, out = synthetic.add_outliers(world, 25, kind="grouped", seed=4, group_size=10)
+def test_repeated_outliers_repeat_one_claim_on_shifted_pairs(world):
+    g, out = synthetic.add_outliers(world, 25, kind="repeated", seed=4, group_size=10)
     i, j, z = g.i[out], g.j[out], g.z[out]
     for start, size in ((0, 10), (10, 10), (20, 5)):
         s = slice(start, start + size)
         np.testing.assert_array_equal(np.diff(i[s]), 1)
         np.testing.assert_array_equal(np.diff(j[s]), 1)
         np.testing.assert_array_equal(z[s], np.broadcast_to(z[start], (size, 3)))  # one claim per group
+
+
+def _odometry_pose(world, a, b):
+    """Pose b in the frame of pose a, composed step by step from the odometry edges (a loop)."""
+    x = np.zeros(3)
+    step = 1 if b >= a else -1
+    for k in range(a, b, step):
+        e = np.flatnonzero((world.i == min(k, k + step)) & (world.j == max(k, k + step)))[0]
+        x = se2.compose(x, world.z[e] if step > 0 else se2.inverse(world.z[e]))
+    return x
+
+
+def _cycle_chi2(world, g, m, n):
+    """Squared Mahalanobis error of the cycle closure m, odometry j_m -> j_n, closure n back, odometry to i_m."""
+    pred = se2.compose(se2.compose(_odometry_pose(world, g.i[m], g.i[n]), g.z[n]),
+                       _odometry_pose(world, g.j[n], g.j[m]))
+    e = se2.log(se2.relative_pose(g.z[m], pred))
+    return float(e @ np.linalg.solve(2.0 * np.linalg.inv(g.info[m]), e))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_consistent_groups_agree_with_each_other_and_the_odometry(world, seed):
+    g, out = synthetic.add_outliers(world, 24, kind="consistent", seed=seed, group_size=12)
+    rows = np.flatnonzero(out)
+    for grp in (rows[:12], rows[12:]):
+        di, dj = np.diff(g.i[grp]), np.diff(g.j[grp])
+        assert np.all(di == 1) and (np.all(dj == 1) or np.all(dj == -1))  # one run each, either way
+        chi2 = [_cycle_chi2(world, g, m, n) for m, n in zip(grp[:-1], grp[1:])]
+        # Consecutive members differ by two closures' noise (covariance 2 Sigma): chi2 of mean 3. The
+        # pairs share members, so the bound is loose; the repeated kind below misses it by far.
+        assert np.mean(chi2) < 9.0
+    # The same cycle test fails the repeated kind: one claim shifted along the map contradicts the odometry.
+    r, rout = synthetic.add_outliers(world, 12, kind="repeated", seed=seed, group_size=12)
+    rrows = np.flatnonzero(rout)
+    chi2 = [_cycle_chi2(world, r, m, n) for m, n in zip(rrows[:-1], rrows[1:])]
+    assert np.median(chi2) > 30.0
+
+
+def test_consistent_group_noise_has_the_closure_covariance(world):
+    g, out = synthetic.add_outliers(world, 60, kind="consistent", seed=9, group_size=60)
+    rows = np.flatnonzero(out)
+    # Against the noise-free claim carried along the chains (from the first member, noise included once).
+    e = np.array([se2.log(se2.relative_pose(
+        se2.compose(se2.compose(_odometry_pose(world, g.i[rows[0]], g.i[n]), g.z[n]),
+                    _odometry_pose(world, g.j[n], g.j[rows[0]])), g.z[rows[0]])) for n in rows[1:]])
+    cov = np.cov(e.T)
+    sigma = np.linalg.inv(g.info[rows[0]])
+    # Each difference carries two draws: covariance 2 Sigma (loose bound for 59 samples).
+    np.testing.assert_allclose(np.diag(cov), 2.0 * np.diag(sigma), rtol=0.6)
+
+
+def test_consistent_needs_the_odometry_chain():
+    arc, _ = synthetic.lesson_arc(n=40)
+    broken = arc.without_edges(np.arange(5, 35))  # odometry 5 -> 35 missing
+    with pytest.raises(ValueError, match="odometry edge between poses"):
+        synthetic.add_outliers(broken, 5, kind="consistent", seed=0, group_size=5)
 
 
 def test_seed_fraction_and_zero(world):
@@ -80,7 +140,7 @@ def test_bad_arguments(world):
     with pytest.raises(ValueError, match="count"):
         synthetic.add_outliers(world, -1)
     with pytest.raises(ValueError, match="group_size"):
-        synthetic.add_outliers(world, 3, kind="grouped", group_size=1000)
+        synthetic.add_outliers(world, 3, kind="consistent", group_size=1000)
     with pytest.raises(ValueError, match="window"):
         synthetic.add_outliers(world, 3, kind="local", window=1)
     with pytest.raises(ValueError, match="shape"):

@@ -1,0 +1,177 @@
+"""``robust_solve``: one call that rejects wrong loop closures and solves, with no scale to tune per map.
+
+Three stages, each with a reason:
+
+1. **Consistency** (:mod:`posegraph_lesson.consistency`, PCM): every loop closure is tested against
+   the odometry alone and every pair of closures through the odometry cycle they close; the largest
+   set without a conflicting pair is kept. The test reads the odometry and the closures only, so it
+   works the same on a map whose closures start at chi2 ~ 1e5 (ring) and on one whose information is
+   ill-conditioned (intel). Its gate is a chi-square quantile times the noise scale the closures
+   themselves show (:func:`~posegraph_lesson.consistency.noise_scale`): most public maps' information
+   is conservative by a factor of 10 to 50.
+2. **Initial estimate**: least squares (LM) from the odometry on the odometry and the kept closures;
+   a kept closure that the joint optimum contradicts (chi2 above the same gate) is dropped and the
+   solve repeated. From there every right closure has a small error and every wrong one a large one.
+3. **Final solve**: LM with DCS on *all* edges, started from that estimate, with ``Phi`` the chi-square
+   quantile times ``F*/dof`` of stage 2 (the noise level of the kept graph). A right closure that the
+   consistency test dropped comes back with weight 1; a wrong one stays near 0. The result's weights
+   are the final DCS weights, and ``rejected`` marks the closures whose weight ended below 0.1.
+
+Where it fails, and why (chapter 13 shows both): a consistent group of wrong closures larger than the
+set of right closures it contradicts wins the consistency vote; a wrong closure between two places that
+no right closure ties together (a sparsely closed map) contradicts nothing, and is kept.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import stats
+
+from .consistency import ClosureSet, evidence, heaviest_consistent_set, noise_scale
+from .diagnostics import degrees_of_freedom, standardized_chi2
+from .graph import PoseGraph
+from .linearize import edge_costs
+from .robust import loop_closure_mask
+from .solvers import SolverResult, levenberg_marquardt
+
+#: A closure whose final weight is below this counts as rejected.
+REJECTED_WEIGHT = 0.1
+
+
+def consistent_closures(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5) -> dict[str, Any]:
+    """Stage 1: which loop closures form the largest mutually consistent set.
+
+    Parameters
+    ----------
+    graph : PoseGraph
+        With its odometry chain (edges ``k -> k+1``) complete.
+    confidence : float
+        The chi-square (3 dof) quantile of the gate, before scaling by the noise scale.
+
+    Returns
+    -------
+    dict
+        ``closures`` (edge indices, (C,)), ``kept`` (mask over all edges, (M,): odometry and the kept
+        closures), ``unary`` (each closure's test against the odometry, (C,)), ``scale`` (the noise
+        scale), ``gate`` (the threshold), ``conflicts`` (the conflicting pairs, two arrays of indices
+        into ``closures``).
+    """
+    closures = np.flatnonzero(loop_closure_mask(graph))
+    cs = ClosureSet.from_graph(graph, closures)
+    unary = cs.unary_chi2()
+    scale = noise_scale(unary)
+    gate = scale * float(stats.chi2.ppf(confidence, 3))
+    p, q = cs.conflicts(gate)
+    # A closure that contradicts the odometry alone is out before the vote.
+    ok = unary <= gate
+    both = ok[p] & ok[q]
+    sub = np.flatnonzero(ok)
+    where = np.full(len(closures), -1)
+    where[sub] = np.arange(len(sub))
+    weight = evidence(unary[sub], scale, gate)
+    keep_sub = heaviest_consistent_set(len(sub), where[p[both]], where[q[both]], weight)
+    kept = ~loop_closure_mask(graph)
+    kept[closures[sub[keep_sub]]] = True
+    return {"closures": closures, "kept": kept, "unary": unary, "scale": scale, "gate": gate,
+            "conflicts": (p, q)}
+
+
+def robust_solve(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5,
+                 max_iterations: int = 100, linear_solver: str = "auto") -> SolverResult:
+    """Reject wrong loop closures and solve: consistency test, least squares on the kept set, then DCS on all.
+
+    No kernel scale is asked for: both thresholds are chi-square quantiles scaled by the noise level the
+    data show (see the module docstring). The odometry (edges ``k -> k+1``) is trusted.
+
+    Parameters
+    ----------
+    graph : PoseGraph
+        The odometry chain must be complete; the solve starts from it (``init="odometry"``).
+    confidence : float
+        The chi-square (3 dof) quantile of every threshold: the consistency gate (times the closures'
+        noise scale), the check of the kept closures and the final DCS ``Phi`` (times ``F*/dof`` of the
+        kept graph). A right edge is judged wrong by chance with about ``1 - confidence``.
+    max_iterations : int
+        Cap of each of the two LM runs.
+    linear_solver : str
+
+    Returns
+    -------
+    SolverResult
+        Of the final DCS run (its ``initial_cost`` is the robust cost at the stage-2 estimate), with
+        ``weights`` (M,) the final DCS weights (1 on the odometry) and ``rejected`` (M,) True on the
+        loop closures whose weight ended below :data:`REJECTED_WEIGHT`. ``details`` holds what the
+        stages found: ``consistency`` (the stage-1 dict), ``initial`` (the stage-2 result), ``phi``.
+    """
+    stage1 = consistent_closures(graph, confidence=confidence)
+    kept, first, noise = _initial_estimate(graph, stage1["kept"], confidence, max_iterations, linear_solver)
+    stage1["kept_after_check"] = kept
+    phi = noise * float(stats.chi2.ppf(confidence, 3))
+    final = levenberg_marquardt(graph, poses=first.poses, kernel="dcs", kernel_scale=phi,
+                                max_iterations=max_iterations, linear_solver=linear_solver)
+    final.rejected = _rejected(graph, final.weights)
+    final.details = {"consistency": stage1, "initial": first, "phi": phi}
+    return final
+
+
+def _initial_estimate(graph: PoseGraph, kept: NDArray[np.bool_], confidence: float, max_iterations: int,
+                      linear_solver: str, rounds: int = 10) -> tuple[NDArray[np.bool_], SolverResult, float]:
+    """Stage 2: least squares on the kept edges, dropping the closures that the optimum contradicts.
+
+    A wrong closure between two places that the odometry leaves loose passes every pairwise test, yet
+    at the joint optimum it pulls against the rest; its own pull hides it from the plain chi2 there, not
+    from the leverage-corrected one. The noise level of the optimum is ``F*/dof`` of the kept graph;
+    while some kept closure's corrected chi2 exceeds that times the ``confidence`` quantile, the ones
+    above half the largest are dropped and the solve is repeated (iterative removal of the worst edges,
+    at most ``rounds`` times). A right closure dropped here is not lost: stage 3 weighs every edge again.
+
+    Returns
+    -------
+    kept : ndarray of bool (M,)
+    result : SolverResult
+        The last least-squares solve.
+    noise : float
+        ``F*/dof`` of the last kept graph.
+    """
+    kept = kept.copy()
+    closure = loop_closure_mask(graph)
+    quantile = float(stats.chi2.ppf(confidence, 3))
+    for _ in range(rounds):
+        sub = np.flatnonzero(kept)
+        kept_graph = graph.without_edges(np.flatnonzero(~kept))
+        res = levenberg_marquardt(kept_graph, init="odometry", max_iterations=max_iterations,
+                                  linear_solver=linear_solver)
+        dof = degrees_of_freedom(kept_graph)
+        noise = max(res.cost / dof, 1e-12) if dof > 0 else 1.0
+        chi2 = _suspect_chi2(res, graph, sub, closure[sub], noise)
+        bad = chi2 > noise * quantile
+        if not bad.any():
+            break
+        kept[sub[bad & (chi2 >= 0.5 * chi2[bad].max())]] = False
+    return kept, res, noise
+
+
+def _suspect_chi2(res: SolverResult, graph: PoseGraph, sub: NDArray[np.int64], closure: NDArray[np.bool_],
+                  noise: float, most: int = 300) -> NDArray[np.float64]:
+    """Leverage-corrected chi2 (:func:`~posegraph_lesson.diagnostics.standardized_chi2`) of the kept closures
+    most likely to be wrong, 0 elsewhere, shape (len(sub),).
+
+    The suspects: closures whose plain chi2 at the optimum is above the median a right edge would have
+    there (at most ``most``, the largest): only those need the correction's solves.
+    """
+    plain = edge_costs(graph, res.poses)[sub]
+    cand = np.flatnonzero(closure & (plain > noise * float(stats.chi2.ppf(0.5, 3))))
+    cand = cand[np.argsort(plain[cand])[::-1][:most]]
+    out = np.zeros(len(sub))
+    if cand.size:
+        # Edge indices of the kept graph: the kept edges keep their order.
+        out[cand] = standardized_chi2(res, cand)
+    return out
+
+
+def _rejected(graph: PoseGraph, weights: NDArray[np.float64] | None) -> NDArray[np.bool_]:
+    w = np.ones(graph.n_edges) if weights is None else weights
+    return loop_closure_mask(graph) & (w < REJECTED_WEIGHT)
