@@ -9,6 +9,7 @@ The stable public API (used by the notebooks, the exercises and outside scripts)
     levenberg_marquardt(graph, **options) -> SolverResult   # .poses .cost .iterations .stop_reason .history
     dogleg(graph, **options) -> SolverResult                 # Powell's dogleg, the same options
     solve(graph) -> SolverResult               # the best optimum from several initial guesses
+    robust_solve(graph) -> SolverResult        # wrong loop closures rejected (.weights, .rejected), no scale to tune
     marginal_covariances(result) -> (N, 3, 3)                # with the result's own error model and gauge
 
 Submodules hold the rest, one role each (the README's package section lists them): se2, graph, io,
@@ -23,6 +24,7 @@ from .graph import PoseGraph
 from .initial import initial_guess
 from .io import GraphFileError, read_graph, write_g2o
 from .linearize import cost
+from .rejection import robust_solve
 from .solvers import IterationRecord, SolverResult, gauss_newton, levenberg_marquardt
 from .trust_region import dogleg
 
@@ -49,6 +51,7 @@ __all__ = [
     "metrics",
     "peers",
     "read_graph",
+    "robust_solve",
     "se2",
     "solve",
     "solvers",

@@ -30,6 +30,7 @@ from scipy import stats
 from . import se2
 from .graph import PoseGraph
 from .outliers import odometry_steps
+from .synthetic import odometry_chain
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -81,9 +82,7 @@ class ClosureSet:
             k = int(np.flatnonzero(np.isnan(steps[:, 0]))[0])
             raise ValueError(f"{graph.name or 'graph'}: no odometry edge between poses {k} and {k + 1}; "
                              "the consistency test walks the odometry chain")
-        x = np.zeros((graph.n_poses, 3))
-        for k in range(1, graph.n_poses):  # the odometry chain (sequential by nature)
-            x[k] = se2.compose(x[k - 1], steps[k - 1])
+        x = odometry_chain(steps)
         odo_cov = np.zeros((graph.n_poses - 1, 3, 3))
         fwd = graph.j == graph.i + 1
         bwd = graph.i == graph.j + 1
@@ -108,36 +107,73 @@ class ClosureSet:
         cov = self.closure_cov + self.prefix[self.b] - self.prefix[self.a]
         return np.einsum("ki,ki->k", r, np.linalg.solve(cov, r[..., None])[..., 0])
 
-    def pair_chi2(self, p: IntArray, q: IntArray) -> Array:
-        """The cycle test of closure pairs ``(p[k], q[k])`` (indices into this set), shape (K,)."""
-        r = se2.log(se2.compose(se2.inverse(self.correction[q]), self.correction[p]))
+    def pair_covariance(self, p: IntArray, q: IntArray) -> Array:
+        """Covariance (K, 3, 3) of the cycle residual ``Log(G_q^-1 G_p)`` of pairs ``(p[k], q[k])``, to first order.
+
+        The two closures' own ``B``, plus every odometry step on exactly one of the two paths
+        ``b_p <-> b_q`` and ``a_p <-> a_q`` (a step on both is walked once each way and cancels).
+        """
         lo1, hi1 = np.minimum(self.b[p], self.b[q]), np.maximum(self.b[p], self.b[q])
         lo2, hi2 = np.minimum(self.a[p], self.a[q]), np.maximum(self.a[p], self.a[q])
         lo3, hi3 = np.maximum(lo1, lo2), np.minimum(hi1, hi2)
         pre = self.prefix
         both = np.where((hi3 > lo3)[:, None, None], pre[np.maximum(hi3, lo3)] - pre[lo3], 0.0)
-        cov = (self.closure_cov[p] + self.closure_cov[q] + pre[hi1] - pre[lo1] + pre[hi2] - pre[lo2] - 2.0 * both)
+        return self.closure_cov[p] + self.closure_cov[q] + pre[hi1] - pre[lo1] + pre[hi2] - pre[lo2] - 2.0 * both
+
+    def pair_chi2(self, p: IntArray, q: IntArray) -> Array:
+        """The cycle test of closure pairs ``(p[k], q[k])`` (indices into this set), shape (K,)."""
+        r = se2.log(se2.compose(se2.inverse(self.correction[q]), self.correction[p]))
+        cov = self.pair_covariance(p, q)
         return np.einsum("ki,ki->k", r, np.linalg.solve(cov, r[..., None])[..., 0])
 
-    def conflicts(self, threshold: float, chunk: int = 400_000) -> tuple[IntArray, IntArray]:
-        """All pairs ``p < q`` whose cycle test exceeds ``threshold``: two index arrays (K,).
+    def conflicts(self, threshold: float, max_pairs: int = 2_500_000,
+                  chunk: int = 400_000) -> tuple[IntArray, IntArray]:
+        """Pairs ``p < q`` whose cycle test exceeds ``threshold``: two index arrays (K,).
 
-        Every pair is tested, in blocks of about ``chunk`` pairs (memory stays bounded).
+        Every pair is tested when there are at most ``max_pairs``; beyond that (a map with ten thousand
+        closures has fifty million pairs) every closure is tested against its 32 neighbours in the order
+        of each end (the pairs whose cycles are short, the most telling) and a seeded random sample of
+        the other pairs fills the budget: a wrong closure that contradicts a share of the right ones
+        still meets hundreds of them.
         """
         c = len(self.edges)
-        out_p, out_q = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
-        r0 = 0
-        while r0 < c - 1:
-            r1 = r0 + 1
-            while r1 < c - 1 and (r1 - r0 + 1) * (c - r0) <= chunk:
-                r1 += 1
-            pp = np.concatenate([np.full(c - r - 1, r) for r in range(r0, r1)])
-            qq = np.concatenate([np.arange(r + 1, c) for r in range(r0, r1)])
+        if c * (c - 1) // 2 <= max_pairs:
+            p, q = np.triu_indices(c, 1)
+        else:
+            p1, q1 = self.neighbour_pairs()
+            rng = np.random.default_rng(0)
+            m = max(max_pairs - len(p1), 0)
+            u, v = rng.integers(0, c, m), rng.integers(0, c, m)
+            ok = u != v
+            p, q = _unique_pairs(np.r_[p1, np.minimum(u, v)[ok]], np.r_[q1, np.maximum(u, v)[ok]], c)
+        keep_p, keep_q = [], []
+        for s0 in range(0, len(p), chunk):
+            pp, qq = p[s0:s0 + chunk], q[s0:s0 + chunk]
             bad = self.pair_chi2(pp, qq) > threshold
-            out_p.append(pp[bad])
-            out_q.append(qq[bad])
-            r0 = r1
-        return np.concatenate(out_p), np.concatenate(out_q)
+            keep_p.append(pp[bad])
+            keep_q.append(qq[bad])
+        if not keep_p:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return np.concatenate(keep_p), np.concatenate(keep_q)
+
+    def neighbour_pairs(self, k: int = 32) -> tuple[IntArray, IntArray]:
+        """Each closure with the next ``k`` in the order of ``a`` and of ``b`` (p < q, unique)."""
+        c = len(self.edges)
+        ps, qs = [], []
+        for key in (self.a, self.b):
+            order = np.argsort(key, kind="stable")
+            for d in range(1, min(k, c - 1) + 1):
+                ps.append(order[:-d])
+                qs.append(order[d:])
+        if not ps:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        p, q = np.concatenate(ps), np.concatenate(qs)
+        return _unique_pairs(np.minimum(p, q), np.maximum(p, q), c)
+
+
+def _unique_pairs(p: IntArray, q: IntArray, c: int) -> tuple[IntArray, IntArray]:
+    key = np.unique(p.astype(np.int64) * c + q)
+    return key // c, key % c
 
 
 def chi2_gate(confidence: float) -> float:

@@ -139,11 +139,13 @@ def _initial_estimate(graph: PoseGraph, kept: NDArray[np.bool_], confidence: flo
     kept = kept.copy()
     closure = loop_closure_mask(graph)
     quantile = float(stats.chi2.ppf(confidence, 3))
+    res = None
     for _ in range(rounds):
         sub = np.flatnonzero(kept)
         kept_graph = graph.without_edges(np.flatnonzero(~kept))
-        res = levenberg_marquardt(kept_graph, init="odometry", max_iterations=max_iterations,
-                                  linear_solver=linear_solver)
+        # The first solve starts from the odometry, the later ones from the last optimum (a few edges fewer).
+        start = {"init": "odometry"} if res is None else {"poses": res.poses}
+        res = levenberg_marquardt(kept_graph, max_iterations=max_iterations, linear_solver=linear_solver, **start)
         dof = degrees_of_freedom(kept_graph)
         noise = max(res.cost / dof, 1e-12) if dof > 0 else 1.0
         chi2 = _suspect_chi2(res, graph, sub, closure[sub], noise)
