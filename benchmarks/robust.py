@@ -1,7 +1,7 @@
 """Benchmark: robust kernels against wrong loop closures, beside GTSAM's ``noiseModel.Robust``.
 
 For each map (M3500, ring, a seeded manhattan world like Vertigo's cityRing, intel, city10000) and
-each outlier setting (1, 10, 100, 1000 random wrong closures; 10 and 100 grouped ones in groups of
+each outlier setting (1, 10, 100, 1000 random wrong closures; 10 and 100 repeated ones in groups of
 10; :func:`posegraph_lesson.synthetic.add_outliers`) and seed, every solver starts from the
 **odometry** guess (which the outliers do not move) and reports:
 
@@ -18,6 +18,9 @@ conventions; its weights are recomputed from its final poses with the log-map er
 LM capped at ``--ls-iterations``. A second table compares the time of one iteration's work with each kernel
 to least squares, side by side, medians of ``--repeats`` rounds taking turns (see :func:`per_iteration`).
 The tables go to stdout and to a marked section of ``RESULTS.md``.
+
+``--pipeline`` runs the other comparison instead (:mod:`robust_pipeline`): ``robust_solve``, GNC-TLS and
+GNC-GM beside GTSAM's ``GncOptimizer`` and DCS, on random wrong closures and on consistent groups.
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ from posegraph_lesson.solvers import levenberg_marquardt  # noqa: E402
 
 KERNELS = ["huber", "cauchy", "geman_mcclure", "dcs"]  # --kernels narrows it
 GTSAM_KERNELS = {"huber": "Huber", "cauchy": "Cauchy", "dcs": "DCS"}
-SETTINGS = (("random", 1), ("random", 10), ("random", 100), ("random", 1000), ("grouped", 10), ("grouped", 100))
+SETTINGS = (("random", 1), ("random", 10), ("random", 100), ("random", 1000), ("repeated", 10), ("repeated", 100))
 BEGIN, END = "<!-- robust benchmark: begin -->", "<!-- robust benchmark: end -->"
 REJECTED = 0.1  # a weight below this counts as "turned off"
 
@@ -126,7 +129,7 @@ def bench_map(name: str, args, rows: list[dict]) -> dict:
           + (f", {line['ref_truth']:.4f} m RMS from the truth" if truth is not None else ""), flush=True)
     big = graph.n_poses >= 5000
     for kind, count in SETTINGS:
-        if (kind == "grouped" and count > graph.n_poses // 4) or (big and count > args.big_max_outliers):
+        if (kind == "repeated" and count > graph.n_poses // 4) or (big and count > args.big_max_outliers):
             continue
         # 1000 random closures fill the factor of H (each joins two far places): fewer seeds there.
         for seed in (args.big_seeds if big or count >= 1000 else args.seeds):
@@ -270,7 +273,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scale", action="append", default=[], metavar="KERNEL=VALUE",
                     help="run a kernel at another scale than its default (repeatable)")
     ap.add_argument("--out", default=str(HERE / "RESULTS.md"), help="Markdown file whose robust section to write")
+    ap.add_argument("--pipeline", action="store_true",
+                    help="robust_solve and GNC beside GTSAM's GncOptimizer (benchmarks/robust_pipeline.py)")
     args = ap.parse_args(argv)
+    if args.pipeline:
+        from robust_pipeline import run_pipeline
+
+        return run_pipeline(args)
     KERNELS[:] = [k for k in args.kernels.split(",") if k]
     for item in args.scale:
         name, value = item.split("=")

@@ -157,15 +157,15 @@ def _initial_estimate(graph: PoseGraph, kept: NDArray[np.bool_], confidence: flo
 
 
 def _suspect_chi2(res: SolverResult, graph: PoseGraph, sub: NDArray[np.int64], closure: NDArray[np.bool_],
-                  noise: float, most: int = 300) -> NDArray[np.float64]:
+                  noise: float, most: int = 100) -> NDArray[np.float64]:
     """Leverage-corrected chi2 (:func:`~posegraph_lesson.diagnostics.standardized_chi2`) of the kept closures
     most likely to be wrong, 0 elsewhere, shape (len(sub),).
 
-    The suspects: closures whose plain chi2 at the optimum is above the median a right edge would have
-    there (at most ``most``, the largest): only those need the correction's solves.
+    The suspects: closures whose plain chi2 at the optimum is in the top tenth a right edge would reach
+    even without the deflation (at most ``most``, the largest): only those need the correction's solves.
     """
     plain = edge_costs(graph, res.poses)[sub]
-    cand = np.flatnonzero(closure & (plain > noise * float(stats.chi2.ppf(0.5, 3))))
+    cand = np.flatnonzero(closure & (plain > noise * float(stats.chi2.ppf(0.9, 3))))
     cand = cand[np.argsort(plain[cand])[::-1][:most]]
     out = np.zeros(len(sub))
     if cand.size:
