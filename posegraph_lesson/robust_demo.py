@@ -45,7 +45,7 @@ def outliers_demo(n_outliers: int = 10, kernel: str = "dcs", log10_scale: float 
     log10_scale : float
         ``kernel_scale = 10**log10_scale`` (ignored for least squares). The default, ``10**0.9 ~ 7.9``,
         is about ``chi2_3(0.95)``: this world's information is the true noise's.
-    kind : {"random", "local", "grouped"}
+    kind : {"random", "local", "repeated", "consistent"}
     seed : int
         Seed of the outliers.
 

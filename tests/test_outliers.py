@@ -82,14 +82,14 @@ def test_consistent_groups_agree_with_each_other_and_the_odometry(world, seed):
     for grp in (rows[:12], rows[12:]):
         di, dj = np.diff(g.i[grp]), np.diff(g.j[grp])
         assert np.all(di == 1) and (np.all(dj == 1) or np.all(dj == -1))  # one run each, either way
-        chi2 = [_cycle_chi2(world, g, m, n) for m, n in zip(grp[:-1], grp[1:])]
+        chi2 = [_cycle_chi2(world, g, m, n) for m, n in zip(grp[:-1], grp[1:], strict=True)]
         # Consecutive members differ by two closures' noise (covariance 2 Sigma): chi2 of mean 3. The
         # pairs share members, so the bound is loose; the repeated kind below misses it by far.
         assert np.mean(chi2) < 9.0
     # The same cycle test fails the repeated kind: one claim shifted along the map contradicts the odometry.
     r, rout = synthetic.add_outliers(world, 12, kind="repeated", seed=seed, group_size=12)
     rrows = np.flatnonzero(rout)
-    chi2 = [_cycle_chi2(world, r, m, n) for m, n in zip(rrows[:-1], rrows[1:])]
+    chi2 = [_cycle_chi2(world, r, m, n) for m, n in zip(rrows[:-1], rrows[1:], strict=True)]
     assert np.median(chi2) > 30.0
 
 

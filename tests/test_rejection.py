@@ -107,7 +107,7 @@ def test_vote_is_conflict_free_maximal_and_near_the_heaviest(seed):
     for v in np.flatnonzero(~keep):  # maximal: every dropped closure conflicts with a kept one
         assert np.any((p == v) & keep[q]) or np.any((q == v) & keep[p])
     best = max(sum(w[list(s)]) for r in range(n + 1) for s in itertools.combinations(range(n), r)
-               if not any(a in s and b in s for a, b in zip(p, q)))
+               if not any(a in s and b in s for a, b in zip(p, q, strict=True)))
     assert w[keep].sum() >= 0.7 * best
 
 
