@@ -43,8 +43,8 @@ from posegraph_lesson.problem import Problem  # noqa: E402
 from posegraph_lesson.solvers import levenberg_marquardt  # noqa: E402
 
 KERNELS = ["huber", "cauchy", "geman_mcclure", "dcs"]  # --kernels narrows it
-GTSAM_KERNELS = {"huber": "Huber", "cauchy": "Cauchy", "dcs": "DCS"}
-SETTINGS = (("random", 1), ("random", 10), ("random", 100), ("random", 1000), ("repeated", 10), ("repeated", 100))
+GTSAM_KERNELS = {"huber": "Huber", "cauchy": "Cauchy", "geman_mcclure": "GemanMcClure", "dcs": "DCS"}
+SETTINGS = [("random", 1), ("random", 10), ("random", 100), ("random", 1000), ("repeated", 10), ("repeated", 100)]
 BEGIN, END = "<!-- robust benchmark: begin -->", "<!-- robust benchmark: end -->"
 REJECTED = 0.1  # a weight below this counts as "turned off"
 
@@ -273,6 +273,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scale", action="append", default=[], metavar="KERNEL=VALUE",
                     help="run a kernel at another scale than its default (repeatable)")
     ap.add_argument("--out", default=str(HERE / "RESULTS.md"), help="Markdown file whose robust section to write")
+    ap.add_argument("--settings", default="", help="outlier settings KIND:COUNT,... (--pipeline: KIND:COUNT:GROUP)")
+    ap.add_argument("--solvers", default="", help="--pipeline: the solvers to run (default all)")
     ap.add_argument("--pipeline", action="store_true",
                     help="robust_solve and GNC beside GTSAM's GncOptimizer (benchmarks/robust_pipeline.py)")
     args = ap.parse_args(argv)
@@ -281,6 +283,8 @@ def main(argv: list[str] | None = None) -> int:
 
         return run_pipeline(args)
     KERNELS[:] = [k for k in args.kernels.split(",") if k]
+    if args.settings:
+        SETTINGS[:] = [(k, int(c)) for k, c in (item.split(":") for item in args.settings.split(","))]
     for item in args.scale:
         name, value = item.split("=")
         robust.DEFAULT_SCALES[name] = float(value)  # what make_kernel(name) and the GTSAM runs read

@@ -66,6 +66,8 @@ def gtsam_gnc(graph, x0: np.ndarray, loss: str):
     params.setLossType(gtsam.GncLossType.TLS if loss == "tls" else gtsam.GncLossType.GM)
     known = [m for m in range(graph.n_edges) if abs(int(graph.j[m]) - int(graph.i[m])) == 1] + [graph.n_edges]
     params.setKnownInliers(known)
+    params.setMaxIterations(100)  # mu steps (GTSAM's default), each an LM solve capped like ours
+    params.baseOptimizerParams.setMaxIterations(10)
     t0 = time.perf_counter()
     opt = gtsam.GncLMOptimizer(fg, values, params)
     opt.setInlierCostThresholdsAtProbability(0.99)
@@ -99,18 +101,21 @@ def ours(graph, label: str):
     return r.poses, rej, time.perf_counter() - t0
 
 
-def bench(name: str, seeds: list[int], use_gtsam: bool, rows: list[dict]) -> None:
+SOLVERS = ("robust_solve", "gnc_tls", "gnc_gm", "dcs", "GTSAM GNC-TLS", "GTSAM GNC-GM")
+
+
+def bench(name: str, seeds: list[int], use_gtsam: bool, rows: list[dict], solvers=SOLVERS, settings=SETTINGS) -> None:
     graph = datasets.load(name)
     ref = levenberg_marquardt(graph, init="odometry").poses
     x0 = initial_guess(graph, "odometry")
     ref_gt = gtsam_ls(graph, x0) if use_gtsam else None
-    for kind, count, size in SETTINGS:
+    for kind, count, size in settings:
         for seed in seeds:
             bad, out = synthetic.add_outliers(graph, count, kind=kind, seed=seed, group_size=size)
-            labels = ["robust_solve", "gnc_tls", "gnc_gm", "dcs"]
-            runs = [(lab, *ours(bad, lab), ref) for lab in labels]
+            runs = [(lab, *ours(bad, lab), ref) for lab in solvers if not lab.startswith("GTSAM")]
             if use_gtsam:
-                runs += [(f"GTSAM GNC-{loss.upper()}", *gtsam_gnc(bad, x0, loss), ref_gt) for loss in ("tls", "gm")]
+                runs += [(lab, *gtsam_gnc(bad, x0, lab[-3:].strip("-").lower()), ref_gt) for lab in solvers
+                         if lab.startswith("GTSAM")]
             for lab, poses, rej, dt, r0 in runs:
                 p, r = _scores(rej, out)
                 rows.append({"map": name, "setting": f"{count} {kind}" + (f" (groups of {size})" if kind != "random"
@@ -142,8 +147,12 @@ def table(rows: list[dict], argv: list[str]) -> list[str]:
 def run_pipeline(args) -> int:
     use_gtsam = peers.have_gtsam() and not args.no_gtsam
     rows: list[dict] = []
+    solvers = tuple(args.solvers.split(",")) if args.solvers else SOLVERS
+    settings = SETTINGS
+    if args.settings:
+        settings = tuple((k, int(c), int(g)) for k, c, g in (item.split(":") for item in args.settings.split(",")))
     for name in [m for m in args.maps.split(",") if m]:
-        bench(name, args.seeds, use_gtsam, rows)
+        bench(name, args.seeds, use_gtsam, rows, solvers, settings)
     section = table(rows, sys.argv[1:])
     print("\n".join(section))
     if args.out:

@@ -80,9 +80,9 @@ def test_weights_match_gtsam_mestimators(name, gname):
         ours = robust.make_kernel(name, scale)
         theirs = np.array([est.weight(float(np.sqrt(v))) for v in s])
         np.testing.assert_allclose(ours.weight(s), theirs, rtol=1e-12)
-        if name != "dcs":  # GTSAM's rho is half ours (its cost has the 1/2); its DCS loss is a different closed form
-            loss = np.array([est.loss(float(np.sqrt(v))) for v in s])
-            np.testing.assert_allclose(ours.rho(s), 2 * loss, rtol=1e-10)
+        # GTSAM's rho is half ours (its cost has the 1/2); its DCS loss, too, is the integral of its weight.
+        loss = np.array([est.loss(float(np.sqrt(v))) for v in s])
+        np.testing.assert_allclose(ours.rho(s), 2 * loss, rtol=1e-10)
 
 
 def test_bad_kernel_options_are_refused():
