@@ -1,13 +1,13 @@
 """``benchmarks/robust.py --pipeline``: one robust call, GNC and GTSAM's GncOptimizer on the same outlier sets.
 
 For each map and each outlier setting (random wrong closures; consistent groups,
-:func:`posegraph_lesson.synthetic.add_outliers` with ``kind="consistent"``) and seed, side by side in one
+:func:`posegraph_lesson.core.synthetic.add_outliers` with ``kind="consistent"``) and seed, side by side in one
 process, every solver starts from the odometry and reports the position RMS [m] against the outlier-free
 optimum of its own software (ours: LM with the lesson's error; GTSAM: its LM with its log-map error), the
 precision / recall of the closures it rejected, and its wall time:
 
 * ``robust_solve``: the package's pipeline with its defaults (no scale given);
-* ``gnc_tls``, ``gnc_gm``: :func:`posegraph_lesson.gnc.gnc` at the default ``cbar^2 = chi2_3(0.99)``;
+* ``gnc_tls``, ``gnc_gm``: :func:`posegraph_lesson.optimize.gnc.gnc` at the default ``cbar^2 = chi2_3(0.99)``;
 * ``GTSAM GNC-TLS``, ``GTSAM GNC-GM``: ``GncLMOptimizer`` with the odometry (and the anchor prior) as known
   inliers and ``setInlierCostThresholdsAtProbability(0.99)`` (the same threshold: GTSAM's factor error is
   half our chi2, and its threshold half the quantile);
@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from posegraph_lesson import datasets, peers, robust, synthetic
-from posegraph_lesson.gnc import gnc
-from posegraph_lesson.initial import initial_guess
-from posegraph_lesson.rejection import robust_solve
-from posegraph_lesson.solvers import levenberg_marquardt
+from posegraph_lesson.analysis.rejection import robust_solve
+from posegraph_lesson.optimize.gnc import gnc
+from posegraph_lesson.optimize.initial import initial_guess
+from posegraph_lesson.optimize.solvers import levenberg_marquardt
 
 HERE = Path(__file__).resolve().parent
 BEGIN, END = "<!-- robust pipeline benchmark: begin -->", "<!-- robust pipeline benchmark: end -->"

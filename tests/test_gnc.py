@@ -1,4 +1,4 @@
-"""Tests of graduated non-convexity (posegraph_lesson.gnc) and of switchable constraints as a kernel.
+"""Tests of graduated non-convexity (posegraph_lesson.optimize.gnc) and of switchable constraints as a kernel.
 
 Oracles: finite differences (a surrogate's weight is its derivative), the limits of the TLS surrogate,
 SymPy for the elimination of the switch variable, GTSAM's GncOptimizer where installed, and the
@@ -12,8 +12,8 @@ import pytest
 import sympy as sy
 
 from posegraph_lesson import peers, robust, synthetic
-from posegraph_lesson.gnc import _kernel, gnc
-from posegraph_lesson.solvers import levenberg_marquardt
+from posegraph_lesson.optimize.gnc import _kernel, gnc
+from posegraph_lesson.optimize.solvers import levenberg_marquardt
 
 RNG = np.random.default_rng(7)
 

@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.synthetic.add_outliers: wrong loop closures and their mask.
+"""Tests of posegraph_lesson.core.outliers.add_outliers (also synthetic.add_outliers): wrong loop closures.
 
 Oracles: the odometry composed pose by pose (an independent loop over se2.compose) for the consistent
 groups, and the chi-square law of the noise they carry.

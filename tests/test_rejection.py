@@ -1,4 +1,4 @@
-"""Tests of the pairwise consistency test (posegraph_lesson.consistency) and robust_solve.
+"""Tests of the pairwise consistency test (posegraph_lesson.analysis.consistency) and robust_solve.
 
 Oracles: the cycle of two closures composed pose by pose and linearized by finite differences of every
 measurement on it (independent of the prefix sums and adjoints); the chi-square law on a world whose
@@ -16,8 +16,8 @@ from conftest import needs_data
 
 import posegraph_lesson
 from posegraph_lesson import datasets, robust, se2, synthetic
-from posegraph_lesson.consistency import ClosureSet, evidence, heaviest_consistent_set, noise_scale
-from posegraph_lesson.solvers import levenberg_marquardt
+from posegraph_lesson.analysis.consistency import ClosureSet, evidence, heaviest_consistent_set, noise_scale
+from posegraph_lesson.optimize.solvers import levenberg_marquardt
 
 
 @pytest.fixture(scope="module")
