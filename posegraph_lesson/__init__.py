@@ -9,6 +9,7 @@ The stable public API (used by the notebooks, the exercises and outside scripts)
     levenberg_marquardt(graph, **options) -> SolverResult   # .poses .cost .iterations .stop_reason .history
     dogleg(graph, **options) -> SolverResult                 # Powell's dogleg, the same options
     solve(graph) -> SolverResult               # the best optimum from several initial guesses
+    robust_solve(graph) -> SolverResult        # wrong loop closures rejected (.weights, .rejected), no scale to tune
     marginal_covariances(result) -> (N, 3, 3)                # with the result's own error model and gauge
 
 The modules live in sub-packages by role (the README's package section lists them)::
@@ -34,11 +35,11 @@ __version__ = "0.1.0"
 
 #: Each module's short name -> the sub-package holding it.
 _MODULES = {
-    **dict.fromkeys(("se2", "graph", "io", "datasets", "synthetic", "metrics"), "core"),
+    **dict.fromkeys(("se2", "graph", "io", "datasets", "synthetic", "outliers", "metrics"), "core"),
     **dict.fromkeys(("problem", "linearize", "linalg", "gauge", "objective", "stopping", "solvers",
-                     "trust_region", "robust", "initial", "auto"), "optimize"),
-    **dict.fromkeys(("covariance", "diagnostics", "sqrt_information", "marginalization", "incremental",
-                     "peers"), "analysis"),
+                     "trust_region", "robust", "gnc", "initial", "auto"), "optimize"),
+    **dict.fromkeys(("covariance", "diagnostics", "consistency", "rejection", "sqrt_information",
+                     "marginalization", "incremental", "peers"), "analysis"),
     **dict.fromkeys(("plotting", "widgets", "claims", "symbolic", "robust_demo"), "teach"),
     **dict.fromkeys(("catalogue", "judging", "checks"), "exercises"),
     **dict.fromkeys(("grader", "kernel", "sandbox", "submissions", "report", "generator", "nbgrader_stubs"),
@@ -60,6 +61,7 @@ _NAMES = {
     "levenberg_marquardt": "optimize.solvers",
     "dogleg": "optimize.trust_region",
     "solve": "optimize.auto",
+    "robust_solve": "analysis.rejection",
     "marginal_covariances": "analysis.covariance",
     "to_pose_frame": "analysis.covariance",
 }
@@ -87,6 +89,7 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:  # what static checkers and editors see; at run time __getattr__ imports these on demand
     from .analysis.covariance import marginal_covariances, to_pose_frame  # noqa: F401
+    from .analysis.rejection import robust_solve  # noqa: F401
     from .core.graph import PoseGraph  # noqa: F401
     from .core.io import GraphFileError, read_graph, write_g2o  # noqa: F401
     from .optimize.auto import solve  # noqa: F401
