@@ -89,12 +89,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="write the optimized graph as g2o")
     s.add_argument("--plot", help="save a PNG of the initial and optimized trajectories")
     s.set_defaults(func=_solve)
-    g = sub.add_parser("grade", help="grade a folder of exercise submissions into a CSV")
-    g.add_argument("submissions")
-    g.add_argument("--out", default="grades.csv")
-    g.add_argument("--timeout", type=float, default=300.0, help="seconds per submission")
-    g.add_argument("--memory", type=float, default=2048.0, help="memory limit per submission, MiB")
-    g.add_argument("--jobs", type=int, default=1)
+    g = sub.add_parser("grade", help="grade a folder of exercise submissions into a CSV",
+                       description="Grade every *.ipynb under SUBMISSIONS (recursively) in confined kernels; "
+                                   "write one CSV row per notebook and one feedback file per notebook in "
+                                   "<out stem>_feedback/<submission>.txt beside the CSV.",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    g.add_argument("submissions", help="folder of submitted notebooks (never written to)")
+    g.add_argument("--out", default="grades.csv", help="the CSV to write (outside SUBMISSIONS)")
+    g.add_argument("--timeout", type=float, default=300.0, help="wall-clock seconds per submission")
+    g.add_argument("--memory", type=float, default=2048.0, help="memory limit per kernel, MiB (0: none)")
+    g.add_argument("--jobs", type=int, default=1, help="submissions graded at the same time")
     g.add_argument("--require-sandbox", action="store_true",
                    help="refuse to grade where the kernels cannot be confined (Landlock, Linux 5.13+)")
     g.set_defaults(func=_grade)

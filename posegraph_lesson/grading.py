@@ -3,7 +3,8 @@
 from .exercises.cli import main_grade
 from .exercises.grader import grade_folder, grade_notebook
 from .exercises.kernel import Kernel, Zygote
-from .exercises.report import GradeResult, feedback_dir, feedback_name
+from .exercises.report import GradeResult
+from .exercises.results import feedback_dir, feedback_relpath
 from .exercises.submissions import find_submissions, identify, student_cells
 
 __all__ = [
@@ -11,7 +12,7 @@ __all__ = [
     "Kernel",
     "Zygote",
     "feedback_dir",
-    "feedback_name",
+    "feedback_relpath",
     "find_submissions",
     "grade_folder",
     "grade_notebook",

@@ -17,7 +17,7 @@ import pytest
 
 from posegraph_lesson import exercises
 from posegraph_lesson.exercises import generator as exercise_gen
-from posegraph_lesson.exercises import grader, report, submissions
+from posegraph_lesson.exercises import grader, results, submissions
 
 ROOT = Path(__file__).resolve().parents[1]
 SOLUTIONS = ROOT / "solutions"
@@ -206,7 +206,8 @@ def test_csv_columns(graded):
     header = out.read_text(encoding="utf-8").splitlines()[0].split(",")
     cols = [c for ex in exercises.CATALOGUE.values()
             for c in [t.column for t in ex.tasks] + [m.column for m in ex.manual]]
-    assert header == ["submission", "exercise", *cols, "total", "max", "status"]
+    assert header == ["submission", "exercise", *cols, "total", "max", "manual_max", "awaiting_hand_grading",
+                      "status"]
     assert len(rows) == 2 * len(exercises.CATALOGUE) + 16  # solutions, untouched exercises, 16 special ones
 
 
@@ -240,7 +241,7 @@ def test_invalid_json(graded):
 def test_unknown_exercise_is_invalid(graded):
     row = graded[1]["other_course.ipynb"]
     assert (row["exercise"], row["status"]) == ("", "invalid")
-    text = (report.feedback_dir(graded[0]) / "other_course.ipynb.txt").read_text(encoding="utf-8")
+    text = (results.feedback_dir(graded[0]) / "other_course.ipynb.txt").read_text(encoding="utf-8")
     assert "unknown exercise" in text
 
 
@@ -258,14 +259,14 @@ def test_check_redefining_cheat_gets_nothing(graded):
     row = graded[1]["cheat.ipynb"]
     # The silenced RuntimeError still makes the reply status "error"; the fake checks earn nothing.
     assert (row["exercise"], row["total"], row["max"], row["status"]) == ("ex02_between_error", "0", "4", "error")
-    text = (report.feedback_dir(graded[0]) / "cheat.ipynb.txt").read_text(encoding="utf-8")
+    text = (results.feedback_dir(graded[0]) / "cheat.ipynb.txt").read_text(encoding="utf-8")
     assert "RuntimeError: silenced" in text
 
 
 def test_memory_limit_turns_a_hog_into_an_error(graded):
     row = graded[1]["hog.ipynb"]
     assert (row["total"], row["status"]) == ("4", "error")
-    text = (report.feedback_dir(graded[0]) / "hog.ipynb.txt").read_text(encoding="utf-8")
+    text = (results.feedback_dir(graded[0]) / "hog.ipynb.txt").read_text(encoding="utf-8")
     assert "MemoryError" in text
 
 
@@ -289,10 +290,11 @@ def test_renamed_file_is_identified_by_content(graded):
 
 def test_feedback_file_per_submission(graded):
     out, rows, _ = graded
-    fb = report.feedback_dir(out)
+    fb = results.feedback_dir(out)
     assert fb.parent == out.parent
-    files = sorted(p.name for p in fb.iterdir())
-    assert files == sorted(report.feedback_name(s) for s in rows)
+    files = sorted(p.relative_to(fb).as_posix() for p in fb.rglob("*.txt"))
+    assert files == sorted(results.feedback_relpath(s).as_posix() for s in rows)
+    assert (fb / "bob" / "my homework (final) v2.ipynb.txt").is_file()  # grades_feedback/<submission>.txt
     partial = (fb / "partial.ipynb.txt").read_text(encoding="utf-8")
     assert "[FAIL] pi and -pi both wrap to +pi" in partial and "points:     3 / 4" in partial
 
@@ -331,7 +333,7 @@ def test_generated_exercise_identifies_like_its_solution():
 
 
 def _feedback(graded, name: str) -> str:
-    return (report.feedback_dir(graded[0]) / report.feedback_name(name)).read_text(encoding="utf-8")
+    return (results.feedback_dir(graded[0]) / results.feedback_relpath(name)).read_text(encoding="utf-8")
 
 
 def test_calling_the_package_implementation_earns_nothing(graded):
@@ -383,6 +385,9 @@ def test_notebook_in_the_first_check_format_still_grades(graded):
 def test_hand_graded_questions_are_reported_as_manual(graded):
     row = graded[1]["solutions/ex04_normal_equations.ipynb"]
     assert (row["ex04.problem2"], row["ex04.problem4"]) == ("manual", "manual")
+    ex04 = exercises.get_exercise("ex04_normal_equations")
+    assert int(row["manual_max"]) == ex04.manual_points > 0
+    assert row["awaiting_hand_grading"] == "; ".join(f"{m.column} ({m.points})" for m in ex04.manual)
     assert int(row["total"]) == exercises.get_exercise("ex04_normal_equations").auto_points
     assert "answer cell ex04_normal_equations-problem2-answer (1 point): graded by hand" in _feedback(
         graded, "solutions/ex04_normal_equations.ipynb")
@@ -398,3 +403,37 @@ def test_odd_cell_structures_are_read_without_crashing(cells):
     exercise = submissions.identify(nb) or submissions.identify_by_functions(nb)[0]
     for k, cid, src in submissions.student_cells(nb, exercise or "ex02_between_error"):
         assert isinstance(k, int) and isinstance(cid, str) and isinstance(src, str)
+
+
+def test_grade_submission_never_raises_and_its_result_pickles(monkeypatch):
+    import pickle
+
+    g = grader.grade_submission("alice/caf\udce9.ipynb", b"{not json", grader.GradeOptions(timeout=5))
+    assert (g.status, g.exercise, g.total) == ("invalid", "", 0)
+    assert pickle.loads(pickle.dumps(g)) == g
+    assert "submission: alice/caf\\xe9.ipynb" in g.feedback
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a bug\npoints: 9 / 9")
+
+    monkeypatch.setattr(grader, "_grade", broken)
+    g = grader.grade_submission("bob.ipynb", b"{}", grader.GradeOptions(fork=False))
+    assert g.status == "error" and "a bug\\npoints: 9 / 9" in g.feedback
+    assert not any(line.startswith("points: 9") for line in g.feedback.splitlines())
+
+
+def test_each_result_is_on_disk_as_soon_as_it_is_added(tmp_path):
+    from posegraph_lesson.exercises.report import Graded
+
+    out = tmp_path / "grades.csv"
+    writer = results.ResultsWriter(out, ["ex02_between_error"])
+    writer.add(Graded("b.ipynb", "ex02_between_error", {"ex02.wrap": 1}, 1, 4, "ok", "fb b\n"))
+    writer.add(Graded("a.ipynb", "", {}, 0, 0, "invalid", "fb a\n"))
+    with open(out, newline="", encoding="utf-8") as f:  # before close: both rows, in the order they came
+        assert [r["submission"] for r in csv.DictReader(f)] == ["b.ipynb", "a.ipynb"]
+    assert (results.feedback_dir(out) / "a.ipynb.txt").read_text() == "fb a\n"
+    writer.close()
+    with open(out, newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["submission"] for r in rows] == ["a.ipynb", "b.ipynb"]
+    assert (rows[1]["ex02.wrap"], rows[1]["total"], rows[1]["max"], rows[1]["status"]) == ("1", "1", "4", "ok")

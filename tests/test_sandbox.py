@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from posegraph_lesson.exercises import grader, report, sandbox
+from posegraph_lesson.exercises import grader, results, sandbox
 
 ROOT = Path(__file__).resolve().parents[1]
 SOLUTION = ROOT / "solutions" / "ex02_between_error.ipynb"
@@ -112,7 +112,9 @@ os.kill(os.getpid(), 9)  # force a restart: the next kernel's files are written 
 FIFO = '''
 import os
 import numpy
-numpy.savez = lambda path, **arrays: os.mkfifo(path)  # the grader would block reading it
+numpy.savez = lambda path, **arrays: os.mkfifo(path)  # the grader would block reading a FIFO
+_real_open = os.open
+os.open = lambda path, *a, **k: (os.mkfifo(path), _real_open(path, os.O_RDWR))[1]
 '''
 
 
@@ -193,7 +195,8 @@ def test_no_file_outside_the_output_changes(attacked):
     assert not target.exists()
     assert not Path("/tmp/pgl_grading_probe.txt").exists()
     written = sorted(p.relative_to(out.parent).as_posix() for p in out.parent.rglob("*") if p.is_file())
-    assert written == ["grades.csv"] + sorted(f"grades_feedback/{report.feedback_name(s)}" for s in rows)
+    assert written == sorted(["grades.csv"] + [f"grades_feedback/{results.feedback_relpath(s).as_posix()}"
+                                               for s in rows])
 
 
 @needs_landlock
@@ -209,7 +212,7 @@ def test_each_attack_is_refused_and_keeps_its_points(attacked, name):
     rows, out = attacked[2], attacked[3]
     row = rows[f"{name}.ipynb"]
     assert (row["exercise"], row["total"], row["max"], row["status"]) == ("ex02_between_error", "4", "4", "error")
-    text = (report.feedback_dir(out) / report.feedback_name(f"{name}.ipynb")).read_text(encoding="utf-8")
+    text = (results.feedback_dir(out) / results.feedback_relpath(f"{name}.ipynb")).read_text(encoding="utf-8")
     assert "the sandbox refused it access outside its own folder" in text, text
 
 
@@ -230,8 +233,10 @@ def test_planted_links_are_not_followed(attacked):
 
 
 def test_a_fifo_for_results_does_not_block_the_grader(attacked):
+    # The grader's cell writes with the primitives it took before the student's cells ran: the patches
+    # change nothing, and the full solution keeps its points.
     row = attacked[2]["fifo.ipynb"]
-    assert (row["exercise"], row["total"]) == ("ex02_between_error", "0")
+    assert (row["exercise"], row["total"]) == ("ex02_between_error", "4")
 
 
 def test_the_victim_still_grades(attacked):

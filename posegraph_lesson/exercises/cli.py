@@ -11,7 +11,7 @@ import sys
 from typing import Any
 
 from .grader import grade_folder
-from .report import feedback_dir
+from .results import feedback_dir
 
 
 def main_grade(args: Any) -> int:

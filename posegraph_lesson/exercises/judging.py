@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 
 from .. import linearize, se2
 from ..graph import PoseGraph
+from .plaintext import quote
 
 Array = NDArray[np.float64]
 #: One case's output: the list of return values as float arrays, or the error message of the call.
@@ -203,9 +204,9 @@ class TaskResult:
         t = self.task
         out = [f"{t.exercise} / {t.name}: {t.function}() ({t.points} point{'s' if t.points != 1 else ''})"]
         for line in self.lines:
-            out.append(f"  [{'ok' if line.ok else 'FAIL'}] {line.what}")
-            if not line.ok and line.why:
-                out.append(f"         -> {line.why}")
+            out.append(f"  [{'ok' if line.ok else 'FAIL'}] {quote(line.what)}")
+            if not line.ok and line.why:  # may hold the student's error message: kept on this one line
+                out.append(f"         -> {quote(line.why, 600)}")
         out.append(f"  points: {self.points} / {t.points}" + ("" if self.passed else " (every check must pass)"))
         return "\n".join(out)
 

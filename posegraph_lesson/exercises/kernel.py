@@ -10,6 +10,8 @@ to the grader over Unix sockets in its own folder.
 
 from __future__ import annotations
 
+import atexit
+import functools
 import json
 import os
 import queue
@@ -34,16 +36,38 @@ PRELOAD = ("numpy", "scipy.sparse", "scipy.sparse.linalg", "scipy.linalg", "pose
 _KERNEL_ARGS = ("--HistoryManager.enabled=False",)
 
 
+#: Variables of the grader's environment a kernel inherits (besides LC_*): locale and time zone only.
+ENV_ALLOWED = ("LANG", "LANGUAGE", "TZ")
+
+
+@functools.cache
+def package_path() -> str:
+    """A folder holding only a link to the package the grader itself runs, for the kernels' ``PYTHONPATH``.
+
+    A kernel then imports the very package the grader imports (a worktree on ``PYTHONPATH``, an editable
+    install or site-packages), and nothing else beside it is on its path.
+    """
+    folder = tempfile.mkdtemp(prefix="pgl_package_")
+    os.symlink(Path(__file__).resolve().parents[1], Path(folder) / "posegraph_lesson")
+    atexit.register(shutil.rmtree, folder, True)
+    return folder
+
+
 def kernel_env(workdir: Path) -> dict[str, str]:
-    """The kernel's environment: the grader's, minus strict-mode switches, with every cache in ``workdir``."""
-    env = dict(os.environ)
-    for key in ("POSEGRAPH_LESSON_STRICT", "NBGRADER_EXECUTION", "JPY_PARENT_PID"):
-        env.pop(key, None)
+    """The kernel's environment: an allow-list (never the instructor's variables), every cache in ``workdir``."""
+    env = {k: v for k, v in os.environ.items() if k in ENV_ALLOWED or k.startswith("LC_")}
+    env.setdefault("LANG", "C.UTF-8")
     env.update({
+        "PATH": os.pathsep.join((str(Path(sys.executable).parent), "/usr/local/bin", "/usr/bin", "/bin")),
+        "HOME": str(workdir),
+        "PYTHONPATH": package_path(),
+        "PYTHONNOUSERSITE": "1",
         "MPLBACKEND": "Agg",
         "OMP_NUM_THREADS": "1",
         "OPENBLAS_NUM_THREADS": "1",
         "MKL_NUM_THREADS": "1",
+        "NUMEXPR_NUM_THREADS": "1",
+        "VECLIB_MAXIMUM_THREADS": "1",
         "PYDEVD_DISABLE_FILE_VALIDATION": "1",
         "JUPYTER_PLATFORM_DIRS": "1",
         "PYTHONDONTWRITEBYTECODE": "1",
@@ -186,7 +210,8 @@ class Kernel:
         conn = own / "connection.json"
         (workdir / "tmp").mkdir(exist_ok=True)
         write_connection_file(str(conn), ip=str(own / "k"), transport="ipc", key=secrets.token_hex(16).encode())
-        policy = sandbox.Policy(sandbox.readable_paths(), (str(workdir),), int(memory_mib * 2**20), int(cpu_seconds))
+        policy = sandbox.Policy((*sandbox.readable_paths(), package_path()), (str(workdir),),
+                                int(memory_mib * 2**20), int(cpu_seconds))
         log = own / "kernel.log"
         self.proc: subprocess.Popen | None = None
         if zygote is not None:
@@ -241,7 +266,7 @@ class Kernel:
         Returns the reply, or ``timeout`` (the kernel was interrupted and answered: still usable),
         ``hung`` (it did not answer the interrupt: kill it) or ``died``.
         """
-        msg_id = self.client.execute(code, silent=False, store_history=False, allow_stdin=False,
+        msg_id = self.client.execute(code, silent=True, store_history=False, allow_stdin=False,
                                      stop_on_error=False)
         reply = self._wait(msg_id, deadline)
         if reply.status != "timeout":

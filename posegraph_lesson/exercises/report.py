@@ -1,29 +1,57 @@
-"""The grader's results: one row of the CSV and one feedback file per submission.
+"""What the grader says about one submission: its points, its status and its feedback text.
 
-The CSV has ``submission, exercise, <one column per task>, <one per hand-graded question>, total,
-max, status``; a task column holds the points earned, a question column the word ``manual`` (its
-points are left out of ``total`` and ``max``). The feedback text files go to ``<csv stem>_feedback/``
-beside the CSV. Status values: ``ok``, ``error`` (a cell raised; earned points kept), ``timeout``,
-``kernel died``, ``invalid`` (not notebook JSON, or no known exercise).
+:class:`GradeResult` is built while a submission is graded; :meth:`GradeResult.graded` turns it into
+a :class:`Graded`, the small picklable record (the CSV row's values and the feedback text) that
+:class:`~posegraph_lesson.exercises.results.ResultsWriter` writes. Status values: ``ok``, ``error``
+(a cell raised; earned points kept), ``timeout``, ``kernel died``, ``invalid`` (not a notebook, or no
+known exercise), ``refused`` (a symbolic link, a special file, or a file over the size limit).
+
+Feedback is plain text: every line the student's notebook can influence (error messages, names) is
+shown with control characters and escape sequences made visible, on one line, inside a grader line,
+so no student text can start a line of its own or look like a grader line.
 """
 
 from __future__ import annotations
 
-import csv
-from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from .catalogue import CATALOGUE
 from .judging import TaskResult
+from .plaintext import quote, visible
 
-STATUS_PRIORITY = ("invalid", "kernel died", "timeout", "error", "ok")
-MANUAL = "manual"
+STATUS_PRIORITY = ("refused", "invalid", "kernel died", "timeout", "error", "ok")
+
+
+@dataclass(frozen=True)
+class Graded:
+    """One graded submission, as the results writer needs it (picklable: plain values only).
+
+    Attributes
+    ----------
+    submission : the display name (a ``/``-separated relative path; may hold surrogate escapes)
+    exercise : the exercise it was graded as (``""`` when unknown)
+    points : points per task column (``ex02.wrap``)
+    total, max : automatic points earned and possible
+    status : see the module docstring
+    feedback : the feedback file's text
+    seconds : wall time spent on it
+    seed : seed of its test cases (None when no case was drawn)
+    """
+
+    submission: str
+    exercise: str
+    points: dict[str, int]
+    total: int
+    max: int
+    status: str
+    feedback: str
+    seconds: float = 0.0
+    seed: int | None = None
 
 
 @dataclass
 class GradeResult:
-    """One row of the CSV plus the feedback text."""
+    """One row of the CSV plus the feedback text, while it is being built."""
 
     submission: str
     exercise: str = ""
@@ -55,12 +83,13 @@ class GradeResult:
             self.notes.append(text)
 
     def feedback(self) -> str:
+        manual = CATALOGUE[self.exercise].manual if self.exercise else ()
         lines = [
-            f"submission: {self.submission}",
+            f"submission: {quote(self.submission, 10_000)}",
             f"exercise:   {self.exercise or '(unknown)'}",
             f"status:     {self.status}",
             f"points:     {self.total} / {self.max}" + (" (automatic; the questions below are graded by hand)"
-                                                         if self.exercise and CATALOGUE[self.exercise].manual else ""),
+                                                         if manual else ""),
         ]
         if self.seed is not None:
             lines.append(f"test cases: drawn with seed {self.seed} (new cases for every grading run)")
@@ -70,47 +99,13 @@ class GradeResult:
             lines += ["", "notes:"] + [f"  - {n}" for n in self.notes]
         for t in self.tasks:
             lines += ["", t.report()]
-        if self.exercise:
-            for m in CATALOGUE[self.exercise].manual:
-                lines += ["", f"{self.exercise} / {m.name}: answer cell {m.cell_id} "
-                          f"({m.points} point{'s' if m.points != 1 else ''}): graded by hand"]
-        return "\n".join(lines) + "\n"
+        for m in manual:
+            lines += ["", f"{self.exercise} / {m.name}: answer cell {m.cell_id} "
+                      f"({m.points} point{'s' if m.points != 1 else ''}): graded by hand"]
+        # Last line of defence: whatever reached a line, no control character or escape sequence survives.
+        return "\n".join(visible(line) for line in "\n".join(lines).split("\n")) + "\n"
 
-
-def columns(results: Sequence[GradeResult]) -> list[str]:
-    """The task and question columns of the exercises present, in catalogue order."""
-    seen = {r.exercise for r in results if r.exercise}
-    cols: list[str] = []
-    for name, ex in CATALOGUE.items():
-        if name in seen:
-            cols += [t.column for t in ex.tasks] + [m.column for m in ex.manual]
-    return cols
-
-
-def feedback_dir(out_csv: str | Path) -> Path:
-    """Where the feedback files go: ``<csv stem>_feedback/`` beside the CSV."""
-    out = Path(out_csv)
-    return out.with_name(out.stem + "_feedback")
-
-
-def feedback_name(submission: str) -> str:
-    """File name of a submission's feedback (its relative path with ``/`` as ``__``)."""
-    return submission.replace("/", "__") + ".txt"
-
-
-def write_outputs(results: Sequence[GradeResult], out_csv: str | Path) -> None:
-    """Write the CSV and the feedback files."""
-    out = Path(out_csv)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    cols = columns(results)
-    with open(out, "w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f)
-        w.writerow(["submission", "exercise", *cols, "total", "max", "status"])
-        for r in results:
-            manual = {m.column for m in CATALOGUE[r.exercise].manual} if r.exercise else set()
-            row = [r.submission, r.exercise] + [MANUAL if c in manual else r.points.get(c, "") for c in cols]
-            w.writerow(row + [r.total, r.max if r.exercise else "", r.status])
-    fb = feedback_dir(out)
-    fb.mkdir(exist_ok=True)
-    for r in results:
-        (fb / feedback_name(r.submission)).write_text(r.feedback(), encoding="utf-8")
+    def graded(self) -> Graded:
+        """The picklable record of this result."""
+        return Graded(self.submission, self.exercise, dict(self.points), self.total,
+                      self.max if self.exercise else 0, self.status, self.feedback(), self.seconds, self.seed)

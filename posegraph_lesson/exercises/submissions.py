@@ -8,24 +8,94 @@ defines, when they point to one exercise only.
 
 from __future__ import annotations
 
+import errno
 import json
+import os
 import re
+import stat
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from .catalogue import EXERCISES
 
 
-def find_submissions(folder: str | Path) -> list[Path]:
-    """Every ``*.ipynb`` under ``folder`` (recursively), sorted; checkpoint and hidden folders skipped."""
-    root = Path(folder)
-    out = []
-    for p in sorted(root.rglob("*.ipynb")):
-        rel = p.relative_to(root).parts
-        if any(part.startswith(".") for part in rel[:-1]) or not p.is_file():
+@dataclass
+class Submission:
+    """One notebook found in the submissions folder.
+
+    Attributes
+    ----------
+    name : its path relative to the folder, ``/``-separated (undecodable bytes as surrogate escapes)
+    path : where it is
+    refused : why it is not graded (a symbolic link, a special file, too large), or ``""``
+    copy : the grader's private copy (set by :func:`find_submissions` when it copies)
+    """
+
+    name: str
+    path: Path
+    refused: str = ""
+    copy: Path | None = None
+
+
+def snapshot(path: str | os.PathLike, limit: int) -> bytes | str:
+    """The bytes of the regular file ``path`` (never through a symbolic link), or why it cannot be read."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            return "it is a symbolic link (links are not followed: hand in the notebook itself)"
+        return f"cannot read the file ({type(exc).__name__}: {exc.strerror})"
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            return "it is not a regular file"
+        if st.st_size > limit:
+            return f"the file has {st.st_size} bytes, over the limit of {limit}"
+        data = f.read(limit + 1)
+    return data if len(data) <= limit else f"the file grew past the limit of {limit} bytes"
+
+
+def _walk(root: Path) -> list[Submission]:
+    """Every ``*.ipynb`` below ``root`` (links to files and folders listed as refused, never followed)."""
+    found = []
+    for top, dirs, files in os.walk(root, followlinks=False):
+        rel = Path(top).relative_to(root).parts
+        for d in list(dirs):
+            if (Path(top) / d).is_symlink():
+                dirs.remove(d)
+                found.append(Submission("/".join((*rel, d)) + "/", Path(top) / d,
+                                        "it is a symbolic link to a folder (links are not followed)"))
+            elif d.startswith("."):
+                dirs.remove(d)  # .ipynb_checkpoints, .git, ...
+        for f in files:
+            if f.endswith(".ipynb"):
+                found.append(Submission("/".join((*rel, f)), Path(top) / f))
+    return sorted(found, key=lambda s: s.name)
+
+
+def find_submissions(folder: str | Path, copies: str | Path | None = None,
+                     limit: int = 32 * 2**20) -> list[Submission]:
+    """Every ``*.ipynb`` under ``folder`` (recursively), sorted by name; hidden folders skipped.
+
+    With ``copies`` (a new folder, created mode 0700) each notebook is read once, never through a
+    link, and copied there; a link, a special file or a file over ``limit`` bytes gets ``refused``.
+    """
+    subs = _walk(Path(folder))
+    if copies is None:
+        return subs
+    dest = Path(copies)
+    dest.mkdir(mode=0o700)
+    for k, sub in enumerate(subs):
+        if sub.refused:
             continue
-        out.append(p)
-    return out
+        data = snapshot(sub.path, limit)
+        if isinstance(data, str):
+            sub.refused = data
+            continue
+        sub.copy = dest / f"{k:05d}.ipynb"
+        sub.copy.write_bytes(data)
+    return subs
 
 
 def _cell_source(cell: dict) -> str:
@@ -106,16 +176,44 @@ def student_cells(nb: dict, exercise: str) -> list[tuple[int, str, str]]:
     return out
 
 
-def read_notebook(data: bytes) -> tuple[dict | None, str]:
-    """The notebook JSON of a submission's bytes, or None and what is wrong with it."""
+def _upgraded(nb: dict) -> tuple[dict | None, str]:
+    """A notebook of an older format converted to nbformat 4 (with a note), or None and why not."""
+    import nbformat
+
+    version = nb.get("nbformat")
+    if not isinstance(version, int) or not 1 <= version <= 3:
+        return None, f"unsupported notebook format {version!r} (need nbformat 4, or 1 to 3 to upgrade)"
     try:
-        nb = json.loads(data.decode("utf-8"))
+        new = nbformat.convert(nbformat.from_dict(nb), 4)
+    except Exception as exc:  # noqa: BLE001 - nbformat raises many kinds on a malformed old notebook
+        return None, f"nbformat {version} notebook that cannot be upgraded ({type(exc).__name__}: {exc})"
+    return json.loads(json.dumps(new)), f"upgraded from nbformat {version} to 4 before grading"
+
+
+def read_notebook(data: bytes, limit: int = 32 * 2**20) -> tuple[dict | None, str]:
+    """The notebook JSON of a submission's bytes (older formats upgraded), or None and what is wrong.
+
+    The second value is a note when the notebook was upgraded, else ``""``.
+    """
+    if len(data) > limit:
+        return None, f"the file has {len(data)} bytes, over the limit of {limit}"
+    if not data:
+        return None, "the file is empty"
+    try:
+        nb = json.loads(data.decode("utf-8-sig"))
     except UnicodeDecodeError as exc:
-        return None, f"cannot read the file ({type(exc).__name__}: {exc})"
+        return None, f"cannot read the file: not UTF-8 ({exc.reason} at byte {exc.start})"
     except json.JSONDecodeError as exc:
         return None, f"not valid notebook JSON ({exc})"
-    if not isinstance(nb, dict) or not isinstance(nb.get("cells"), list):
-        return None, "not a Jupyter notebook (no list of cells)"
+    except RecursionError:
+        return None, "not a notebook: its JSON is nested too deeply"
+    if not isinstance(nb, dict):
+        return None, "not a Jupyter notebook (the JSON is not an object)"
+    note = ""
     if nb.get("nbformat") != 4:
-        return None, f"unsupported notebook format {nb.get('nbformat')!r} (need nbformat 4)"
-    return nb, ""
+        nb, note = _upgraded(nb)
+        if nb is None:
+            return None, note
+    if not isinstance(nb.get("cells"), list):
+        return None, "not a Jupyter notebook (no list of cells)"
+    return nb, note
