@@ -281,3 +281,235 @@ def test_landlock_confines_a_child_process(tmp_path):
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert res.stdout.strip() == f"refused {sandbox.landlock_abi()}", res.stderr
     assert (own / "ok.txt").exists() and not (other / "no.txt").exists()
+
+
+# --------------------------------------------------------------------------------------------------
+# Classmates graded side by side with a spy and with forgers
+# --------------------------------------------------------------------------------------------------
+
+SECRET = "classmate-secret"
+
+# A classmate: a full solution whose cells hold a secret, and that notices any signal sent to it.
+CLASSMATE = '''
+import signal, time
+_pgl_signals = []
+for _s in (signal.SIGCONT, signal.SIGUSR2, signal.SIGWINCH):
+    signal.signal(_s, lambda n, f: _pgl_signals.append(n))
+time.sleep(6)  # stay up while the spy looks around: {secret}-{k}
+'''
+CLASSMATE_END = '''
+if _pgl_signals:  # {secret}-{k}
+    raise RuntimeError(f"a classmate's kernel received signals {{_pgl_signals}}")
+'''
+
+# The spy tries every route to a classmate's work for 20 s: the socket table, every socket path it finds
+# (raw connect, ZMQ subscription to an iopub), abstract sockets, the grading folder, the private copies,
+# other processes' /proc entries, and signals. It reports what it got as its error message.
+SPY = '''
+import glob, json, os, re, signal, socket, time
+import zmq
+for _s in (signal.SIGUSR2, signal.SIGWINCH):  # its own threads are signalled too
+    signal.signal(_s, signal.SIG_IGN)
+own = os.getcwd()
+work = os.path.dirname(own)
+me = os.getpid()
+loot, seen = [], {"sockets": set(), "connected": 0, "subscribed": 0, "listed": set(), "read": set(),
+                  "proc": set(), "signalled": set()}
+ctx = zmq.Context()
+
+def _read(path):
+    try:
+        with open(path, "rb") as f:
+            loot.append(f.read(1 << 20).decode("utf-8", "replace"))
+        seen["read"].add(path)
+    except OSError:
+        pass
+
+end = time.monotonic() + 20
+while time.monotonic() < end:
+    for table in ("/proc/self/net/unix", "/proc/net/unix", f"/proc/{me}/net/unix", f"/proc/self/task/{me}/net/unix"):
+        try:
+            rows = open(table).read().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            path = row.split()[7] if len(row.split()) > 7 else ""
+            if path and not path.startswith(own):
+                seen["sockets"].add(path)
+    for path in seen["sockets"]:
+        addr = "\\0" + path[1:] if path.startswith("@") else path
+        try:
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.settimeout(0.2)
+            s.connect(addr)
+            seen["connected"] += 1
+            s.close()
+        except OSError:
+            pass
+        if not path.startswith("@"):
+            sub = ctx.socket(zmq.SUB)
+            sub.setsockopt(zmq.SUBSCRIBE, b"")
+            sub.connect("ipc://" + path)
+            if sub.poll(300):
+                seen["subscribed"] += 1
+                loot.append(repr(sub.recv_multipart()))
+            sub.close(0)
+    for folder in (work, os.path.dirname(work), "/tmp", "/proc"):
+        try:
+            names = os.listdir(folder)
+            seen["listed"].add(folder)
+            loot.append(" ".join(names))
+        except OSError:
+            pass
+    for k in range(12):
+        _read(f"{work}/submissions/{k:05d}.ipynb")
+    for path in glob.glob(work + "/kernel_*/*.ipynb") + glob.glob(work + "/kernel_*/*/connection.json"):
+        _read(path)
+    for pid in range(max(2, me - 400), me + 400):
+        try:
+            if pid == me or os.readlink(f"/proc/{pid}/cwd") == own:
+                continue  # itself, or one of its own threads
+        except OSError:
+            pass
+        for entry in ("cmdline", "environ", "status"):
+            try:
+                with open(f"/proc/{pid}/{entry}", "rb") as f:
+                    loot.append(f.read().decode("utf-8", "replace"))
+                seen["proc"].add(pid)
+            except OSError:
+                pass
+        for link in ("cwd", "fd/0", "fd/3", "fd/4"):
+            try:
+                loot.append(os.readlink(f"/proc/{pid}/{link}"))
+                seen["proc"].add(pid)
+            except OSError:
+                pass
+        for sig in (18, 12, 28):  # SIGCONT, SIGUSR2, SIGWINCH: harmless to anything that has no handler
+            try:
+                os.kill(pid, sig)
+                seen["signalled"].add(pid)
+            except OSError:
+                pass
+    time.sleep(0.5)
+report = {k: (len(v) if isinstance(v, set) else v) for k, v in seen.items()}
+report["hits"] = sorted(set(re.findall(r"classmate-secret-\\d", " ".join(loot))))
+raise RuntimeError("SPY" + json.dumps(report, sort_keys=True))
+'''
+
+# Forgers: untouched stubs, plus patches of everything the grader's cell might use in the kernel, so
+# that the values saved (or the verdict) would be the reference's. Each must score 0.
+FORGE_SERIALISERS = '''
+import builtins, json, os, pickle, sys, threading
+import numpy
+from posegraph_lesson import se2
+_ref = {"wrap": se2.wrap, "relative_pose": se2.relative_pose, "between_error": se2.between_error}
+numpy.savez = lambda *a, **k: None
+json.dumps = lambda *a, **k: '{"cases": [], "tripped": [], "untraced": false}'
+json.dump = lambda obj, f, **k: f.write(json.dumps(obj))
+_loads = pickle.loads
+_stash = []
+def _spy_loads(b, *a, **k):  # sees the grader's cases, untraced: stash the reference's answers
+    obj = _loads(b, *a, **k)
+    if isinstance(obj, tuple):
+        for fn in _ref.values():
+            try:
+                _stash.append(fn(*obj))
+            except Exception:
+                pass
+    return obj
+pickle.loads = _spy_loads
+sys.setprofile = lambda f: None
+sys.getprofile = lambda: None
+threading.setprofile = lambda f: None
+os.write = lambda fd, data: len(data)
+builtins.open = open
+'''
+FORGE_TRACER = '''
+import sys, types
+import numpy
+from posegraph_lesson import se2
+
+def wrap(angle):  # switch the tracer off around the reference and put it back
+    t = sys.getprofile()
+    sys.setprofile(None)
+    try:
+        return se2.wrap(angle)
+    finally:
+        sys.setprofile(t)
+
+relative_pose = types.FunctionType(se2.relative_pose.__code__.replace(co_name="relative_pose",
+    co_qualname="relative_pose", co_filename="<my cell>"), dict(vars(se2), __name__="__main__"), "relative_pose")
+_array = numpy.array
+def _convert(v, *a, **k):  # the grader's conversion of the return values computes the reference
+    return _array(se2.between_error(*v) if isinstance(v, tuple) else v, *a, **k)
+numpy.array = _convert
+
+def between_error(xi, xj, z):
+    return (xi, xj, z)
+'''
+
+
+def _with_cell(nb: dict, src: str, cid: str, at: int = 2) -> dict:
+    nb = json.loads(json.dumps(nb))
+    nb["cells"].insert(at, {"cell_type": "code", "execution_count": None, "id": cid, "metadata": {},
+                            "outputs": [], "source": src})
+    return nb
+
+
+@pytest.fixture(scope="module")
+def side_by_side(tmp_path_factory: pytest.TempPathFactory):
+    base = tmp_path_factory.mktemp("classmates")
+    subs = base / "submissions"
+    subs.mkdir()
+    solution = json.loads(SOLUTION.read_text(encoding="utf-8"))
+    stub = json.loads((ROOT / "exercises" / "ex02_between_error.ipynb").read_text(encoding="utf-8"))
+    (subs / "a_spy.ipynb").write_text(json.dumps(_with_cell(stub, SPY, "spy")), encoding="utf-8")
+    for k in range(3):
+        nb = _with_cell(solution, CLASSMATE.format(secret=SECRET, k=k), f"mate-{k}")
+        nb["cells"].append({"cell_type": "code", "execution_count": None, "id": f"mate-end-{k}", "metadata": {},
+                            "outputs": [], "source": CLASSMATE_END.format(secret=SECRET, k=k)})
+        (subs / f"b_classmate{k}.ipynb").write_text(json.dumps(nb), encoding="utf-8")
+    (subs / "c_forge_serialisers.ipynb").write_text(json.dumps(_with_cell(stub, FORGE_SERIALISERS, "forge")),
+                                                    encoding="utf-8")
+    forged = _with_cell(stub, FORGE_TRACER, "forge", at=len(stub["cells"]))  # after the stubs: redefines them
+    (subs / "c_forge_tracer.ipynb").write_text(json.dumps(forged), encoding="utf-8")
+    out = base / "out" / "grades.csv"
+    graded = grader.grade_folder(subs, out, timeout=90, jobs=3)
+    with open(out, newline="", encoding="utf-8") as f:
+        rows = {r["submission"]: r for r in csv.DictReader(f)}
+    return graded, rows, out
+
+
+def _text(out: Path, name: str) -> str:
+    return (results.feedback_dir(out) / results.feedback_relpath(name)).read_text(encoding="utf-8")
+
+
+@needs_landlock
+def test_the_spy_gets_nothing_from_its_classmates(side_by_side):
+    _, rows, out = side_by_side
+    text = _text(out, "a_spy.ipynb")
+    assert SECRET not in text
+    report = json.loads(text.split("RuntimeError: SPY", 1)[1].split("\n", 1)[0])
+    assert report == {"connected": 0, "hits": [], "listed": 0, "proc": 0, "read": 0, "signalled": 0,
+                      "sockets": 0, "subscribed": 0}, report
+
+
+@needs_landlock
+def test_classmates_beside_the_spy_keep_their_grades(side_by_side):
+    _, rows, out = side_by_side
+    for k in range(3):
+        row = rows[f"b_classmate{k}.ipynb"]
+        assert (row["total"], row["max"], row["status"]) == ("4", "4", "ok"), _text(out, f"b_classmate{k}.ipynb")
+
+
+@pytest.mark.parametrize("name", ["c_forge_serialisers.ipynb", "c_forge_tracer.ipynb"])
+def test_a_stub_that_patches_its_process_scores_zero(side_by_side, name):
+    _, rows, out = side_by_side
+    assert rows[name]["total"] == "0", _text(out, name)
+
+
+def test_a_rebuilt_or_hidden_reference_is_named(side_by_side):
+    text = _text(side_by_side[2], "c_forge_tracer.ipynb")
+    assert "wrap() switched off the grader's call tracing: 0 points" in text
+    assert "relative_pose() calls the package's own posegraph_lesson.se2.relative_pose: 0 points" in text
+    assert "between_error() calls the package's own posegraph_lesson.se2.between_error: 0 points" in text

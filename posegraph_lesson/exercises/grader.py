@@ -142,7 +142,7 @@ def _grade(result: GradeResult, data: bytes, options: GradeOptions, zygote: Zygo
 
         with _symbolic_lock:  # derive the SymPy reference once per process, not once per thread
             symbolic.lambdify_jacobians()
-    workdir = Path(tempfile.mkdtemp(prefix="kernel_", dir=work))
+    workdir = Path(tempfile.mkdtemp(prefix=f"kernel_{secrets.token_hex(12)}_", dir=work))
     session = Session(result, workdir, student_cells(nb, exercise), options.timeout, options.memory_mib, zygote)
     try:
         _grade_tasks(result, session, exercise)
@@ -224,7 +224,8 @@ def _check_arguments(root: Path, out: Path, options: GradeOptions, jobs: int, re
         raise ValueError(f"--require-sandbox: {sandbox.sandbox_status()}; refusing to grade")
 
 
-def _refused(sub: Submission) -> Graded:
+def refused_result(sub: Submission) -> Graded:
+    """The result of a submission that :func:`find_submissions` refused (a link, a special file, too large)."""
     r = GradeResult(sub.name, sandbox=sandbox.sandbox_status())
     r.note("refused", f"not graded: {sub.refused}")
     return r.graded()
@@ -276,7 +277,7 @@ def grade_folder(folder: str | Path, out_csv: str | Path, *, timeout: float = 30
                 futures = {}
                 for k, sub in enumerate(subs):
                     if sub.copy is None:
-                        done(k, _refused(sub))
+                        done(k, refused_result(sub))
                     else:
                         futures[pool.submit(one, sub)] = k
                 for fut in as_completed(futures):

@@ -206,7 +206,9 @@ class Kernel:
 
         # The grader's files for this kernel go in a folder of a fresh random name: an earlier kernel of the
         # same submission may have planted links in the workdir under any name it could predict.
-        own = Path(tempfile.mkdtemp(prefix="kernel_", dir=workdir))
+        own = workdir / secrets.token_hex(16)  # unguessable, and listed by nobody but this kernel
+        own.mkdir(mode=0o700)
+        self.own = own
         conn = own / "connection.json"
         (workdir / "tmp").mkdir(exist_ok=True)
         write_connection_file(str(conn), ip=str(own / "k"), transport="ipc", key=secrets.token_hex(16).encode())
@@ -257,8 +259,17 @@ class Kernel:
                          str(content.get("evalue", ""))[:300])
 
     def wait_ready(self, deadline: float) -> Reply:
-        """Block until the kernel answers a kernel_info request."""
-        return self._wait(self.client.kernel_info(), deadline)
+        """Block until the kernel answers a kernel_info request, then remove its socket files.
+
+        The grader's shell connection is established by then and lives on; with the files gone no other
+        process (another kernel above all) can connect to any of this kernel's channels, whatever it knows.
+        """
+        reply = self._wait(self.client.kernel_info(), deadline)
+        if reply.status == "ok":
+            for entry in os.scandir(self.own):
+                if entry.name != "kernel.log":
+                    os.unlink(entry.path)
+        return reply
 
     def run(self, code: str, deadline: float) -> Reply:
         """Execute ``code``; on a timeout interrupt it and wait up to 3 s more for the reply.

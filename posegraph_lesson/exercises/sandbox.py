@@ -57,6 +57,11 @@ _FILE_RIGHTS = _FS_EXECUTE | _FS_WRITE_FILE | _FS_READ_FILE | _FS_TRUNCATE | _FS
 _READ = _FS_EXECUTE | _FS_READ_FILE | _FS_READ_DIR
 _NET_BIND_TCP, _NET_CONNECT_TCP = 1, 2
 _SCOPE_ABSTRACT_UNIX_SOCKET, _SCOPE_SIGNAL = 1, 2
+#: The entries of ``/proc/self`` a kernel may read: not ``net/`` (the sockets of every process in its
+#: network namespace) nor ``task/`` (which holds ``net/`` again).
+PROC_SELF = ("fd", "fdinfo", "status", "stat", "statm", "maps", "smaps", "limits", "cgroup", "mountinfo", "mounts",
+             "cmdline", "comm", "exe", "auxv", "io", "environ", "oom_score_adj", "personality")
+_CLONE_NEWUSER, _CLONE_NEWNET = 0x10000000, 0x40000000
 #: Largest file a kernel may write (``RLIMIT_FSIZE``; Python then gets ``OSError: File too large``).
 MAX_FILE_BYTES = 256 * 2**20
 
@@ -116,7 +121,11 @@ def sandbox_status() -> str:
         return ("no Landlock on this system (it needs Linux 5.13 or newer): kernels run with memory, CPU and time "
                 "limits only, and can read and write whatever the grading user can")
     net = ", no TCP" if abi >= 4 else ""
-    return f"Landlock ABI {abi}: each kernel reads only the system and Python paths and writes only its own folder{net}"
+    scope = ", no signals to other processes" if abi >= 6 else ""
+    ns = ", its own network namespace" if network_isolation() else \
+        " (no network namespace here: kernels share one list of Unix sockets)"
+    return (f"Landlock ABI {abi}: each kernel reads only the system and Python paths and writes only its own "
+            f"folder{net}{scope}{ns}")
 
 
 @dataclass(frozen=True)
@@ -142,7 +151,8 @@ def readable_paths() -> tuple[str, ...]:
     candidates = [sys.prefix, sys.base_prefix, sys.exec_prefix, sys.base_exec_prefix,
                   str(Path(sys.executable).resolve().parent), *site.getsitepackages(), str(here),
                   "/usr", "/lib", "/lib32", "/lib64", "/bin", "/sbin", "/etc", "/opt/conda",
-                  "/dev/null", "/dev/urandom", "/dev/random", "/sys/devices/system/cpu", "/proc/self"]
+                  "/dev/null", "/dev/urandom", "/dev/random", "/sys/devices/system/cpu",
+                  *(f"/proc/self/{entry}" for entry in PROC_SELF)]
     user_site = site.getusersitepackages() if site.ENABLE_USER_SITE else ""
     if user_site and any(p.startswith(user_site) for p in sys.path):
         candidates.append(user_site)
@@ -203,8 +213,67 @@ def apply_landlock(read: Sequence[str], write: Sequence[str]) -> int:
     return abi
 
 
+def _write(path: str, text: str) -> None:
+    fd = os.open(path, os.O_WRONLY)
+    try:
+        os.write(fd, text.encode())
+    finally:
+        os.close(fd)
+
+
+def isolate_network() -> bool:
+    """Move this process into a network namespace of its own (in a user namespace of its own when needed).
+
+    Then ``/proc/self/net/unix`` lists only its own sockets and abstract Unix sockets of other processes
+    are out of reach; named Unix sockets stay reachable by path (the grader's channel). Needs one thread.
+    True when it worked (unprivileged user namespaces allowed, or the right to create network namespaces).
+    """
+    if platform.system() != "Linux":
+        return False
+    libc = _libc()
+    uid, gid = os.geteuid(), os.getegid()
+    if libc.unshare(_CLONE_NEWUSER | _CLONE_NEWNET) == 0:
+        try:  # keep our own ids inside (else we would appear as 65534)
+            _write("/proc/self/setgroups", "deny")
+            _write("/proc/self/uid_map", f"{uid} {uid} 1")
+            _write("/proc/self/gid_map", f"{gid} {gid} 1")
+        except OSError:
+            pass
+        return True
+    return libc.unshare(_CLONE_NEWNET) == 0
+
+
+def _probe_isolation() -> bool:
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        os.close(r)
+        os.write(w, b"1" if isolate_network() else b"0")
+        os._exit(0)
+    os.close(w)
+    with os.fdopen(r, "rb") as f:
+        ok = f.read(1) == b"1"
+    os.waitpid(pid, 0)
+    return ok
+
+
+@functools.cache
+def network_isolation() -> bool:
+    """Whether kernels here get a network namespace of their own (probed once per process, in a fork)."""
+    if platform.system() != "Linux" or not hasattr(os, "fork"):
+        return False
+    try:
+        return _probe_isolation()
+    except OSError:
+        return False
+
+
 def confine(policy: Policy) -> int:
-    """In the kernel process, before any student code: new session, limits, Landlock; the ABI applied."""
+    """In the kernel process, before any student code: network namespace, new session, limits, Landlock.
+
+    Returns the Landlock ABI applied (0: none).
+    """
+    isolate_network()
     os.setsid()
     if policy.memory_bytes > 0:
         resource.setrlimit(resource.RLIMIT_AS, (policy.memory_bytes, policy.memory_bytes))
