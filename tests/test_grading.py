@@ -8,6 +8,7 @@ are real, so the run is shared by the whole module and uses a short time limit.
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import shutil
@@ -437,3 +438,224 @@ def test_each_result_is_on_disk_as_soon_as_it_is_added(tmp_path):
         rows = list(csv.DictReader(f))
     assert [r["submission"] for r in rows] == ["a.ipynb", "b.ipynb"]
     assert (rows[1]["ex02.wrap"], rows[1]["total"], rows[1]["max"], rows[1]["status"]) == ("1", "1", "4", "ok")
+
+
+# --------------------------------------------------------------------------------------------------
+# File names an instructor really gets; accidents and hostile inputs that must cost one row at most
+# --------------------------------------------------------------------------------------------------
+
+NAMES = [  # paths below the submissions folder, as bytes
+    b"caf\xe9.ipynb",  # Latin-1 (unzip of a Windows archive)
+    b"n" * 249 + b".ipynb",  # 255 bytes, the longest name Linux allows
+    b"alice/hw.ipynb", b"alice__hw.ipynb", b"caf\\xe9.ipynb",  # names that collide after a mapping
+    b'a,"b"\nc.ipynb', b"=HYPERLINK(1).ipynb", b"+1.ipynb", b"-1.ipynb", b"@SUM(A1).ipynb", b"\tx.ipynb",
+    b"\x1b[2Jclear.ipynb", b"d" * 255 + b"/x.ipynb",
+]
+
+
+@pytest.fixture(scope="module")
+def names_graded(tmp_path_factory: pytest.TempPathFactory):
+    import os
+
+    base = tmp_path_factory.mktemp("names")
+    subs = base / "subs"
+    subs.mkdir()
+    solution = (SOLUTIONS / "ex01_map_objective.ipynb").read_bytes()
+    for k, raw in enumerate(NAMES):
+        path = os.fsencode(subs) + b"/" + raw
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path, "wb") as f:
+            f.write(solution if k < 2 else b"{}")  # two are graded in kernels, the others are invalid JSON
+    os.symlink(SOLUTIONS / "ex02_between_error.ipynb", subs / "link_to_solution.ipynb")
+    os.symlink(SOLUTIONS, subs / "linked_folder")
+    out = base / "out" / "grades.csv"
+    graded = grader.grade_folder(subs, out, timeout=60, jobs=2)
+    with open(out, newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    return graded, rows, out
+
+
+def test_every_name_gets_one_row_and_one_feedback_file(names_graded):
+    import os
+
+    graded, rows, out = names_graded
+    names = {os.fsdecode(n) for n in NAMES}
+    assert {g.submission for g in graded} == names | {"link_to_solution.ipynb", "linked_folder/"}
+    assert len(rows) == len(graded) == len(names) + 2
+    fb = results.feedback_dir(out)
+    files = [p for p in fb.rglob("*") if p.is_file()]
+    assert len(files) == len(graded)  # no two submissions share a feedback file
+    for g in graded:
+        path = fb / results.feedback_relpath(g.submission)
+        assert path.is_file() and all(len(os.fsencode(p)) <= 255 for p in path.relative_to(fb).parts)
+        assert path.read_text(encoding="utf-8").startswith("submission: ")
+    by_name = {g.submission: g for g in graded}
+    assert by_name["caf\udce9.ipynb"].status == "ok" and by_name["caf\udce9.ipynb"].total == 4
+    assert by_name["n" * 249 + ".ipynb"].total == 4
+
+
+def test_csv_cells_are_readable_and_never_formulas(names_graded):
+    _, rows, out = names_graded
+    shown = {r["submission"] for r in rows}
+    assert "caf\\xe9.ipynb" in shown and "caf\\\\xe9.ipynb" in shown  # the undecodable byte, a real backslash
+    assert 'a,"b"\\nc.ipynb' in shown and "\\x1b[2Jclear.ipynb" in shown
+    for bad in ("=HYPERLINK(1).ipynb", "+1.ipynb", "-1.ipynb", "@SUM(A1).ipynb"):
+        assert "'" + bad in shown
+    assert "\\tx.ipynb" in shown  # a tab is shown as \\t: nothing left to evaluate
+    assert all(not r["submission"].startswith(("=", "+", "-", "@", "\t", "\r")) for r in rows)
+    assert out.read_bytes().decode("utf-8")  # the whole CSV is UTF-8
+
+
+def test_symbolic_links_are_refused_with_the_reason(names_graded):
+    graded, rows, out = names_graded
+    by_name = {r["submission"]: r for r in rows}
+    assert (by_name["link_to_solution.ipynb"]["status"], by_name["link_to_solution.ipynb"]["total"]) == ("refused", "0")
+    assert by_name["linked_folder/"]["status"] == "refused"
+    text = (results.feedback_dir(out) / "link_to_solution.ipynb.txt").read_text(encoding="utf-8")
+    assert "not graded: it is a symbolic link" in text
+
+
+# A task function that plants a decompression bomb (and a lying header) where the grader's cell will
+# write its results, and a cell whose error message is larger than any message the grader accepts.
+BOMB = r'''
+import sys, zipfile
+
+_planted = []
+
+
+def _out_path():
+    f = sys._getframe(1)
+    while f is not None and "outp" not in f.f_locals:
+        f = f.f_back
+    return f.f_locals["outp"]
+
+
+def wrap(angle):
+    if not _planted:
+        _planted.append(1)
+        with zipfile.ZipFile(_out_path(), "w", zipfile.ZIP_DEFLATED) as z:  # 256 kB that inflate to 256 MiB
+            with z.open("c0_0.npy", "w", force_zip64=True) as m:
+                block = bytes(2**24)
+                for _ in range(16):
+                    m.write(block)
+    return angle
+
+
+def relative_pose(xi, xj):
+    with open(_out_path(), "wb") as f:
+        f.write(b'{"cases": [[[100000, 100000, 100000]]], "tripped": [], "untraced": false}\n' + bytes(2**20))
+    return xi
+'''
+
+
+def _peak_rss_mib() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return 0.0
+
+
+def test_a_bomb_costs_its_own_row_only_and_the_grader_stays_small(tmp_path):
+    subs = tmp_path / "subs"
+    bomb = _load(SOLUTIONS / "ex02_between_error.ipynb")
+    bomb["cells"].append(_code_cell(BOMB, "bomb"))
+    bomb["cells"].append(_code_cell("raise ValueError('x' * 2**23)  # an 8 MiB error message", "huge-error"))
+    _dump(bomb, subs / "bomb.ipynb")
+    shutil.copy(SOLUTIONS / "ex02_between_error.ipynb", subs / "classmate.ipynb")
+    try:
+        Path("/proc/self/clear_refs").write_text("5")  # reset the peak resident size to the current one
+    except OSError:
+        pytest.skip("this kernel cannot reset the peak resident size")
+    before = _peak_rss_mib()
+    graded = {g.submission: g for g in grader.grade_folder(subs, tmp_path / "grades.csv", timeout=60, jobs=2)}
+    grown = _peak_rss_mib() - before
+    assert (graded["classmate.ipynb"].total, graded["classmate.ipynb"].status) == (4, "ok")
+    b = graded["bomb.ipynb"]
+    assert b.points["ex02.wrap"] == 0 and b.points["ex02.relative_pose"] == 0, b.feedback
+    assert "FileExistsError" in b.feedback and "ignored the interrupt" in b.feedback
+    assert grown < 150, f"the grader's peak resident size grew by {grown:.0f} MiB"
+
+
+@pytest.mark.parametrize("raw, why", [
+    (b"no header at all" * 10, "no header"),
+    (b'{"cases": [[[3]]]}\n' + bytes(8), "shorter"),
+    (b'{"cases": [[[1]]]}\n' + bytes(16), "longer"),
+    (b'{"cases": [[[4294967296, 4294967296]]]}\n', "not valid"),
+    (b"[" * 100_000 + b"\n", "not valid"),
+    (b'{"cases": [[[1, 1, 1, 1, 1, 1, 1]]]}\n' + bytes(8), "not valid"),
+    (b'{"cases": [[[2]], "raised X"]}\n', "one entry per case"),
+])
+def test_the_results_parser_refuses_what_does_not_add_up(raw, why):
+    from posegraph_lesson.exercises.session import parse_outputs
+
+    got = parse_outputs(raw, 1, 1, ["posegraph_lesson.se2.wrap"])
+    assert isinstance(got, str) and why in got, got
+
+
+def test_the_results_parser_reads_values_errors_and_tripwires():
+    import numpy as np
+
+    from posegraph_lesson.exercises.session import parse_outputs
+
+    body = np.arange(6.0).astype("<f8").tobytes()
+    head = b'{"cases": [[[2, 3]], "raised E: \\u001b[2J\\nboom"], "tripped": ["posegraph_lesson.se2.wrap", "x"], ' \
+           b'"untraced": false}\n'
+    outs, fired, untraced = parse_outputs(head + body, 2, 1, ["posegraph_lesson.se2.wrap"])
+    assert np.array_equal(outs[0][0], np.arange(6.0).reshape(2, 3)) and outs[1] == "raised E: \\x1b[2J\\nboom"
+    assert fired == ["posegraph_lesson.se2.wrap"] and untraced is False
+    assert parse_outputs(head.replace(b"false", b"0") + body, 2, 1, [])[2] is True  # anything but false: untraced
+
+
+INJECT = '''
+import os
+_msg = "boom\\npoints: 1 / 1\\n\\x1b[2J\\x1b]52;c;ZXZpbA==\\x07\\u202egnp.exe"
+
+
+def relative_pose(xi, xj):
+    raise RuntimeError(_msg)
+
+
+raise RuntimeError("ENV" + repr({k: os.environ.get(k) for k in ("HOME", "PGL_INSTRUCTOR_SECRET", "PYTHONPATH")})
+                   + _msg)
+'''
+
+
+def test_feedback_is_plain_text_and_the_kernel_env_is_an_allow_list(tmp_path, monkeypatch):
+    monkeypatch.setenv("PGL_INSTRUCTOR_SECRET", "s3cret-token")
+    subs = tmp_path / "subs"
+    nb = _load(SOLUTIONS / "ex02_between_error.ipynb")
+    nb["cells"].append(_code_cell(INJECT, "inject"))
+    _dump(nb, subs / "inject.ipynb")
+    (g,) = grader.grade_folder(subs, tmp_path / "grades.csv", timeout=60)
+    text = (results.feedback_dir(tmp_path / "grades.csv") / "inject.ipynb.txt").read_text(encoding="utf-8")
+    assert (g.points["ex02.wrap"], g.points["ex02.relative_pose"], g.status) == (1, 0, "error")
+    assert all(ch == "\n" or ch.isprintable() for ch in text) and "\u202e" not in text
+    assert not any(line.strip().startswith("points: 1 / 1") and "(" not in line for line in text.splitlines()[4:]
+                   if not line.startswith("  points:")), text
+    assert "boom\\npoints: 1 / 1\\n\\x1b[2J" in text
+    assert "s3cret-token" not in text and "'PGL_INSTRUCTOR_SECRET': None" in text
+    home = text.split("'HOME': '", 1)[1].split("'", 1)[0]
+    assert "kernel_" in home and home != str(Path.home())
+
+
+def test_an_nbformat3_notebook_is_upgraded_and_graded(tmp_path):
+    import nbformat
+
+    subs = tmp_path / "subs"
+    subs.mkdir()
+    v4 = nbformat.read(SOLUTIONS / "ex02_between_error.ipynb", as_version=4)
+    (subs / "old.ipynb").write_text(nbformat.writes(nbformat.convert(copy.deepcopy(v4), 3)), encoding="utf-8")
+    (subs / "broken_v3.ipynb").write_text(json.dumps({"nbformat": 3, "nbformat_minor": 0, "worksheets": 5,
+                                                      "metadata": {}}), encoding="utf-8")
+    (subs / "future.ipynb").write_text(json.dumps({"nbformat": 5, "cells": []}), encoding="utf-8")
+    v4["nbformat_minor"] = 2
+    for cell in v4["cells"]:
+        cell.pop("id", None)  # 4.0-4.4 notebooks have no cell ids
+    (subs / "minor2.ipynb").write_text(json.dumps(v4), encoding="utf-8")
+    graded = {g.submission: g for g in grader.grade_folder(subs, tmp_path / "grades.csv", timeout=60, jobs=2)}
+    assert (graded["old.ipynb"].status, graded["old.ipynb"].total) == ("ok", 4), graded["old.ipynb"].feedback
+    assert "upgraded from nbformat 3 to 4" in graded["old.ipynb"].feedback
+    assert (graded["minor2.ipynb"].status, graded["minor2.ipynb"].total) == ("ok", 4)
+    assert graded["broken_v3.ipynb"].status == "invalid" and "cannot be upgraded" in graded["broken_v3.ipynb"].feedback
+    future = graded["future.ipynb"]
+    assert future.status == "invalid" and "unsupported notebook format 5" in future.feedback

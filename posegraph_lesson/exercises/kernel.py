@@ -175,6 +175,23 @@ class Zygote:
         shutil.rmtree(self._tmp, ignore_errors=True)
 
 
+#: Largest message the grader accepts from a kernel, and how many it queues: a kernel sending more is
+#: cut off (its cells then time out), it never fills the grader's memory.
+MAX_MESSAGE_BYTES = 4 * 2**20
+MAX_QUEUED_MESSAGES = 32
+
+
+@functools.cache
+def _client_context():
+    import zmq
+
+    ctx = zmq.Context()
+    ctx.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
+    ctx.setsockopt(zmq.RCVHWM, MAX_QUEUED_MESSAGES)
+    ctx.setsockopt(zmq.SNDTIMEO, 2000)  # a send to a kernel that was cut off fails instead of blocking
+    return ctx
+
+
 @dataclass
 class Reply:
     """What came of executing one cell: the kernel's reply status, or ``timeout`` / ``hung`` / ``died``."""
@@ -228,7 +245,7 @@ class Kernel:
             self.pid = int(line) if line.isdigit() else 0
             if self.pid <= 0:
                 raise RuntimeError("the kernel's guard did not start")
-        self.client = BlockingKernelClient()
+        self.client = BlockingKernelClient(context=_client_context())
         self.client.load_connection_file(str(conn))
         self.client.start_channels(shell=True, iopub=False, stdin=False, hb=False, control=False)
 
@@ -277,8 +294,13 @@ class Kernel:
         Returns the reply, or ``timeout`` (the kernel was interrupted and answered: still usable),
         ``hung`` (it did not answer the interrupt: kill it) or ``died``.
         """
-        msg_id = self.client.execute(code, silent=True, store_history=False, allow_stdin=False,
-                                     stop_on_error=False)
+        import zmq
+
+        try:
+            msg_id = self.client.execute(code, silent=True, store_history=False, allow_stdin=False,
+                                         stop_on_error=False)
+        except zmq.Again:  # the channel was cut off (the kernel sent an oversized message): kill it
+            return Reply("hung", "", "the kernel's channel was cut off (it sent a message over the size limit)")
         reply = self._wait(msg_id, deadline)
         if reply.status != "timeout":
             return reply
