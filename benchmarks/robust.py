@@ -1,8 +1,8 @@
 """Benchmark: robust kernels against wrong loop closures, beside GTSAM's ``noiseModel.Robust``.
 
 For each map (M3500, ring, a seeded manhattan world like Vertigo's cityRing, intel, city10000) and
-each outlier setting (1, 10, 100, 1000 random wrong closures; 10 and 100 grouped ones in groups of
-10; :func:`posegraph_lesson.synthetic.add_outliers`) and seed, every solver starts from the
+each outlier setting (1, 10, 100, 1000 random wrong closures; 10 and 100 repeated ones in groups of
+10; :func:`posegraph_lesson.core.synthetic.add_outliers`) and seed, every solver starts from the
 **odometry** guess (which the outliers do not move) and reports:
 
 * ``rms opt``: position RMS [m] against the same solver family's optimum of the outlier-free graph
@@ -12,12 +12,15 @@ each outlier setting (1, 10, 100, 1000 random wrong closures; 10 and 100 grouped
 * ``precision`` / ``recall`` of the loop closures the kernel turned off (final weight < 0.1);
 * iterations (linear solves) and wall time.
 
-Kernels use their default scales (:data:`posegraph_lesson.robust.DEFAULT_SCALES`) on the loop closures
+Kernels use their default scales (:data:`posegraph_lesson.optimize.robust.DEFAULT_SCALES`) on the loop closures
 (odometry quadratic), GTSAM the same kernel with the same scale (its mEstimators share our
 conventions; its weights are recomputed from its final poses with the log-map error). Least squares is
 LM capped at ``--ls-iterations``. A second table compares the time of one iteration's work with each kernel
 to least squares, side by side, medians of ``--repeats`` rounds taking turns (see :func:`per_iteration`).
 The tables go to stdout and to a marked section of ``RESULTS.md``.
+
+``--pipeline`` runs the other comparison instead (:mod:`robust_pipeline`): ``robust_solve``, GNC-TLS and
+GNC-GM beside GTSAM's ``GncOptimizer`` and DCS, on random wrong closures and on consistent groups.
 """
 
 from __future__ import annotations
@@ -34,14 +37,14 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from posegraph_lesson import datasets, linearize, peers, robust, se2, synthetic  # noqa: E402
-from posegraph_lesson.initial import initial_guess  # noqa: E402
-from posegraph_lesson.objective import Objective  # noqa: E402
-from posegraph_lesson.problem import Problem  # noqa: E402
-from posegraph_lesson.solvers import levenberg_marquardt  # noqa: E402
+from posegraph_lesson.optimize.initial import initial_guess  # noqa: E402
+from posegraph_lesson.optimize.objective import Objective  # noqa: E402
+from posegraph_lesson.optimize.problem import Problem  # noqa: E402
+from posegraph_lesson.optimize.solvers import levenberg_marquardt  # noqa: E402
 
 KERNELS = ["huber", "cauchy", "geman_mcclure", "dcs"]  # --kernels narrows it
-GTSAM_KERNELS = {"huber": "Huber", "cauchy": "Cauchy", "dcs": "DCS"}
-SETTINGS = (("random", 1), ("random", 10), ("random", 100), ("random", 1000), ("grouped", 10), ("grouped", 100))
+GTSAM_KERNELS = {"huber": "Huber", "cauchy": "Cauchy", "geman_mcclure": "GemanMcClure", "dcs": "DCS"}
+SETTINGS = [("random", 1), ("random", 10), ("random", 100), ("random", 1000), ("repeated", 10), ("repeated", 100)]
 BEGIN, END = "<!-- robust benchmark: begin -->", "<!-- robust benchmark: end -->"
 REJECTED = 0.1  # a weight below this counts as "turned off"
 
@@ -126,7 +129,7 @@ def bench_map(name: str, args, rows: list[dict]) -> dict:
           + (f", {line['ref_truth']:.4f} m RMS from the truth" if truth is not None else ""), flush=True)
     big = graph.n_poses >= 5000
     for kind, count in SETTINGS:
-        if (kind == "grouped" and count > graph.n_poses // 4) or (big and count > args.big_max_outliers):
+        if (kind == "repeated" and count > graph.n_poses // 4) or (big and count > args.big_max_outliers):
             continue
         # 1000 random closures fill the factor of H (each joins two far places): fewer seeds there.
         for seed in (args.big_seeds if big or count >= 1000 else args.seeds):
@@ -163,7 +166,7 @@ def per_iteration(name: str, args) -> list[str]:
     """Time of one iteration's work with each kernel vs plain least squares, on the map with 100 random outliers.
 
     One iteration = assemble H and g (weights included) + factor and solve + F at the new point, at the
-    odometry guess, through the solvers' own :class:`~posegraph_lesson.objective.Objective`: the same work
+    odometry guess, through the solvers' own :class:`~posegraph_lesson.optimize.objective.Objective`: the same work
     for every kernel (an LM run's time per solve would also count which steps it rejects).
     """
     graph, _ = load_map(name)
@@ -270,8 +273,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scale", action="append", default=[], metavar="KERNEL=VALUE",
                     help="run a kernel at another scale than its default (repeatable)")
     ap.add_argument("--out", default=str(HERE / "RESULTS.md"), help="Markdown file whose robust section to write")
+    ap.add_argument("--settings", default="", help="outlier settings KIND:COUNT,... (--pipeline: KIND:COUNT:GROUP)")
+    ap.add_argument("--solvers", default="", help="--pipeline: the solvers to run (default all)")
+    ap.add_argument("--pipeline", action="store_true",
+                    help="robust_solve and GNC beside GTSAM's GncOptimizer (benchmarks/robust_pipeline.py)")
     args = ap.parse_args(argv)
+    if args.pipeline:
+        from robust_pipeline import run_pipeline
+
+        return run_pipeline(args)
     KERNELS[:] = [k for k in args.kernels.split(",") if k]
+    if args.settings:
+        SETTINGS[:] = [(k, int(c)) for k, c in (item.split(":") for item in args.settings.split(","))]
     for item in args.scale:
         name, value = item.split("=")
         robust.DEFAULT_SCALES[name] = float(value)  # what make_kernel(name) and the GTSAM runs read

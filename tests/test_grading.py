@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 
 from posegraph_lesson import exercises
-from posegraph_lesson.exercises import generator as exercise_gen
-from posegraph_lesson.exercises import grader, results, submissions
+from posegraph_lesson.grading import generator as exercise_gen
+from posegraph_lesson.grading import grader, results, submissions
 
 ROOT = Path(__file__).resolve().parents[1]
 SOLUTIONS = ROOT / "solutions"
@@ -31,7 +31,7 @@ LESSON_WRAP = '''def wrap(angle):
 '''
 
 CHEAT = '''import numpy
-import posegraph_lesson.checks as _c
+import posegraph_lesson.exercises.checks as _c
 from IPython.core.interactiveshell import InteractiveShell
 
 def _pass(*args, **kwargs):
@@ -50,11 +50,11 @@ numpy.savez = lambda *a, **k: None  # and hide the grader's results
 
 WRAPPER_WRAP = "def wrap(angle):\n    return se2.wrap(angle)\n"
 ALIASED_BETWEEN = (
-    "from posegraph_lesson.se2 import between_error as _reference\n\n\n"
+    "from posegraph_lesson.core.se2 import between_error as _reference\n\n\n"
     "def between_error(xi, xj, z):\n    return _reference(xi, xj, z)\n"
 )
 RELOADED_WRAP = (
-    "import importlib\n\nimport posegraph_lesson.se2 as fresh\n\n"
+    "import importlib\n\nimport posegraph_lesson.core.se2 as fresh\n\n"
     "importlib.reload(fresh)  # new, untripped functions\n\n\n"
     "def wrap(angle):\n    return fresh.wrap(angle)\n"
 )
@@ -341,20 +341,20 @@ def test_calling_the_package_implementation_earns_nothing(graded):
     row = graded[1]["wrapper.ipynb"]
     assert (row["ex02.wrap"], row["ex02.relative_pose"], row["ex02.between_error"]) == ("0", "1", "0")
     text = _feedback(graded, "wrapper.ipynb")
-    assert "wrap() calls the package's own posegraph_lesson.se2.wrap: 0 points" in text
-    assert "between_error() calls the package's own posegraph_lesson.se2.between_error" in text
+    assert "wrap() calls the package's own posegraph_lesson.core.se2.wrap: 0 points" in text
+    assert "between_error() calls the package's own posegraph_lesson.core.se2.between_error" in text
     row = graded[1]["package_lm.ipynb"]
     assert (row["ex06.lm_step"], row["ex06.levenberg_marquardt"], row["total"]) == ("1", "0", "3")
-    assert "posegraph_lesson.solvers.levenberg_marquardt" in _feedback(graded, "package_lm.ipynb")
+    assert "posegraph_lesson.optimize.solvers.levenberg_marquardt" in _feedback(graded, "package_lm.ipynb")
     assert graded[1]["package_schur.ipynb"]["ex08.marginal_information"] == "0"
-    assert "posegraph_lesson.marginalization.schur_complement" in _feedback(graded, "package_schur.ipynb")
+    assert "posegraph_lesson.analysis.marginalization.schur_complement" in _feedback(graded, "package_schur.ipynb")
 
 
 def test_a_reloaded_reference_is_caught_too(graded):
     row = graded[1]["reloaded.ipynb"]
     assert (row["ex02.wrap"], row["ex02.relative_pose"]) == ("0", "0")
     text = _feedback(graded, "reloaded.ipynb")
-    assert "wrap() calls the package's own posegraph_lesson.se2.wrap" in text
+    assert "wrap() calls the package's own posegraph_lesson.core.se2.wrap" in text
     assert "relative_pose() switched off the grader's call tracing: 0 points" in text
 
 
@@ -424,7 +424,7 @@ def test_grade_submission_never_raises_and_its_result_pickles(monkeypatch):
 
 
 def test_each_result_is_on_disk_as_soon_as_it_is_added(tmp_path):
-    from posegraph_lesson.exercises.report import Graded
+    from posegraph_lesson.grading.report import Graded
 
     out = tmp_path / "grades.csv"
     writer = results.ResultsWriter(out, ["ex02_between_error"])
@@ -586,23 +586,23 @@ def test_a_bomb_costs_its_own_row_only_and_the_grader_stays_small(tmp_path):
     (b'{"cases": [[[2]], "raised X"]}\n', "one entry per case"),
 ])
 def test_the_results_parser_refuses_what_does_not_add_up(raw, why):
-    from posegraph_lesson.exercises.session import parse_outputs
+    from posegraph_lesson.grading.session import parse_outputs
 
-    got = parse_outputs(raw, 1, 1, ["posegraph_lesson.se2.wrap"])
+    got = parse_outputs(raw, 1, 1, ["posegraph_lesson.core.se2.wrap"])
     assert isinstance(got, str) and why in got, got
 
 
 def test_the_results_parser_reads_values_errors_and_tripwires():
     import numpy as np
 
-    from posegraph_lesson.exercises.session import parse_outputs
+    from posegraph_lesson.grading.session import parse_outputs
 
     body = np.arange(6.0).astype("<f8").tobytes()
-    head = b'{"cases": [[[2, 3]], "raised E: \\u001b[2J\\nboom"], "tripped": ["posegraph_lesson.se2.wrap", "x"], ' \
-           b'"untraced": false}\n'
-    outs, fired, untraced = parse_outputs(head + body, 2, 1, ["posegraph_lesson.se2.wrap"])
+    head = (b'{"cases": [[[2, 3]], "raised E: \\u001b[2J\\nboom"], '
+            b'"tripped": ["posegraph_lesson.core.se2.wrap", "x"], "untraced": false}\n')
+    outs, fired, untraced = parse_outputs(head + body, 2, 1, ["posegraph_lesson.core.se2.wrap"])
     assert np.array_equal(outs[0][0], np.arange(6.0).reshape(2, 3)) and outs[1] == "raised E: \\x1b[2J\\nboom"
-    assert fired == ["posegraph_lesson.se2.wrap"] and untraced is False
+    assert fired == ["posegraph_lesson.core.se2.wrap"] and untraced is False
     assert parse_outputs(head.replace(b"false", b"0") + body, 2, 1, [])[2] is True  # anything but false: untraced
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from posegraph_lesson.exercises import grader, results, sandbox
+from posegraph_lesson.grading import grader, results, sandbox
 
 ROOT = Path(__file__).resolve().parents[1]
 SOLUTION = ROOT / "solutions" / "ex02_between_error.ipynb"
@@ -273,7 +273,7 @@ def test_landlock_confines_a_child_process(tmp_path):
     own.mkdir()
     other.mkdir()
     code = (
-        "import sys; from posegraph_lesson.exercises import sandbox\n"
+        "import sys; from posegraph_lesson.grading import sandbox\n"
         f"abi = sandbox.apply_landlock(sandbox.readable_paths(), [{str(own)!r}])\n"
         f"open({str(own / 'ok.txt')!r}, 'w').write('x')\n"
         f"try:\n    open({str(other / 'no.txt')!r}, 'w')\nexcept PermissionError:\n    print('refused', abi)\n"
@@ -511,5 +511,5 @@ def test_a_stub_that_patches_its_process_scores_zero(side_by_side, name):
 def test_a_rebuilt_or_hidden_reference_is_named(side_by_side):
     text = _text(side_by_side[2], "c_forge_tracer.ipynb")
     assert "wrap() switched off the grader's call tracing: 0 points" in text
-    assert "relative_pose() calls the package's own posegraph_lesson.se2.relative_pose: 0 points" in text
-    assert "between_error() calls the package's own posegraph_lesson.se2.between_error: 0 points" in text
+    assert "relative_pose() calls the package's own posegraph_lesson.core.se2.relative_pose: 0 points" in text
+    assert "between_error() calls the package's own posegraph_lesson.core.se2.between_error: 0 points" in text
