@@ -10,6 +10,8 @@ to the grader over Unix sockets in its own folder.
 
 from __future__ import annotations
 
+import atexit
+import functools
 import json
 import os
 import queue
@@ -34,16 +36,38 @@ PRELOAD = ("numpy", "scipy.sparse", "scipy.sparse.linalg", "scipy.linalg", "pose
 _KERNEL_ARGS = ("--HistoryManager.enabled=False",)
 
 
+#: Variables of the grader's environment a kernel inherits (besides LC_*): locale and time zone only.
+ENV_ALLOWED = ("LANG", "LANGUAGE", "TZ")
+
+
+@functools.cache
+def package_path() -> str:
+    """A folder holding only a link to the package the grader itself runs, for the kernels' ``PYTHONPATH``.
+
+    A kernel then imports the very package the grader imports (a worktree on ``PYTHONPATH``, an editable
+    install or site-packages), and nothing else beside it is on its path.
+    """
+    folder = tempfile.mkdtemp(prefix="pgl_package_")
+    os.symlink(Path(__file__).resolve().parents[1], Path(folder) / "posegraph_lesson")
+    atexit.register(shutil.rmtree, folder, True)
+    return folder
+
+
 def kernel_env(workdir: Path) -> dict[str, str]:
-    """The kernel's environment: the grader's, minus strict-mode switches, with every cache in ``workdir``."""
-    env = dict(os.environ)
-    for key in ("POSEGRAPH_LESSON_STRICT", "NBGRADER_EXECUTION", "JPY_PARENT_PID"):
-        env.pop(key, None)
+    """The kernel's environment: an allow-list (never the instructor's variables), every cache in ``workdir``."""
+    env = {k: v for k, v in os.environ.items() if k in ENV_ALLOWED or k.startswith("LC_")}
+    env.setdefault("LANG", "C.UTF-8")
     env.update({
+        "PATH": os.pathsep.join((str(Path(sys.executable).parent), "/usr/local/bin", "/usr/bin", "/bin")),
+        "HOME": str(workdir),
+        "PYTHONPATH": package_path(),
+        "PYTHONNOUSERSITE": "1",
         "MPLBACKEND": "Agg",
         "OMP_NUM_THREADS": "1",
         "OPENBLAS_NUM_THREADS": "1",
         "MKL_NUM_THREADS": "1",
+        "NUMEXPR_NUM_THREADS": "1",
+        "VECLIB_MAXIMUM_THREADS": "1",
         "PYDEVD_DISABLE_FILE_VALIDATION": "1",
         "JUPYTER_PLATFORM_DIRS": "1",
         "PYTHONDONTWRITEBYTECODE": "1",
@@ -151,6 +175,23 @@ class Zygote:
         shutil.rmtree(self._tmp, ignore_errors=True)
 
 
+#: Largest message the grader accepts from a kernel, and how many it queues: a kernel sending more is
+#: cut off (its cells then time out), it never fills the grader's memory.
+MAX_MESSAGE_BYTES = 4 * 2**20
+MAX_QUEUED_MESSAGES = 32
+
+
+@functools.cache
+def _client_context():
+    import zmq
+
+    ctx = zmq.Context()
+    ctx.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
+    ctx.setsockopt(zmq.RCVHWM, MAX_QUEUED_MESSAGES)
+    ctx.setsockopt(zmq.SNDTIMEO, 2000)  # a send to a kernel that was cut off fails instead of blocking
+    return ctx
+
+
 @dataclass
 class Reply:
     """What came of executing one cell: the kernel's reply status, or ``timeout`` / ``hung`` / ``died``."""
@@ -182,11 +223,14 @@ class Kernel:
 
         # The grader's files for this kernel go in a folder of a fresh random name: an earlier kernel of the
         # same submission may have planted links in the workdir under any name it could predict.
-        own = Path(tempfile.mkdtemp(prefix="kernel_", dir=workdir))
+        own = workdir / secrets.token_hex(16)  # unguessable, and listed by nobody but this kernel
+        own.mkdir(mode=0o700)
+        self.own = own
         conn = own / "connection.json"
         (workdir / "tmp").mkdir(exist_ok=True)
         write_connection_file(str(conn), ip=str(own / "k"), transport="ipc", key=secrets.token_hex(16).encode())
-        policy = sandbox.Policy(sandbox.readable_paths(), (str(workdir),), int(memory_mib * 2**20), int(cpu_seconds))
+        policy = sandbox.Policy((*sandbox.readable_paths(), package_path()), (str(workdir),),
+                                int(memory_mib * 2**20), int(cpu_seconds))
         log = own / "kernel.log"
         self.proc: subprocess.Popen | None = None
         if zygote is not None:
@@ -201,7 +245,7 @@ class Kernel:
             self.pid = int(line) if line.isdigit() else 0
             if self.pid <= 0:
                 raise RuntimeError("the kernel's guard did not start")
-        self.client = BlockingKernelClient()
+        self.client = BlockingKernelClient(context=_client_context())
         self.client.load_connection_file(str(conn))
         self.client.start_channels(shell=True, iopub=False, stdin=False, hb=False, control=False)
 
@@ -232,8 +276,17 @@ class Kernel:
                          str(content.get("evalue", ""))[:300])
 
     def wait_ready(self, deadline: float) -> Reply:
-        """Block until the kernel answers a kernel_info request."""
-        return self._wait(self.client.kernel_info(), deadline)
+        """Block until the kernel answers a kernel_info request, then remove its socket files.
+
+        The grader's shell connection is established by then and lives on; with the files gone no other
+        process (another kernel above all) can connect to any of this kernel's channels, whatever it knows.
+        """
+        reply = self._wait(self.client.kernel_info(), deadline)
+        if reply.status == "ok":
+            for entry in os.scandir(self.own):
+                if entry.name != "kernel.log":
+                    os.unlink(entry.path)
+        return reply
 
     def run(self, code: str, deadline: float) -> Reply:
         """Execute ``code``; on a timeout interrupt it and wait up to 3 s more for the reply.
@@ -241,8 +294,13 @@ class Kernel:
         Returns the reply, or ``timeout`` (the kernel was interrupted and answered: still usable),
         ``hung`` (it did not answer the interrupt: kill it) or ``died``.
         """
-        msg_id = self.client.execute(code, silent=False, store_history=False, allow_stdin=False,
-                                     stop_on_error=False)
+        import zmq
+
+        try:
+            msg_id = self.client.execute(code, silent=True, store_history=False, allow_stdin=False,
+                                         stop_on_error=False)
+        except zmq.Again:  # the channel was cut off (the kernel sent an oversized message): kill it
+            return Reply("hung", "", "the kernel's channel was cut off (it sent a message over the size limit)")
         reply = self._wait(msg_id, deadline)
         if reply.status != "timeout":
             return reply
