@@ -101,6 +101,7 @@ def test_the_grader_gives_zero_to_an_answer_inverting_all_of_h(tmp_path):
                               "    return np.linalg.inv(H)[np.ix_(k, k)]\n")
     path = tmp_path / "full_inverse.ipynb"
     path.write_text(json.dumps(nb), encoding="utf-8")
-    result = grader.grade_notebook(path, timeout=60.0, work=tmp_path)
-    assert result.points == {"ex08.marginal_information": 2, "ex08.marginal_covariance": 0}
-    assert "numpy.linalg.inv" in "\n".join(t.report() for t in result.tasks)
+    result = grader.grade_notebook(path, timeout=120.0)  # the kernel in the system's temp dir (short socket paths)
+    report = "\n".join(t.report() for t in result.tasks)
+    assert result.points == {"ex08.marginal_information": 2, "ex08.marginal_covariance": 0}, (result.notes, report)
+    assert "it calls numpy.linalg.inv, which this task rules out" in report
