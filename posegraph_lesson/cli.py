@@ -97,6 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--jobs", type=int, default=1)
     g.add_argument("--require-sandbox", action="store_true",
                    help="refuse to grade where the kernels cannot be confined (Landlock, Linux 5.13+)")
+    g.add_argument("--scheduler", metavar="ADDRESS",
+                   help="grade on a Dask cluster: its scheduler's address (tcp://host:8786), or local:N to start "
+                        "N worker processes here; the workers' threads replace --jobs (needs the cluster extra)")
     g.set_defaults(func=_grade)
     return p
 

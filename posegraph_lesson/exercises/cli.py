@@ -2,7 +2,8 @@
 
 Options (defined with the other commands in :mod:`posegraph_lesson.cli`): ``--timeout`` seconds per
 submission, ``--memory`` MiB per kernel, ``--jobs`` submissions in parallel, ``--require-sandbox`` to
-refuse grading where the kernels cannot be confined with Landlock.
+refuse grading where the kernels cannot be confined with Landlock, ``--scheduler`` to grade on a Dask
+cluster (:mod:`posegraph_lesson.exercises.cluster`). Ctrl-C stops a run and keeps what finished.
 """
 
 from __future__ import annotations
@@ -11,17 +12,34 @@ import sys
 from typing import Any
 
 from .grader import grade_folder
-from .report import feedback_dir
+from .report import GradeResult, feedback_dir
+
+
+def _on_cluster(args: Any) -> list[GradeResult]:
+    try:
+        from .cluster import GradeOptions, grade_on_cluster
+    except ImportError as exc:
+        raise ValueError(f"--scheduler needs Dask ({exc}): pip install 'posegraph_lesson[cluster]'") from exc
+    options = GradeOptions(timeout=float(args.timeout), memory_mib=float(args.memory),
+                           require_sandbox=bool(getattr(args, "require_sandbox", False)))
+    return grade_on_cluster(args.submissions, args.out, args.scheduler, options=options, progress=True)
 
 
 def main_grade(args: Any) -> int:
-    """Run the ``grade`` command on parsed arguments; the exit status (2 for a usage error)."""
+    """Run the ``grade`` command on parsed arguments; the exit status (2 for a usage error, 130 on Ctrl-C)."""
     try:
-        results = grade_folder(args.submissions, args.out, timeout=float(args.timeout),
-                               memory_mib=float(args.memory), jobs=int(args.jobs), progress=True,
-                               require_sandbox=bool(getattr(args, "require_sandbox", False)))
+        if getattr(args, "scheduler", None):
+            results = _on_cluster(args)
+        else:
+            results = grade_folder(args.submissions, args.out, timeout=float(args.timeout),
+                                   memory_mib=float(args.memory), jobs=int(args.jobs), progress=True,
+                                   require_sandbox=bool(getattr(args, "require_sandbox", False)))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: the submissions that finished are in {args.out} (feedback in "
+              f"{feedback_dir(args.out)}/)", file=sys.stderr)
+        return 130
     print(f"graded {len(results)} submissions -> {args.out} (feedback in {feedback_dir(args.out)}/)")
     return 0
