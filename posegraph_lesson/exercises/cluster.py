@@ -201,7 +201,8 @@ def connect(spec: str, connect_timeout: float = 30.0) -> Iterator[Client]:
     if isinstance(target, int):
         with dask.config.set(SCHEDULER_CONFIG), _sigint_ignored():  # the workers inherit SIG_IGN
             cluster = LocalCluster(n_workers=target, threads_per_worker=1, processes=True, memory_limit=0,
-                                   dashboard_address=None, silence_logs=logging.CRITICAL)
+                                   host="127.0.0.1", dashboard_address=None, silence_logs=logging.CRITICAL,
+                                   scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})  # no fixed port
         try:
             with Client(cluster, set_as_default=False) as client:
                 yield client
