@@ -25,6 +25,7 @@ cloudpickle = pytest.importorskip("cloudpickle")
 
 from posegraph_lesson.exercises import cluster, grader, report  # noqa: E402
 from posegraph_lesson.exercises.progress import Progress, duration  # noqa: E402
+from posegraph_lesson.exercises.results import feedback_dir  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT = 60.0  # seconds per submission: generous, the machine may be loaded
@@ -54,7 +55,8 @@ def _rows(path: Path) -> list[list[str]]:
 
 
 def _feedback(out: Path) -> dict[str, str]:
-    return {p.name: p.read_text(encoding="utf-8") for p in sorted(report.feedback_dir(out).iterdir())}
+    root = feedback_dir(out)
+    return {p.relative_to(root).as_posix(): p.read_text(encoding="utf-8") for p in sorted(root.rglob("*.txt"))}
 
 
 def test_cluster_grades_like_jobs_row_by_row(tmp_path, client):
@@ -66,7 +68,7 @@ def test_cluster_grades_like_jobs_row_by_row(tmp_path, client):
     (subs / "eve.ipynb").write_text("{not json", encoding="utf-8")
     local = grader.grade_folder(subs, tmp_path / "jobs" / "grades.csv", timeout=TIMEOUT, jobs=2, seed=SEED)
     remote = cluster.grade_on_cluster(subs, tmp_path / "dask" / "grades.csv", client=client,
-                                      options=cluster.GradeOptions(timeout=TIMEOUT, seed=SEED))
+                                      options=grader.GradeOptions(timeout=TIMEOUT, seed=SEED))
     jobs, dask = _rows(tmp_path / "jobs" / "grades.csv"), _rows(tmp_path / "dask" / "grades.csv")
     assert len(jobs) == 6
     for a, b in zip(jobs, dask, strict=True):
@@ -98,7 +100,7 @@ def test_a_killed_worker_costs_only_its_submission_which_is_retried(tmp_path, cl
     out = tmp_path / "grades.csv"
     done: dict[str, list] = {}
     run = threading.Thread(target=lambda: done.setdefault("results", cluster.grade_on_cluster(
-        subs, out, client=client, options=cluster.GradeOptions(timeout=TIMEOUT))))
+        subs, out, client=client, options=grader.GradeOptions(timeout=TIMEOUT))))
     run.start()
     addr = _processing_worker(client, "-000002", time.monotonic() + 120)  # c_slow.ipynb: the third in order
     pid = client.run(os.getpid, workers=[addr])[addr]
@@ -109,21 +111,19 @@ def test_a_killed_worker_costs_only_its_submission_which_is_retried(tmp_path, cl
     results = {r.submission: r for r in done["results"]}
     assert sorted(results) == ["a.ipynb", "b.ipynb", "c_slow.ipynb", "d.ipynb"]
     for r in results.values():  # the killed one was graded again elsewhere; the others never noticed
-        assert (r.status, r.total) == ("ok", r.max), r.feedback()
+        assert (r.status, r.total) == ("ok", r.max), r.feedback
     assert len(_rows(out)) == 5
 
 
 def _fake_grade(name, data, options, *, zygote, work):
     """A grader that kills its own worker for a ``poison`` submission (counting the attempts)."""
-    from posegraph_lesson.exercises.report import GradeResult
+    from posegraph_lesson.exercises.report import Graded
 
     if data.startswith(b"poison "):
         with open(data.split(b" ", 1)[1].decode(), "a") as f:
             f.write(f"{os.getpid()}\n")
         os.kill(os.getpid(), signal.SIGKILL)
-    result = GradeResult(name, sandbox="fake")
-    result.seconds = 0.01
-    return result
+    return Graded(name, "", {}, 0, 0, "ok", "graded by a fake\n", 0.01)
 
 
 def test_a_submission_that_kills_every_worker_is_retried_once_then_reported(tmp_path, client):
@@ -138,7 +138,7 @@ def test_a_submission_that_kills_every_worker_is_retried_once_then_reported(tmp_
     assert status == {"s0.ipynb": "ok", "s1.ipynb": "ok", "s2.ipynb": "error", "s3.ipynb": "ok", "s4.ipynb": "ok"}
     pids = tries.read_text().split()
     assert len(pids) == 2 and pids[0] != pids[1]  # one retry, on another worker process
-    text = (report.feedback_dir(out) / "s2.ipynb.txt").read_text()
+    text = (feedback_dir(out) / "s2.ipynb.txt").read_text()
     assert "the Dask worker grading it died twice" in text
     assert [row[-1] for row in _rows(out)[1:]] == ["ok", "ok", "error", "ok", "ok"]
 
@@ -167,15 +167,14 @@ def test_every_worker_is_checked_before_and_during_the_run(client):
         with pytest.raises(ValueError, match=f"worker {one}: --require-sandbox"):
             cluster.check_workers(client, require_sandbox=True)
         # a worker that joined after the check: refused per submission, nothing of it runs there
-        fut = client.submit(cluster.grade_on_worker, _fake_grade, "late.ipynb", b"{}",
-                            cluster.GradeOptions(require_sandbox=True), cluster.fingerprint(), workers=[one],
-                            pure=False)
+        fut = client.submit(cluster.grade_on_worker, _fake_grade, "late.ipynb", b"{}", grader.GradeOptions(),
+                            cluster.fingerprint(), True, workers=[one], pure=False)
         r = fut.result()
-        assert r.status == "error" and "--require-sandbox" in r.feedback() and one in r.feedback()
-        fut = client.submit(cluster.grade_on_worker, _fake_grade, "other.ipynb", b"{}", cluster.GradeOptions(),
-                            "0" * 16, pure=False)
+        assert r.status == "error" and "--require-sandbox" in r.feedback and one in r.feedback
+        fut = client.submit(cluster.grade_on_worker, _fake_grade, "other.ipynb", b"{}", grader.GradeOptions(),
+                            "0" * 16, False, pure=False)
         r = fut.result()
-        assert r.status == "error" and "another copy of posegraph_lesson" in r.feedback()
+        assert r.status == "error" and "another copy of posegraph_lesson" in r.feedback
     finally:
         client.run(_restore_landlock)
         client.unregister_worker_plugin(cluster.PLUGIN)
@@ -209,7 +208,7 @@ def test_ctrl_c_stops_cleanly_and_keeps_what_finished(tmp_path):
     assert "Traceback" not in err and "interrupted" in err
     rows = _rows(out)[1:]
     assert 1 <= len(rows) < 8 and all(r[-1] == "ok" for r in rows)
-    assert len(list(report.feedback_dir(out).iterdir())) == len(rows)
+    assert len(list(feedback_dir(out).rglob("*.txt"))) == len(rows)
 
 
 def test_scheduler_specs():
@@ -234,11 +233,8 @@ class _Clock:
         return self.t
 
 
-def _result(name: str, status: str = "ok") -> report.GradeResult:
-    r = report.GradeResult(name, exercise="ex02_between_error", max=4, points={"ex02.wrap": 1})
-    if status != "ok":
-        r.note(status, "why")
-    return r
+def _result(name: str, status: str = "ok") -> report.Graded:
+    return report.Graded(name, "ex02_between_error", {"ex02.wrap": 1}, 1, 4, status, "")
 
 
 def test_progress_bar_on_a_terminal_shows_count_rate_and_time_left():

@@ -3,7 +3,8 @@
 Options (defined with the other commands in :mod:`posegraph_lesson.cli`): ``--timeout`` seconds per
 submission, ``--memory`` MiB per kernel, ``--jobs`` submissions in parallel, ``--require-sandbox`` to
 refuse grading where the kernels cannot be confined with Landlock, ``--scheduler`` to grade on a Dask
-cluster (:mod:`posegraph_lesson.exercises.cluster`). Ctrl-C stops a run and keeps what finished.
+cluster (:mod:`posegraph_lesson.exercises.cluster`). Ctrl-C stops a run; the rows of the submissions
+that finished are in the CSV.
 """
 
 from __future__ import annotations
@@ -11,18 +12,19 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-from .grader import grade_folder
-from .report import GradeResult, feedback_dir
+from .grader import GradeOptions, grade_folder
+from .report import Graded
+from .results import feedback_dir
 
 
-def _on_cluster(args: Any) -> list[GradeResult]:
+def _on_cluster(args: Any) -> list[Graded]:
     try:
-        from .cluster import GradeOptions, grade_on_cluster
+        from .cluster import grade_on_cluster
     except ImportError as exc:
         raise ValueError(f"--scheduler needs Dask ({exc}): pip install 'posegraph_lesson[cluster]'") from exc
-    options = GradeOptions(timeout=float(args.timeout), memory_mib=float(args.memory),
-                           require_sandbox=bool(getattr(args, "require_sandbox", False)))
-    return grade_on_cluster(args.submissions, args.out, args.scheduler, options=options, progress=True)
+    options = GradeOptions(timeout=float(args.timeout), memory_mib=float(args.memory))
+    return grade_on_cluster(args.submissions, args.out, args.scheduler, options=options, progress=True,
+                            require_sandbox=bool(getattr(args, "require_sandbox", False)))
 
 
 def main_grade(args: Any) -> int:

@@ -40,7 +40,6 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -50,29 +49,20 @@ from distributed.diagnostics.plugin import WorkerPlugin
 from distributed.scheduler import KilledWorker
 
 from . import sandbox
-from .catalogue import max_points
-from .grader import _check_arguments, _private_copies, grade_notebook
+from .catalogue import EXERCISES, max_points
+from .grader import GradeOptions, _check_arguments, _refused, exercise_of, grade_submission
 from .kernel import Zygote
+from .plaintext import quote
 from .progress import Progress
-from .report import GradeResult, write_outputs
-from .submissions import find_submissions, identify, identify_by_functions, read_notebook
+from .report import Graded, GradeResult
+from .results import ResultsWriter
+from .submissions import Submission, find_submissions
 
 PLUGIN = "posegraph-lesson-grader"
 #: Scheduler settings of ``local:N`` (and the ones the guide asks a remote scheduler to start with).
 SCHEDULER_CONFIG = {"distributed.scheduler.allowed-failures": 1, "distributed.scheduler.worker-saturation": 1.0}
 #: Submissions in flight per worker thread.
 IN_FLIGHT = 2
-
-
-@dataclass(frozen=True)
-class GradeOptions:
-    """How every submission of a run is graded (travels to the workers with each submission)."""
-
-    timeout: float = 300.0
-    memory_mib: float = 2048.0
-    seed: int | None = None
-    fork: bool = True
-    require_sandbox: bool = False
 
 
 @functools.cache
@@ -120,15 +110,6 @@ class GraderPlugin(WorkerPlugin):
         self.facts = worker_facts()
         self.work = Path(tempfile.mkdtemp(prefix="pgl_grading_"))  # mode 0700
         self.zygote = Zygote() if self.fork and hasattr(__import__("os"), "fork") else None
-        self._symbolic = threading.Lock()
-
-    def prepare(self, data: bytes) -> None:
-        """Derive the SymPy reference once per process, before two threads need it at once."""
-        if b"jacobian_A" in data:
-            with self._symbolic:
-                from .. import symbolic
-
-                symbolic.lambdify_jacobians()
 
     def teardown(self, worker: Any) -> None:
         if self.zygote is not None:
@@ -136,31 +117,18 @@ class GraderPlugin(WorkerPlugin):
         shutil.rmtree(self.work, ignore_errors=True)
 
 
-def grade_bytes(name: str, data: bytes, options: GradeOptions, *, zygote: Zygote | None,
-                work: Path) -> GradeResult:
-    """Grade one submission given as bytes, exactly as the local grader does (never raises)."""
-    folder = Path(tempfile.mkdtemp(prefix="submission_", dir=work))
-    try:
-        path = folder / "submission.ipynb"
-        path.write_bytes(data)
-        return grade_notebook(path, name=name, timeout=options.timeout, memory_mib=options.memory_mib,
-                              seed=options.seed, zygote=zygote, work=work)
-    finally:
-        shutil.rmtree(folder, ignore_errors=True)
+Grade = Callable[..., Graded]
 
 
-Grade = Callable[..., GradeResult]
-
-
-def grade_on_worker(grade: Grade, name: str, data: bytes, options: GradeOptions, expected: str) -> GradeResult:
+def grade_on_worker(grade: Grade, name: str, data: bytes, options: GradeOptions, expected: str,
+                    require_sandbox: bool) -> Graded:
     """The task a worker runs: check this worker, then grade the bytes with its fork server."""
     plugin: GraderPlugin = get_worker().plugins[PLUGIN]
-    why = refusal(plugin.facts, expected, options.require_sandbox)
+    why = refusal(plugin.facts, expected, require_sandbox)
     if why:
         result = GradeResult(name, sandbox=plugin.facts["sandbox"])
         result.note("error", f"not graded on worker {get_worker().address}: {why}")
-        return result
-    plugin.prepare(data)
+        return result.graded()
     return grade(name, data, options, zygote=plugin.zygote, work=plugin.work)
 
 
@@ -230,21 +198,18 @@ def check_workers(client: Client, require_sandbox: bool, wait: float = 60.0) -> 
     return facts
 
 
-def lost(name: str, data: bytes, reason: str) -> GradeResult:
+def lost(name: str, data: bytes, reason: str) -> Graded:
     """The row of a submission the cluster could not grade: its exercise (when known) with no points."""
     result = GradeResult(name)
-    nb, _ = read_notebook(data)
-    exercise = (identify(nb) or identify_by_functions(nb)[0]) if nb is not None else None
+    exercise = exercise_of(data)
     if exercise:
-        from .catalogue import EXERCISES
-
         result.exercise, result.max = exercise, max_points(exercise)
         result.points = {t.column: 0 for t in EXERCISES[exercise]}
     result.note("error", reason)
-    return result
+    return result.graded()
 
 
-def outcome(future: Future, name: str, data: bytes) -> GradeResult:
+def outcome(future: Future, name: str, data: bytes) -> Graded:
     """A finished future's result, or the row saying why it has none."""
     if future.status == "finished":
         return future.result()
@@ -257,17 +222,17 @@ def outcome(future: Future, name: str, data: bytes) -> GradeResult:
         reason = (f"not graded: the Dask worker grading it died {'twice' if n == 2 else f'{n} times'} "
                   f"(last {exc.last_worker.address})")
     else:
-        reason = f"not graded: the cluster failed on it ({type(exc).__name__}: {exc})"
+        reason = f"not graded: the cluster failed on it ({type(exc).__name__}: {quote(exc)})"
     return lost(name, data, reason)
 
 
 class _Run:
     """The submissions of one run going through the cluster, a bounded number at a time."""
 
-    def __init__(self, client: Client, items: Sequence[tuple[str, Path]], options: GradeOptions,
-                 grade: Grade) -> None:
-        self.client, self.options, self.grade = client, options, grade
-        self.todo = list(reversed(list(enumerate(items))))
+    def __init__(self, client: Client, subs: Sequence[Submission], options: GradeOptions, grade: Grade,
+                 require_sandbox: bool) -> None:
+        self.client, self.options, self.grade, self.require_sandbox = client, options, grade, require_sandbox
+        self.todo = [(k, s) for k, s in reversed(list(enumerate(subs))) if s.copy is not None]
         self.running: dict[str, tuple[int, str, bytes]] = {}
         self.stream = as_completed(loop=client.loop)
         self.token = secrets.token_hex(4)  # keys unique on a scheduler shared by several runs
@@ -283,14 +248,15 @@ class _Run:
 
     def top_up(self) -> None:
         while self.todo and len(self.running) < self.slots():
-            k, (name, path) = self.todo.pop()
-            data = path.read_bytes()
-            fut = self.client.submit(grade_on_worker, self.grade, name, data, self.options, fingerprint(),
-                                     key=f"grade-{self.token}-{k:06d}", pure=False)
-            self.running[fut.key] = (k, name, data)
+            k, sub = self.todo.pop()
+            assert sub.copy is not None
+            data = sub.copy.read_bytes()  # the private copy: read once, sent once
+            fut = self.client.submit(grade_on_worker, self.grade, sub.name, data, self.options, fingerprint(),
+                                     self.require_sandbox, key=f"grade-{self.token}-{k:06d}", pure=False)
+            self.running[fut.key] = (k, sub.name, data)
             self.stream.add(fut)
 
-    def __iter__(self) -> Iterator[tuple[int, GradeResult]]:
+    def __iter__(self) -> Iterator[tuple[int, Graded]]:
         self.top_up()
         for fut in self.stream:
             k, name, data = self.running.pop(fut.key)
@@ -303,21 +269,31 @@ class _Run:
         self.client.cancel(list(self.stream.futures), force=True)
 
 
-def _write_as_they_come(run: _Run, n: int, out: Path, progress: Progress | None) -> list[GradeResult]:
-    results: list[GradeResult | None] = [None] * n
-    try:
-        for k, result in run:
-            results[k] = result
+def _write_as_they_come(run: _Run, subs: Sequence[Submission], out: Path, progress: Progress | None) -> list[Graded]:
+    """Write each result as it arrives (refused submissions first); the results in submission order."""
+    exercises = {exercise_of(s.copy.read_bytes(), run.options.max_notebook_bytes) for s in subs if s.copy}
+    results: dict[int, Graded] = {}
+    with ResultsWriter(out, exercises - {None}) as writer:
+
+        def done(k: int, graded: Graded) -> None:
+            writer.add(graded)
+            results[k] = graded
             if progress is not None:
-                progress.update(result)
-    except KeyboardInterrupt:
-        run.cancel()
-        raise
-    finally:
-        if progress is not None:
-            progress.close()
-        write_outputs([r for r in results if r is not None], out)
-    return [r for r in results if r is not None]
+                progress.update(graded)
+
+        try:
+            for k, sub in enumerate(subs):
+                if sub.copy is None:
+                    done(k, _refused(sub))
+            for k, graded in run:
+                done(k, graded)
+        except KeyboardInterrupt:
+            run.cancel()
+            raise
+        finally:
+            if progress is not None:
+                progress.close()
+    return [results[k] for k in sorted(results)]
 
 
 def _describe(facts: dict[str, dict[str, Any]]) -> str:
@@ -326,42 +302,45 @@ def _describe(facts: dict[str, dict[str, Any]]) -> str:
 
 
 def grade_on_cluster(folder: str | Path, out_csv: str | Path, scheduler: str = "local:2", *,
-                     options: GradeOptions = GradeOptions(), client: Client | None = None,
-                     progress: bool = False, grade: Grade = grade_bytes) -> list[GradeResult]:
+                     options: GradeOptions | None = None, require_sandbox: bool = False,
+                     client: Client | None = None, progress: bool = False,
+                     grade: Grade = grade_submission) -> list[Graded]:
     """Grade every notebook under ``folder`` on a Dask cluster; the same CSV and feedback as a local run.
 
     Parameters
     ----------
     folder, out_csv : as for :func:`~posegraph_lesson.exercises.grader.grade_folder`
     scheduler : ``local:N`` or a scheduler's address (ignored when ``client`` is given)
-    options : how each submission is graded (time and memory limits, seed, fork server, sandbox)
+    options : how each submission is graded (time and memory limits, seed, fork server; default the defaults)
+    require_sandbox : refuse workers whose kernels cannot be confined with Landlock
     client : an existing client (e.g. of a dask-jobqueue cluster), left open afterwards
     progress : show a progress bar on a terminal, one line per submission otherwise
     grade : the per-submission function the workers run
+
+    Returns the results in submission order.
 
     Raises
     ------
     ValueError
         For the local grader's argument errors, an unreachable scheduler, no worker, or a worker that
-        must not grade (another package version; no Landlock with ``options.require_sandbox``).
+        must not grade (another package version; no Landlock with ``require_sandbox``).
     KeyboardInterrupt
         After writing the CSV and feedback of the submissions that finished.
     """
-    root, out = Path(folder), Path(out_csv)
-    _check_arguments(root, out, options.timeout, 1, options.memory_mib, False)  # the sandbox: on each worker
-    paths = find_submissions(root)
+    root, out, options = Path(folder), Path(out_csv), options or GradeOptions()
+    _check_arguments(root, out, options, 1, False)  # the sandbox is checked on each worker instead
     work = Path(tempfile.mkdtemp(prefix="pgl_grading_"))  # mode 0700: the client's private copies
     try:
-        items = _private_copies(paths, root, work)
+        subs = find_submissions(root, work / "submissions", options.max_notebook_bytes)
         with _client(client, scheduler) as c:
-            facts = check_workers(c, options.require_sandbox)
+            facts = check_workers(c, require_sandbox)
             if progress:
                 print(_describe(facts), flush=True)
             local = client is None and isinstance(parse_scheduler(scheduler), int)
             c.register_plugin(GraderPlugin(options.fork, ignore_sigint=local), name=PLUGIN)
             try:
-                bar = Progress(len(items)) if progress else None
-                return _write_as_they_come(_Run(c, items, options, grade), len(items), out, bar)
+                bar = Progress(len(subs)) if progress else None
+                return _write_as_they_come(_Run(c, subs, options, grade, require_sandbox), subs, out, bar)
             finally:
                 _unregister(c)
     finally:

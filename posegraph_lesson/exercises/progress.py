@@ -12,7 +12,8 @@ import time
 from collections.abc import Callable
 from typing import TextIO
 
-from .report import GradeResult
+from .plaintext import quote
+from .report import Graded
 
 WIDTH = 24
 
@@ -27,9 +28,9 @@ def duration(seconds: float) -> str:
     return f"{s // 3600}h{s % 3600 // 60:02d}m"
 
 
-def line(result: GradeResult) -> str:
+def line(result: Graded) -> str:
     """The one-line summary of a graded submission."""
-    return (f"{result.submission}: {result.exercise or '-'} {result.total}/{result.max} {result.status} "
+    return (f"{quote(result.submission, 500)}: {result.exercise or '-'} {result.total}/{result.max} {result.status} "
             f"({result.seconds:.1f} s)")
 
 
@@ -63,7 +64,7 @@ class Progress:
             text += f"  {rate:.2f}/s  about {duration((self.total - self.done) / rate)} left"
         return text
 
-    def update(self, result: GradeResult) -> None:
+    def update(self, result: Graded) -> None:
         """One more submission finished."""
         self.done += 1
         if not self.tty:
