@@ -34,19 +34,25 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m ipykernel install --sys-prefix --name python3 --display-name "Python 3 (posegraph-lesson)" >/dev/null
 	touch $(STAMP)
 
+# The grader's Dask path (the cluster extra) for its tests only: `make lab` never installs it.
+CLUSTER_STAMP := $(VENV)/.installed-cluster
+$(CLUSTER_STAMP): $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[cluster]'
+	touch $(CLUSTER_STAMP)
+
 # JupyterLab refuses to run as root (containers, CI machines) unless told to.
 ROOT_FLAG := $(shell [ "$$(id -u 2>/dev/null)" = 0 ] && echo --allow-root)
 
 lab: $(STAMP)
 	$(BIN)/jupyter lab --notebook-dir=. --LabApp.default_url='/lab/tree/notebooks/00_setup_and_notation.ipynb' $(ROOT_FLAG)
 
-test: $(STAMP)
+test: $(STAMP) $(CLUSTER_STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope tests
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope --nbval $(NBVAL) notebooks solutions
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope --nbval-lax $(NBVAL) exercises
 	$(MAKE) --no-print-directory nbval-other-cpu
 
-pytest: $(STAMP)
+pytest: $(STAMP) $(CLUSTER_STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope tests
 
 nbval: $(STAMP)

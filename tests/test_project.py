@@ -122,6 +122,17 @@ def test_pyproject_dependencies_are_lower_bounded(pyproject):
     assert pyproject["project"]["requires-python"] == ">=3.11"
 
 
+def test_dask_is_in_the_cluster_extra_only(pyproject):
+    """The grader's Dask path is the instructor's: never in what students (or `make lab`) install."""
+    project = pyproject["project"]
+    extras = project["optional-dependencies"]
+    dask = {"dask", "distributed"}
+    assert dask <= set(parse_requirements(extra_requirements(extras, "cluster")))
+    for name in ("lab", "grader", "dev"):
+        assert not dask & set(parse_requirements(extra_requirements(extras, name))), name
+    assert not dask & set(parse_requirements(project["dependencies"]))
+
+
 def _runtime_closure(name: str, seen: set[str]) -> None:
     """Add ``name`` and everything its installed metadata requires without an extra (markers evaluated)."""
     from importlib import metadata
@@ -148,7 +159,7 @@ def test_plain_install_pulls_no_test_or_grading_tools():
     seen: set[str] = set()
     _runtime_closure("posegraph_lesson", seen)
     assert {"numpy", "scipy", "matplotlib", "ipywidgets"} <= seen
-    assert not seen & {"pytest", "nbval", "nbclient", "jupyter-client", "nbgrader"}, sorted(seen)
+    assert not seen & {"pytest", "nbval", "nbclient", "jupyter-client", "nbgrader", "dask", "distributed"}, sorted(seen)
 
 
 def test_ci_runs_make_test():
