@@ -152,6 +152,16 @@ def _pretend_no_landlock(dask_worker=None):
         dask_worker.plugins[cluster.PLUGIN].facts["landlock"] = 0
 
 
+def _break_landlock_probe():
+    from posegraph_lesson.exercises import sandbox
+
+    def broken() -> int:
+        raise RuntimeError("broken")
+
+    sandbox._real_landlock_abi = getattr(sandbox, "_real_landlock_abi", sandbox.landlock_abi)
+    sandbox.landlock_abi = broken
+
+
 def _restore_landlock():
     from posegraph_lesson.exercises import sandbox
 
@@ -160,12 +170,15 @@ def _restore_landlock():
 
 def test_every_worker_is_checked_before_and_during_the_run(client):
     assert cluster.check_workers(client, require_sandbox=False)
-    one = sorted(client.scheduler_info()["workers"])[0]
+    one, two = sorted(client.scheduler_info()["workers"])
     client.register_plugin(cluster.GraderPlugin(fork=False), name=cluster.PLUGIN)
     try:
         client.run(_pretend_no_landlock, workers=[one])
         with pytest.raises(ValueError, match=f"worker {one}: --require-sandbox"):
             cluster.check_workers(client, require_sandbox=True)
+        client.run(_break_landlock_probe, workers=[two])
+        with pytest.raises(ValueError, match=f"worker {two}: it cannot run the grader \\(RuntimeError: broken"):
+            cluster.check_workers(client, require_sandbox=False)
         # a worker that joined after the check: refused per submission, nothing of it runs there
         fut = client.submit(cluster.grade_on_worker, _fake_grade, "late.ipynb", b"{}", grader.GradeOptions(),
                             cluster.fingerprint(), True, workers=[one], pure=False)

@@ -191,8 +191,11 @@ def check_workers(client: Client, require_sandbox: bool, wait: float = 60.0) -> 
         client.wait_for_workers(1, timeout=wait)
     except TimeoutError as exc:
         raise ValueError(f"no Dask worker joined the scheduler within {wait:.0f} s") from exc
-    facts = client.run(worker_facts)
-    bad = {a: why for a, f in facts.items() if (why := refusal(f, fingerprint(), require_sandbox))}
+    facts = client.run(worker_facts, on_error="return")
+    bad = {a: f"it cannot run the grader ({type(f).__name__}: {f}); install posegraph_lesson[cluster] there"
+           for a, f in facts.items() if not isinstance(f, dict)}
+    bad.update({a: why for a, f in facts.items() if isinstance(f, dict) and (why := refusal(f, fingerprint(),
+                                                                                          require_sandbox))})
     if bad:
         raise ValueError("refusing to grade: " + "; ".join(f"worker {a}: {why}" for a, why in sorted(bad.items())))
     return facts
