@@ -212,14 +212,11 @@ def lost(name: str, data: bytes, reason: str) -> Graded:
     return result.graded()
 
 
-def outcome(future: Future, name: str, data: bytes) -> Graded:
-    """A finished future's result, or the row saying why it has none."""
+def outcome(future: Future, value: Any, name: str, data: bytes) -> Graded:
+    """A finished future's result, or the row saying why it has none (``value`` as ``as_completed`` gives it)."""
     if future.status == "finished":
-        return future.result()
-    try:
-        exc = future.exception()
-    except Exception as err:  # noqa: BLE001 - a cancelled future raises instead of returning its exception
-        exc = err
+        return value
+    exc = value[1] if isinstance(value, tuple) and len(value) == 3 else value  # an error's (type, exception, tb)
     if isinstance(exc, KilledWorker):
         n = exc.allowed_failures + 1
         reason = (f"not graded: the Dask worker grading it died {'twice' if n == 2 else f'{n} times'} "
@@ -237,7 +234,8 @@ class _Run:
         self.client, self.options, self.grade, self.require_sandbox = client, options, grade, require_sandbox
         self.todo = [(k, s) for k, s in reversed(list(enumerate(subs))) if s.copy is not None]
         self.running: dict[str, tuple[int, str, bytes]] = {}
-        self.stream = as_completed(loop=client.loop)
+        # results fetched on the client's event loop as they finish, not one round trip at a time here
+        self.stream = as_completed(loop=client.loop, with_results=True, raise_errors=False)
         self.token = secrets.token_hex(4)  # keys unique on a scheduler shared by several runs
         self._slots, self._slots_at = 0, -1e9
 
@@ -261,9 +259,9 @@ class _Run:
 
     def __iter__(self) -> Iterator[tuple[int, Graded]]:
         self.top_up()
-        for fut in self.stream:
+        for fut, value in self.stream:
             k, name, data = self.running.pop(fut.key)
-            result = outcome(fut, name, data)
+            result = outcome(fut, value, name, data)
             fut.release()
             self.top_up()
             yield k, result
