@@ -11,6 +11,7 @@ import csv
 import io
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -92,6 +93,23 @@ def _processing_worker(client, suffix: str, deadline: float) -> str:
     raise AssertionError(f"no worker picked up the task *{suffix}")
 
 
+def _work_folder(dask_worker) -> str:
+    return str(dask_worker.plugins[cluster.PLUGIN].work)
+
+
+def _kill_processes_in(folder: str) -> list[int]:
+    """Kill the processes whose working directory is inside ``folder`` (this test's own kernels); their pids."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and os.readlink(proc / "cwd").startswith(folder + "/"):
+                os.kill(int(proc.name), signal.SIGKILL)
+                found.append(int(proc.name))
+        except OSError:
+            continue
+    return found
+
+
 def test_a_killed_worker_costs_only_its_submission_which_is_retried(tmp_path, client):
     subs = tmp_path / "subs"
     for name in ("a", "b", "d"):
@@ -104,10 +122,13 @@ def test_a_killed_worker_costs_only_its_submission_which_is_retried(tmp_path, cl
     run.start()
     addr = _processing_worker(client, "-000002", time.monotonic() + 120)  # c_slow.ipynb: the third in order
     pid = client.run(os.getpid, workers=[addr])[addr]
+    work = client.run(_work_folder, workers=[addr])[addr]
     time.sleep(1.0)  # inside the submission's kernel by now
     os.kill(pid, signal.SIGKILL)
     run.join(timeout=300)
     assert not run.is_alive()
+    _kill_processes_in(work)  # the dead worker's kernel, should it outlive its fork server
+    shutil.rmtree(work, ignore_errors=True)  # and its work folder: nobody tore it down
     results = {r.submission: r for r in done["results"]}
     assert sorted(results) == ["a.ipynb", "b.ipynb", "c_slow.ipynb", "d.ipynb"]
     for r in results.values():  # the killed one was graded again elsewhere; the others never noticed
@@ -202,11 +223,12 @@ def test_ctrl_c_stops_cleanly_and_keeps_what_finished(tmp_path):
     subs = tmp_path / "subs"
     for k in range(8):
         _copy(ROOT / "solutions" / "ex02_between_error.ipynb", subs / f"s{k}.ipynb", "import time\ntime.sleep(2)")
-    out = tmp_path / "grades.csv"
+    out, tmp = tmp_path / "grades.csv", tmp_path / "tmp"
+    tmp.mkdir()
     proc = subprocess.Popen([sys.executable, "-m", "posegraph_lesson", "grade", str(subs), "--out", str(out),
                              "--scheduler", "local:2", "--timeout", str(TIMEOUT)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-                            preexec_fn=_default_sigint)
+                            preexec_fn=_default_sigint, env={**os.environ, "TMPDIR": str(tmp)})
     try:
         assert proc.stdout is not None
         for line in proc.stdout:
@@ -217,6 +239,7 @@ def test_ctrl_c_stops_cleanly_and_keeps_what_finished(tmp_path):
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
+        _kill_processes_in(str(tmp))  # kernels still running when their worker was closed
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "interrupted" in err
     rows = _rows(out)[1:]
