@@ -15,6 +15,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -223,8 +224,8 @@ def test_ctrl_c_stops_cleanly_and_keeps_what_finished(tmp_path):
     subs = tmp_path / "subs"
     for k in range(8):
         _copy(ROOT / "solutions" / "ex02_between_error.ipynb", subs / f"s{k}.ipynb", "import time\ntime.sleep(2)")
-    out, tmp = tmp_path / "grades.csv", tmp_path / "tmp"
-    tmp.mkdir()
+    out = tmp_path / "grades.csv"
+    tmp = Path(tempfile.mkdtemp(prefix="cl_"))  # the run's TMPDIR: short (the kernels' sockets live below it)
     proc = subprocess.Popen([sys.executable, "-m", "posegraph_lesson", "grade", str(subs), "--out", str(out),
                              "--scheduler", "local:2", "--timeout", str(TIMEOUT)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
@@ -240,10 +241,12 @@ def test_ctrl_c_stops_cleanly_and_keeps_what_finished(tmp_path):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
         _kill_processes_in(str(tmp))  # kernels still running when their worker was closed
+        shutil.rmtree(tmp, ignore_errors=True)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "interrupted" in err
     rows = _rows(out)[1:]
-    assert 1 <= len(rows) < 8 and all(r[-1] == "ok" for r in rows)
+    fb = _feedback(out)
+    assert 1 <= len(rows) < 8 and all(r[-1] == "ok" for r in rows), (rows, fb)
     assert len(list(feedback_dir(out).rglob("*.txt"))) == len(rows)
 
 
