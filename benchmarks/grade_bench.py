@@ -32,7 +32,7 @@ def _full(results: list) -> int:
 
 def _cluster_run(subs: Path, out: Path, jobs: int, options: grader.GradeOptions) -> tuple[float, float, list]:
     """(start-up s, grading s, results) of one run through a LocalCluster of ``jobs`` workers."""
-    from posegraph_lesson.exercises import cluster
+    from posegraph_lesson.grading import cluster
 
     t0 = time.perf_counter()
     with cluster.connect(f"local:{jobs}") as client:

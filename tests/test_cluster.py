@@ -15,7 +15,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -25,9 +24,9 @@ import pytest
 distributed = pytest.importorskip("distributed")
 cloudpickle = pytest.importorskip("cloudpickle")
 
-from posegraph_lesson.exercises import cluster, grader, report  # noqa: E402
-from posegraph_lesson.exercises.progress import Progress, duration  # noqa: E402
-from posegraph_lesson.exercises.results import feedback_dir  # noqa: E402
+from posegraph_lesson.grading import cluster, grader, report  # noqa: E402
+from posegraph_lesson.grading.progress import Progress, duration  # noqa: E402
+from posegraph_lesson.grading.results import feedback_dir  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT = 60.0  # seconds per submission: generous, the machine may be loaded
@@ -111,6 +110,36 @@ def _kill_processes_in(folder: str) -> list[int]:
     return found
 
 
+def _stat(pid: int) -> tuple[int, str] | None:
+    """(parent pid, start time) of a live process, None when it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return int(fields[1]), fields[19]
+
+
+def _descendants(root: int) -> dict[int, str]:
+    """Every live descendant of ``root``: pid -> start time (so a reused pid is never mistaken for one)."""
+    stats = {int(p.name): st for p in Path("/proc").iterdir() if p.name.isdigit() and (st := _stat(int(p.name)))}
+    found: dict[int, str] = {}
+    frontier = [root]
+    while frontier:
+        parent = frontier.pop()
+        for pid, (ppid, start) in stats.items():
+            if ppid == parent and pid not in found:
+                found[pid] = start
+                frontier.append(pid)
+    return found
+
+
+def _kill_survivors(tree: dict[int, str]) -> None:
+    for pid, start in tree.items():
+        st = _stat(pid)
+        if st is not None and st[1] == start:
+            os.kill(pid, signal.SIGKILL)
+
+
 def test_a_killed_worker_costs_only_its_submission_which_is_retried(tmp_path, client):
     subs = tmp_path / "subs"
     for name in ("a", "b", "d"):
@@ -139,7 +168,7 @@ def test_a_killed_worker_costs_only_its_submission_which_is_retried(tmp_path, cl
 
 def _fake_grade(name, data, options, *, zygote, work):
     """A grader that kills its own worker for a ``poison`` submission (counting the attempts)."""
-    from posegraph_lesson.exercises.report import Graded
+    from posegraph_lesson.grading.report import Graded
 
     if data.startswith(b"poison "):
         with open(data.split(b" ", 1)[1].decode(), "a") as f:
@@ -157,16 +186,17 @@ def test_a_submission_that_kills_every_worker_is_retried_once_then_reported(tmp_
     out = tmp_path / "grades.csv"
     results = cluster.grade_on_cluster(subs, out, client=client, grade=_fake_grade)
     status = {r.submission: r.status for r in results}
-    assert status == {"s0.ipynb": "ok", "s1.ipynb": "ok", "s2.ipynb": "error", "s3.ipynb": "ok", "s4.ipynb": "ok"}
+    assert status == {"s0.ipynb": "ok", "s1.ipynb": "ok", "s2.ipynb": "error", "s3.ipynb": "ok", "s4.ipynb": "ok"}, \
+        [r.feedback for r in results if r.status != "ok"]
     pids = tries.read_text().split()
-    assert len(pids) == 2 and pids[0] != pids[1]  # one retry, on another worker process
+    assert len(pids) == 2 and pids[0] != pids[1], pids  # one retry, on another worker process
     text = (feedback_dir(out) / "s2.ipynb.txt").read_text()
     assert "the Dask worker grading it died twice" in text
     assert [row[-1] for row in _rows(out)[1:]] == ["ok", "ok", "error", "ok", "ok"]
 
 
 def _pretend_no_landlock(dask_worker=None):
-    from posegraph_lesson.exercises import sandbox
+    from posegraph_lesson.grading import sandbox
 
     sandbox._real_landlock_abi = getattr(sandbox, "_real_landlock_abi", sandbox.landlock_abi)
     sandbox.landlock_abi = lambda: 0
@@ -175,7 +205,7 @@ def _pretend_no_landlock(dask_worker=None):
 
 
 def _break_landlock_probe():
-    from posegraph_lesson.exercises import sandbox
+    from posegraph_lesson.grading import sandbox
 
     def broken() -> int:
         raise RuntimeError("broken")
@@ -185,7 +215,7 @@ def _break_landlock_probe():
 
 
 def _restore_landlock():
-    from posegraph_lesson.exercises import sandbox
+    from posegraph_lesson.grading import sandbox
 
     sandbox.landlock_abi = getattr(sandbox, "_real_landlock_abi", sandbox.landlock_abi)
 
@@ -225,23 +255,23 @@ def test_ctrl_c_stops_cleanly_and_keeps_what_finished(tmp_path):
     for k in range(8):
         _copy(ROOT / "solutions" / "ex02_between_error.ipynb", subs / f"s{k}.ipynb", "import time\ntime.sleep(2)")
     out = tmp_path / "grades.csv"
-    tmp = Path(tempfile.mkdtemp(prefix="cl_"))  # the run's TMPDIR: short (the kernels' sockets live below it)
     proc = subprocess.Popen([sys.executable, "-m", "posegraph_lesson", "grade", str(subs), "--out", str(out),
                              "--scheduler", "local:2", "--timeout", str(TIMEOUT)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-                            preexec_fn=_default_sigint, env={**os.environ, "TMPDIR": str(tmp)})
+                            preexec_fn=_default_sigint)
+    tree: dict[int, str] = {}
     try:
         assert proc.stdout is not None
         for line in proc.stdout:
             if ".ipynb:" in line:  # one submission finished (plain lines: stdout is not a terminal)
                 break
+        tree = _descendants(proc.pid)  # workers, fork servers, guards and the kernels now running
         os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C does: the whole foreground group
         rest, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-        _kill_processes_in(str(tmp))  # kernels still running when their worker was closed
-        shutil.rmtree(tmp, ignore_errors=True)
+        _kill_survivors(tree)  # kernels still running when their worker was closed
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "interrupted" in err
     rows = _rows(out)[1:]

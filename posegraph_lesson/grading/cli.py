@@ -3,7 +3,7 @@
 Options (defined with the other commands in :mod:`posegraph_lesson.cli`): ``--timeout`` seconds per
 submission, ``--memory`` MiB per kernel, ``--jobs`` submissions in parallel, ``--require-sandbox`` to
 refuse grading where the kernels cannot be confined with Landlock, ``--scheduler`` to grade on a Dask
-cluster (:mod:`posegraph_lesson.exercises.cluster`). Ctrl-C stops a run; the rows of the submissions
+cluster (:mod:`posegraph_lesson.grading.cluster`). Ctrl-C stops a run; the rows of the submissions
 that finished are in the CSV.
 """
 

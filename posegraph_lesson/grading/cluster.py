@@ -48,11 +48,11 @@ from distributed import Client, Future, LocalCluster, as_completed, get_worker
 from distributed.diagnostics.plugin import WorkerPlugin
 from distributed.scheduler import KilledWorker
 
+from ..exercises.catalogue import EXERCISES, max_points
+from ..exercises.plaintext import quote
 from . import sandbox
-from .catalogue import EXERCISES, max_points
-from .grader import GradeOptions, _check_arguments, _refused, exercise_of, grade_submission
+from .grader import GradeOptions, _check_arguments, exercise_of, grade_submission, refused_result
 from .kernel import Zygote
-from .plaintext import quote
 from .progress import Progress
 from .report import Graded, GradeResult
 from .results import ResultsWriter
@@ -285,7 +285,7 @@ def _write_as_they_come(run: _Run, subs: Sequence[Submission], out: Path, progre
         try:
             for k, sub in enumerate(subs):
                 if sub.copy is None:
-                    done(k, _refused(sub))
+                    done(k, refused_result(sub))
             for k, graded in run:
                 done(k, graded)
         except KeyboardInterrupt:
@@ -310,7 +310,7 @@ def grade_on_cluster(folder: str | Path, out_csv: str | Path, scheduler: str = "
 
     Parameters
     ----------
-    folder, out_csv : as for :func:`~posegraph_lesson.exercises.grader.grade_folder`
+    folder, out_csv : as for :func:`~posegraph_lesson.grading.grader.grade_folder`
     scheduler : ``local:N`` or a scheduler's address (ignored when ``client`` is given)
     options : how each submission is graded (time and memory limits, seed, fork server; default the defaults)
     require_sandbox : refuse workers whose kernels cannot be confined with Landlock

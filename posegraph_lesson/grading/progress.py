@@ -12,7 +12,7 @@ import time
 from collections.abc import Callable
 from typing import TextIO
 
-from .plaintext import quote
+from ..exercises.plaintext import quote
 from .report import Graded
 
 WIDTH = 24
