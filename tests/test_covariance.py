@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from posegraph_lesson import covariance as cv
-from posegraph_lesson import linalg, linearize, se2, solvers, symbolic, synthetic
+from posegraph_lesson import linalg, linearize, se2, solvers, synthetic
 from posegraph_lesson.core.graph import PoseGraph
 from posegraph_lesson.optimize.problem import Problem
 
@@ -198,7 +198,7 @@ def test_retract_jacobian_is_first_order_map_of_both_retractions(theta):
     for k in range(3):
         d = np.zeros(3)
         d[k] = h
-        plus_e, minus_e = se2.compose(x, symbolic.expmap(d)), se2.compose(x, symbolic.expmap(-d))
+        plus_e, minus_e = se2.compose(x, se2.exp(d)), se2.compose(x, se2.exp(-d))
         plus_c, minus_c = se2.compose(x, d), se2.compose(x, -d)
         for J, p, m in ((J_exp, plus_e, minus_e), (J_chart, plus_c, minus_c)):
             diff = p - m
@@ -209,7 +209,7 @@ def test_retract_jacobian_is_first_order_map_of_both_retractions(theta):
     np.testing.assert_allclose(J_chart, M, atol=1e-9)
     # the two retractions differ at second order only
     v = np.array([1e-3, 2e-3, 3e-3])
-    gap = np.abs(se2.compose(x, symbolic.expmap(v)) - se2.compose(x, v)).max()
+    gap = np.abs(se2.compose(x, se2.exp(v)) - se2.compose(x, v)).max()
     assert 1e-7 < gap < 1e-5
 
 

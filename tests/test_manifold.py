@@ -54,8 +54,6 @@ def test_exp_log_are_inverse(seed):
     # the series branch and the closed form meet smoothly
     small = np.c_[rng.normal(0, 1, (500, 2)), rng.uniform(-2e-3, 2e-3, 500)]
     np.testing.assert_allclose(se2.log(se2.exp(small)), small, atol=1e-15, rtol=1e-14)
-    np.testing.assert_allclose(se2.exp(v), symbolic.expmap(v), atol=1e-12)
-    np.testing.assert_allclose(se2.log(x), symbolic.logmap(x), atol=1e-12)
 
 
 def test_exp_matches_the_matrix_exponential():

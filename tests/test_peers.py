@@ -9,7 +9,7 @@ import pytest
 from conftest import needs_data
 
 from posegraph_lesson import covariance as cv
-from posegraph_lesson import datasets, linearize, peers, se2, solvers, symbolic
+from posegraph_lesson import datasets, linearize, peers, se2, solvers
 from posegraph_lesson.core.datasets import OPTIMA
 
 needs_gtsam = pytest.mark.skipif(not peers.have_gtsam(), reason=peers.status()["gtsam"])
@@ -78,19 +78,19 @@ def test_gtsam_pose2_chart_is_exp_log():
     for v in rng.normal(size=(20, 3)) * [1.0, 1.0, 1.0]:
         p = gtsam.Pose2(*v.tolist())
         np.testing.assert_allclose(gtsam.Pose2().localCoordinates(p), gtsam.Pose2.Logmap(p), atol=1e-14)
-        np.testing.assert_allclose(symbolic.logmap(v), gtsam.Pose2.Logmap(p), atol=1e-12)
+        np.testing.assert_allclose(se2.log(v), gtsam.Pose2.Logmap(p), atol=1e-12)
         r, e = gtsam.Pose2().retract(v), gtsam.Pose2.Expmap(v)
         np.testing.assert_allclose([r.x(), r.y(), r.theta()], [e.x(), e.y(), e.theta()], atol=1e-14)
-        np.testing.assert_allclose([e.x(), e.y(), e.theta()], symbolic.expmap(v), atol=1e-12)
+        np.testing.assert_allclose([e.x(), e.y(), e.theta()], se2.exp(v), atol=1e-12)
 
 
 @needs_gtsam
 def test_gtsam_between_factor_is_the_logmap_error():
     gtsam = peers.gtsam_module()
     xi, xj, z = _edges(40, 2)
-    ours = symbolic.logmap_error(xi, xj, z)
+    ours = se2.logmap_error(xi, xj, z)
     lesson = se2.between_error(xi, xj, z)
-    A, B = symbolic.logmap_jacobians(xi, xj, z)
+    A, B = se2.logmap_jacobians(xi, xj, z)
     E = se2.between_error(xi, xj, z)
     for m in range(len(z)):
         f = gtsam.BetweenFactorPose2(1, 2, gtsam.Pose2(*z[m].tolist()), gtsam.noiseModel.Unit.Create(3))
@@ -133,15 +133,15 @@ def test_gtsam_logmap_derivative_is_inaccurate_at_small_angles():
         E = np.array([t[0], t[1], phi])
         # our dLog/dE (global) times dE/dxi for E Exp(xi): the right-perturbation derivative of Log
         xi, xj, z = np.zeros(3), E, np.zeros(3)
-        _, B = symbolic.logmap_jacobians(xi, xj, z)
+        _, B = se2.logmap_jacobians(xi, xj, z)
         ours = B @ cv.retract_jacobian(phi)
         gaps[phi] = np.abs(gtsam.Pose2.LogmapDerivative(gtsam.Pose2(*E.tolist())) - ours).max()
         fd = np.zeros((3, 3))
         for k in range(3):
             d = np.zeros(3)
             d[k] = 1e-6
-            fd[:, k] = (symbolic.logmap(se2.compose(E, symbolic.expmap(d)))
-                        - symbolic.logmap(se2.compose(E, symbolic.expmap(-d)))) / 2e-6
+            fd[:, k] = (se2.log(se2.compose(E, se2.exp(d)))
+                        - se2.log(se2.compose(E, se2.exp(-d)))) / 2e-6
         np.testing.assert_allclose(ours, fd, atol=1e-8)
     assert gaps[1e-1] < 1e-12
     assert gaps[3e-5] > 1e-4

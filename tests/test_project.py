@@ -349,8 +349,6 @@ LAYERS = {
 #: still the SymPy derivation's.
 LAYERING_EXCEPTIONS = {
     ("posegraph_lesson.core.io", "posegraph_lesson.optimize.initial"),
-    ("posegraph_lesson.optimize.linearize", "posegraph_lesson.teach.symbolic"),
-    ("posegraph_lesson.analysis.peers", "posegraph_lesson.teach.symbolic"),
 }
 
 

@@ -7,16 +7,12 @@ import pytest
 import sympy as sp
 
 from posegraph_lesson import se2, symbolic
-from posegraph_lesson.teach.symbolic import (
-    alpha_np,
-    alpha_prime_np,
-    expmap,
-    finite_difference_jacobians,
-    lambdify_jacobians,
-    logmap,
-    logmap_error,
-    logmap_jacobians,
-)
+from posegraph_lesson.core.se2 import exp as expmap
+from posegraph_lesson.core.se2 import log as logmap
+from posegraph_lesson.core.se2 import log_alpha as alpha_np
+from posegraph_lesson.core.se2 import log_alpha_prime as alpha_prime_np
+from posegraph_lesson.core.se2 import logmap_error, logmap_jacobians
+from posegraph_lesson.teach.symbolic import finite_difference_jacobians, lambdify_jacobians
 
 N_PAIRS = 1000
 
@@ -48,12 +44,12 @@ def _edges_with_error(E: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarr
 
 @pytest.fixture(scope="module")
 def logmap_edges() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Edges whose relative angle phi is 0, tiny (~1e-8), small, near SMALL_ANGLE and large (|phi| < 3)."""
+    """Edges whose relative angle phi is 0, tiny (~1e-8), small, near LOG_SERIES_ANGLE and large (|phi| < 3)."""
     rng = np.random.default_rng(99)
     phis = np.concatenate(
         [
             [0.0, 1e-8, -1e-8, 3e-8, 1e-12, -1e-5, 1e-3, -1e-3],
-            symbolic.SMALL_ANGLE * np.array([1 - 1e-9, 1 + 1e-9, -1 + 1e-9, -1 - 1e-9]),
+            se2.LOG_SERIES_ANGLE * np.array([1 - 1e-9, 1 + 1e-9, -1 + 1e-9, -1 - 1e-9]),
             rng.uniform(-1e-6, 1e-6, 50),
             rng.uniform(-3.0, 3.0, 400),
         ]
@@ -136,9 +132,9 @@ def test_v_inverse_is_alpha_form():
 
 def test_alpha_series_and_derivative():
     phi = symbolic.phi
-    series = sp.series(phi / 2 * sp.cot(phi / 2), phi, 0, 2 * len(symbolic.ALPHA_SERIES)).removeO()
-    coeffs = [float(series.coeff(phi, 2 * k)) for k in range(len(symbolic.ALPHA_SERIES))]
-    np.testing.assert_allclose(coeffs, symbolic.ALPHA_SERIES, rtol=1e-15)
+    series = sp.series(phi / 2 * sp.cot(phi / 2), phi, 0, 2 * len(se2.ALPHA_SERIES)).removeO()
+    coeffs = [float(series.coeff(phi, 2 * k)) for k in range(len(se2.ALPHA_SERIES))]
+    np.testing.assert_allclose(coeffs, se2.ALPHA_SERIES, rtol=1e-15)
     assert sp.diff(symbolic.alpha(phi), phi) == symbolic.alpha_prime(phi)
     assert symbolic.alpha(0) == 1 and symbolic.alpha_prime(0) == 0
     d = sp.diff(symbolic.alpha.closed_form(phi), phi) - symbolic.alpha_prime.closed_form(phi)
@@ -237,6 +233,14 @@ def test_logmap_jacobians_vs_direct_symbolic_derivative(logmap_edges):
     A, B = logmap_jacobians(xi, xj, z)
     np.testing.assert_allclose(J[:, 0], A, atol=1e-12)
     np.testing.assert_allclose(J[:, 1], B, atol=1e-12)
+
+
+def test_numeric_logmap_jacobians_equal_the_lambdified_sympy_chain_rule(pairs):
+    """se2.logmap_jacobians (NumPy, no SymPy) against the SymPy chain rule, lambdified, on 1000 edges."""
+    A, B = logmap_jacobians(*pairs)
+    As, Bs = symbolic.lambdify_logmap_jacobians()(*pairs)
+    np.testing.assert_allclose(A, As, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(B, Bs, rtol=0, atol=1e-12)
 
 
 def test_logmap_jacobians_at_zero_error_equal_lesson(pairs):

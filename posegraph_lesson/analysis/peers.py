@@ -30,9 +30,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..core.graph import PoseGraph
-from ..core.se2 import retract_jacobian, wrap
+from ..core.se2 import logmap_error, logmap_jacobians, retract_jacobian, wrap
 from ..optimize.problem import default_anchors
-from ..teach.symbolic import logmap_error, logmap_jacobians
 
 Array = NDArray[np.float64]
 
@@ -198,7 +197,7 @@ def gtsam_problem(
         invariant), so ``gauge="prior", prior_info=np.eye(3) / prior_sigma**2`` is the same problem.
     exact_jacobians : bool
         ``False``: GTSAM's own ``BetweenFactorPose2``. ``True``: a ``CustomFactor`` (Python callback,
-        slow) with the same error but the Jacobians of :func:`posegraph_lesson.teach.symbolic.logmap_jacobians`
+        slow) with the same error but the Jacobians of :func:`posegraph_lesson.core.se2.logmap_jacobians`
         (GTSAM 4.3's ``Pose2::LogmapDerivative`` is inaccurate for small rotation errors).
 
     Returns

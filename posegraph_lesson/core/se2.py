@@ -203,7 +203,7 @@ def between_jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array
 # Updates on the manifold: the exponential, the logarithm, x ⊞ dx = x ∘ Exp(dx) and its Jacobians
 # --------------------------------------------------------------------------------------------------
 
-#: Below this ``|phi|`` the exponential and the logarithm use Taylor series (exact to double precision).
+#: Below this ``|phi|`` the exponential uses Taylor series (exact to double precision).
 _SERIES_ANGLE = 1e-3
 
 
@@ -241,8 +241,8 @@ def exp(v: ArrayLike) -> Array:
 def log(x: ArrayLike) -> Array:
     """The SE(2) logarithm, the inverse of :func:`exp` for headings in ``(-pi, pi]``.
 
-    ``Log(t, theta) = [V(theta)^-1 t ; theta]`` with ``V^-1 = a(theta) I - (theta / 2) S`` and
-    ``a(theta) = (theta / 2) cot(theta / 2)`` (series near 0). The heading is wrapped first.
+    ``Log(t, theta) = [V(theta)^-1 t ; theta]`` with ``V^-1 = alpha(theta) I - (theta / 2) S`` and
+    ``alpha(theta) = (theta / 2) cot(theta / 2)`` (:func:`log_alpha`). The heading is wrapped first.
 
     Parameters
     ----------
@@ -254,14 +254,93 @@ def log(x: ArrayLike) -> Array:
     """
     p = _as_poses(x)
     th = wrap(p[..., 2])
-    small = np.abs(th) < _SERIES_ANGLE
-    half = 0.5 * np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th * th / 12.0 - th**4 / 720.0, half / np.tan(half))
+    a = log_alpha(th)
     out = np.empty(p.shape)
     out[..., 0] = a * p[..., 0] + 0.5 * th * p[..., 1]
     out[..., 1] = a * p[..., 1] - 0.5 * th * p[..., 0]
     out[..., 2] = th
     return out
+
+
+#: Below this ``|phi|``, ``alpha`` and ``alpha'`` use their Taylor series (the closed forms cancel there).
+LOG_SERIES_ANGLE = 0.1
+
+#: Taylor coefficients of ``alpha(phi) = sum_k c_k phi^(2k)``: ``c_k = (-1)^k B_2k / (2k)!`` (exact to double
+#: precision for ``|phi| <`` :data:`LOG_SERIES_ANGLE`).
+ALPHA_SERIES: tuple[float, ...] = (1.0, -1.0 / 12, -1.0 / 720, -1.0 / 30240, -1.0 / 1209600, -1.0 / 47900160)
+
+
+def _poly_even(t2: Array, coeffs: tuple[float, ...] | list[float]) -> Array:
+    out = np.full_like(t2, coeffs[-1])
+    for c in coeffs[-2::-1]:
+        out = out * t2 + c
+    return out
+
+
+def log_alpha(phi: ArrayLike) -> Array:
+    """``alpha(phi) = (phi/2) / tan(phi/2)``, the diagonal of ``V(phi)^-1``; shape of ``phi``."""
+    p = np.asarray(phi, dtype=float)
+    small = np.abs(p) < LOG_SERIES_ANGLE
+    half = 0.5 * np.where(small, 1.0, p)
+    return np.where(small, _poly_even(p * p, ALPHA_SERIES), half / np.tan(half))
+
+
+def log_alpha_prime(phi: ArrayLike) -> Array:
+    """``alpha'(phi) = (sin(phi) - phi) / (4 sin^2(phi/2))``, the derivative of :func:`log_alpha`."""
+    p = np.asarray(phi, dtype=float)
+    small = np.abs(p) < LOG_SERIES_ANGLE
+    q = np.where(small, 1.0, p)
+    closed = (np.sin(q) - q) / (4.0 * np.sin(0.5 * q) ** 2)
+    dcoeffs = [2 * k * c for k, c in enumerate(ALPHA_SERIES)][1:]  # d/dphi of sum c_k phi^2k
+    return np.where(small, p * _poly_even(p * p, dcoeffs), closed)
+
+
+def logmap_error(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> Array:
+    """The log-map edge error ``Log(z^-1 (x_i^-1 x_j))`` (GTSAM's ``BetweenFactor<Pose2>``).
+
+    The lesson's :func:`between_error` is the ``(x, y, theta)`` coordinates of the same relative pose
+    ``E``; this is ``Log(E)``. The two agree to first order.
+
+    Parameters
+    ----------
+    xi, xj, z : array_like, shape (3,) or (M, 3)
+
+    Returns
+    -------
+    ndarray, shape (3,) or (M, 3)
+        Heading in ``(-pi, pi]``.
+    """
+    return log(between_error(xi, xj, z))
+
+
+def logmap_jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array, Array]:
+    """Jacobians of :func:`logmap_error` w.r.t. the global ``[x, y, theta]`` of ``x_i`` and ``x_j``.
+
+    The chain rule through ``E`` (the wrapped lesson error, ``E = (p_x, p_y, phi)``): ``A_log = L A``,
+    ``B_log = L B``, with ``A, B`` of :func:`between_jacobians` and ::
+
+        L = dLog/dE = [[ alpha,  phi/2, alpha' p_x + p_y/2],
+                       [-phi/2,  alpha, alpha' p_y - p_x/2],
+                       [ 0,      0,     1                 ]]
+
+    (derived and checked against SymPy in :mod:`posegraph_lesson.teach.symbolic`). Smooth through
+    ``phi = 0``; like ``Log`` they jump across ``phi = +-pi``. At ``E = 0``, ``L = I``.
+
+    Returns
+    -------
+    A, B : ndarray, shape (3, 3) or (M, 3, 3)
+    """
+    E = between_error(xi, xj, z)
+    A, B = between_jacobians(xi, xj, z)
+    px, py, ph = E[..., 0], E[..., 1], E[..., 2]
+    a, da = log_alpha(ph), log_alpha_prime(ph)
+    L = np.zeros(E.shape[:-1] + (3, 3))
+    L[..., 0, 0] = L[..., 1, 1] = a
+    L[..., 0, 1], L[..., 1, 0] = 0.5 * ph, -0.5 * ph
+    L[..., 0, 2] = da * px + 0.5 * py
+    L[..., 1, 2] = da * py - 0.5 * px
+    L[..., 2, 2] = 1.0
+    return L @ A, L @ B
 
 
 def boxplus(x: ArrayLike, dx: ArrayLike) -> Array:

@@ -52,9 +52,7 @@ def error_model(error: str = "lesson", update: str = "additive") -> tuple[ErrorF
         if update == "manifold":
             return fun, se2.between_jacobians_local
     elif error == "logmap":
-        from ..teach import symbolic  # SymPy is loaded only when the log-map error is asked for
-
-        fun, jac = symbolic.logmap_error, symbolic.logmap_jacobians
+        fun, jac = se2.logmap_error, se2.logmap_jacobians
     else:
         raise ValueError(f"unknown error definition {error!r}; use 'lesson' or 'logmap'")
     if update == "additive":

@@ -10,12 +10,12 @@ of the relative error pose ``E = z^{-1} (x_i^{-1} x_j)``:
   (GTSAM's ``BetweenFactor<Pose2>`` as built on PyPI, whose local coordinates are ``Log``).
 
 The two agree to first order. SymPy derives every Jacobian, with respect to the lesson's additive,
-global parameterization ``x = [x, y, theta]``; the numeric functions (:func:`lambdify_jacobians`,
-:func:`logmap`, :func:`logmap_error`, :func:`logmap_jacobians`, :func:`expmap`) are vectorized over
-stacks of ``M`` edges, shape ``(M, 3)``, lambdified once and cached. ``alpha`` and its derivative are
-``0/0`` at ``phi = 0`` in closed form: SymPy treats ``alpha`` as an opaque function (:class:`alpha`,
-:class:`alpha_prime`), and numerically both switch to their Taylor series for ``|phi| <``
-:data:`SMALL_ANGLE`, exact to double precision where a closed form cancels catastrophically.
+global parameterization ``x = [x, y, theta]``; the lambdified functions (:func:`lambdify_jacobians`,
+:func:`lambdify_logmap_jacobians`) are vectorized over stacks of ``M`` edges, shape ``(M, 3)``, built once
+and cached: they are the oracles of the hand-written NumPy functions in :mod:`posegraph_lesson.core.se2`
+(``between_jacobians``, ``log``, ``logmap_error``, ``logmap_jacobians``), which the solvers use without
+SymPy. ``alpha`` and its derivative are ``0/0`` at ``phi = 0`` in closed form: SymPy treats ``alpha`` as an
+opaque function (:class:`alpha`, :class:`alpha_prime`), evaluated numerically by :func:`se2.log_alpha`.
 """
 
 from __future__ import annotations
@@ -50,8 +50,6 @@ Z = sp.ImmutableMatrix([dx, dy, dtheta])
 #: The argument order of every lambdified edge function: ``(*x_i, *x_j, *z)``.
 EDGE_ARGS: tuple[sp.Symbol, ...] = (x_i, y_i, theta_i, x_j, y_j, theta_j, dx, dy, dtheta)
 
-#: Below this ``|phi|`` the log-map helpers use their Taylor series.
-SMALL_ANGLE = 0.1
 
 
 def rot_expr(theta: sp.Expr) -> sp.ImmutableMatrix:
@@ -331,150 +329,33 @@ def logmap_jacobians_expr() -> tuple[sp.ImmutableMatrix, sp.ImmutableMatrix]:
 
 
 # --------------------------------------------------------------------------------------------------
-# The SE(2) log-map: numeric
+# The SE(2) log-map: the SymPy oracle of the numeric functions in se2
 # --------------------------------------------------------------------------------------------------
 
-#: Taylor coefficients of ``alpha(phi) = sum_k c_k phi^(2k)``: ``c_k = (-1)^k B_2k / (2k)!``.
-ALPHA_SERIES: tuple[float, ...] = (1.0, -1.0 / 12, -1.0 / 720, -1.0 / 30240, -1.0 / 1209600, -1.0 / 47900160)
-
-
-def _poly_even(t2: Array, coeffs: Sequence[float]) -> Array:
-    out = np.full_like(t2, coeffs[-1])
-    for c in coeffs[-2::-1]:
-        out = out * t2 + c
-    return out
-
-
-def alpha_np(phi_: ArrayLike) -> Array:
-    """Numeric :class:`alpha`: ``(phi/2) / tan(phi/2)``; Taylor series for ``|phi| < SMALL_ANGLE``."""
-    p = np.asarray(phi_, dtype=float)
-    small = np.abs(p) < SMALL_ANGLE
-    half = 0.5 * np.where(small, 1.0, p)
-    closed = half / np.tan(half)
-    return np.where(small, _poly_even(p * p, ALPHA_SERIES), closed)
-
-
-def alpha_prime_np(phi_: ArrayLike) -> Array:
-    """Numeric :class:`alpha_prime`: ``(sin(phi) - phi) / (4 sin^2(phi/2))``; series near 0."""
-    p = np.asarray(phi_, dtype=float)
-    small = np.abs(p) < SMALL_ANGLE
-    q = np.where(small, 1.0, p)
-    closed = (np.sin(q) - q) / (4.0 * np.sin(0.5 * q) ** 2)
-    dcoeffs = [2 * k * c for k, c in enumerate(ALPHA_SERIES)][1:]  # d/dphi sum c_k phi^2k
-    series = p * _poly_even(p * p, dcoeffs)
-    return np.where(small, series, closed)
-
-
-_ALPHA_MODULES = [{"alpha": alpha_np, "alpha_prime": alpha_prime_np}]
-
-
-def _sinc_terms(w: Array) -> tuple[Array, Array]:
-    """``sin(w)/w`` and ``(1 - cos(w))/w``, safe at ``w = 0``."""
-    small = np.abs(w) < 1e-4
-    q = np.where(small, 1.0, w)
-    a = np.where(small, 1.0 - w * w / 6.0 + w**4 / 120.0, np.sin(q) / q)
-    b = np.where(small, w / 2.0 - w**3 / 24.0 + w**5 / 720.0, 2.0 * np.sin(0.5 * q) ** 2 / q)
-    return a, b
-
-
-def expmap(v: ArrayLike) -> Array:
-    """The SE(2) exponential ``Exp(v) = (V(w) [v_x, v_y], wrap(w))`` of tangent vectors.
-
-    Parameters
-    ----------
-    v : array_like, shape (3,) or (M, 3)
-        Tangent vectors ``[v_x, v_y, w]``.
-
-    Returns
-    -------
-    ndarray, shape (3,) or (M, 3)
-        Poses ``[x, y, theta]``.
-    """
-    u = np.asarray(v, dtype=float)
-    w = u[..., 2]
-    a, b = _sinc_terms(w)
-    x = a * u[..., 0] - b * u[..., 1]
-    y = b * u[..., 0] + a * u[..., 1]
-    return np.stack([x, y, se2.wrap(w)], axis=-1)
-
-
-def logmap(pose: ArrayLike) -> Array:
-    """The SE(2) logarithm ``Log(x, y, theta) = (V(theta)^{-1} [x, y], theta)``, theta wrapped first.
-
-    ``V(theta)^{-1} = alpha(theta) I - (theta/2) S`` with ``alpha = (theta/2) cot(theta/2)``
-    (Taylor series for ``|theta| < SMALL_ANGLE``, so ``theta = 0`` is exact: ``Log = pose``).
-
-    Parameters
-    ----------
-    pose : array_like, shape (3,) or (M, 3)
-
-    Returns
-    -------
-    ndarray, shape (3,) or (M, 3)
-        Tangent vectors ``[v_x, v_y, theta]``, ``theta`` in ``(-pi, pi]``.
-    """
-    p = np.asarray(pose, dtype=float)
-    th = se2.wrap(p[..., 2])
-    a = alpha_np(th)
-    vx = a * p[..., 0] + 0.5 * th * p[..., 1]
-    vy = a * p[..., 1] - 0.5 * th * p[..., 0]
-    return np.stack([vx, vy, th], axis=-1)
-
-
-def logmap_error(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> Array:
-    """The log-map edge error ``Log(z^{-1} (x_i^{-1} x_j))``, angle wrapped to ``(-pi, pi]``.
-
-    Parameters
-    ----------
-    xi, xj : array_like, shape (3,) or (M, 3)
-        Poses of the edge's two ends.
-    z : array_like, shape (3,) or (M, 3)
-        Measured relative pose ``[dx, dy, dtheta]`` of j in the frame of i.
-
-    Returns
-    -------
-    ndarray, shape (3,) or (M, 3)
-        ``logmap(between_error(xi, xj, z))``; the lesson's error is the ``(x, y, theta)``
-        coordinates of the same relative pose.
-    """
-    return logmap(se2.between_error(xi, xj, z))
+_ALPHA_MODULES = [{"alpha": se2.log_alpha, "alpha_prime": se2.log_alpha_prime}]
 
 
 @functools.cache
-def _logmap_jacobians_fn() -> Callable[..., list[Array]]:
-    """Lambdified ``(dLog/dE)(p) A`` and ``(dLog/dE)(p) B`` with ``p = (p_x, p_y, phi)`` extra arguments.
+def lambdify_logmap_jacobians() -> JacobianFn:
+    """The SymPy derivation of the log-map Jacobians, lambdified: ``jacobians(xi, xj, z) -> (A, B)``.
 
-    ``p`` is passed numerically (the wrapped lesson error), so the non-periodic ``phi`` terms see the
-    wrapped angle. ``A, B`` are the raw (unsimplified) derivatives: the same functions as
-    :func:`lesson_jacobians_expr`, without the second of ``trigsimp`` (``cse`` shares the sub-terms).
+    ``(dLog/dE)(E) A`` and ``(dLog/dE)(E) B`` from :func:`logmap_local_jacobian_expr` and the raw
+    derivatives of :func:`lesson_error_expr`, with ``E`` the wrapped lesson error passed numerically (so the
+    non-periodic ``phi`` terms see the wrapped angle) and ``alpha`` evaluated by :func:`se2.log_alpha`. The
+    oracle of the hand-written :func:`posegraph_lesson.core.se2.logmap_jacobians` (compared in the tests).
     """
     e = sp.Matrix(lesson_error_expr())
     JL = sp.Matrix(logmap_local_jacobian_expr())
     mats = [JL * e.jacobian(XI), JL * e.jacobian(XJ)]
-    return _lambdify_matrices(EDGE_ARGS + (p_x, p_y, phi), mats, modules=_ALPHA_MODULES)
+    evaluate = _lambdify_matrices(EDGE_ARGS + (p_x, p_y, phi), mats, modules=_ALPHA_MODULES)
 
+    def jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array, Array]:
+        a, b, c, _ = _edge_arrays(xi, xj, z)
+        E = se2.between_error(a, b, c)
+        JA, JB = evaluate(*_edge_columns(a, b, c), E[..., 0], E[..., 1], E[..., 2])
+        return JA, JB
 
-def logmap_jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array, Array]:
-    """Jacobians of :func:`logmap_error` w.r.t. ``x_i`` and ``x_j`` (global additive ``[x, y, theta]``).
-
-    Chain rule on the SymPy derivation: ``A_log = (dLog/dE)(E) A`` and ``B_log = (dLog/dE)(E) B``,
-    where ``E`` is the (wrapped) lesson error, ``A, B`` the lesson's Jacobians and ``dLog/dE`` is
-    :func:`logmap_local_jacobian_expr`, evaluated with the small-angle-safe :func:`alpha_np` and
-    :func:`alpha_prime_np` (lambdified once, cached). Smooth through ``phi = 0``; like ``Log``
-    itself they jump across ``phi = +-pi``. At ``E = 0`` they equal the lesson's ``A, B``.
-
-    Parameters
-    ----------
-    xi, xj, z : array_like, shape (3,) or (M, 3)
-
-    Returns
-    -------
-    A, B : ndarray, shape (3, 3) or (M, 3, 3)
-    """
-    a, b, c, _ = _edge_arrays(xi, xj, z)
-    E = se2.between_error(a, b, c)
-    JA, JB = _logmap_jacobians_fn()(*_edge_columns(a, b, c), E[..., 0], E[..., 1], E[..., 2])
-    return JA, JB
+    return jacobians
 
 
 # --------------------------------------------------------------------------------------------------
