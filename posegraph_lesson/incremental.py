@@ -1,25 +1,27 @@
-r"""Incremental smoothing: update the square-root factor as poses and measurements arrive (iSAM-style).
+r"""Incremental smoothing: keep the square-root factor of a growing pose graph up to date (iSAM2-style).
 
-Poses arrive in row order, each with the edges whose later end it is (a loop closure arrives with the
-pose that closes it). Instead of re-solving the whole graph after every arrival, the smoother keeps the
-QR factor ``R`` of the whitened Jacobian (:mod:`posegraph_lesson.sqrt_information`) at a linearization
-point ``theta`` and the right-hand side ``c`` with ``R delta = c``:
+Poses arrive in row order, each with the edges whose later end it is (a loop closure arrives with the pose
+that closes it). Instead of re-solving the whole graph after every arrival, the smoother keeps the factor
+``H = R^T R`` of the normal equations at a linearization point ``theta``, with ``R delta = c``, stored along
+its elimination tree (:class:`~posegraph_lesson.factor_tree.FactorTree`). At each arrival:
 
-* a **new pose** appends three columns (an empty block row of R) at the end of the ordering;
-* a **new measurement** appends three whitened rows ``[W A, W B | -W e(theta)]``, which are eliminated
-  into R block by block with small dense QR steps (Givens/Householder updates): only the block rows on the
-  row's elimination path change, so an odometry edge touches the last two block rows and a loop closure the
-  rows between its old pose and the end of the ordering that the fill connects;
-* the estimate is ``theta + delta`` (additive, headings wrapped), with ``delta`` from back-substitution;
-* **relinearization** happens only when some pose's ``|delta|`` exceeds a threshold (checked every few steps),
-  and **reordering** periodically: both rebuild R by one sparse QR of the relinearized system with a fresh
-  fill-reducing block ordering (SuiteSparseQR through ``pyspqr`` when installed; otherwise by pushing every
-  measurement through the same block updates in a band ordering).
+* the new pose is chained onto the current estimate ``theta + delta`` of the previous one, and the new
+  measurements are linearized at ``theta``;
+* every ``relinearize_skip`` arrivals, **fluid relinearization**: the poses whose ``delta`` passed the threshold
+  (metres for x and y, radians for the heading, apart) move their ``theta`` to ``theta + delta``, and the
+  measurements on them are linearized again;
+* the rows of R that those changes reach, their poses and all their ancestors in the elimination tree (the top
+  of the tree, iSAM2's top of the Bayes tree), are **re-eliminated** in a new constrained order (minimum degree,
+  the poses of the new measurements last, the newest pose at the root); the subtrees below keep their rows
+  and re-attach. With the newest poses at the root an odometry arrival re-eliminates two or three block rows,
+  and a loop closure the rows on the path from its old pose to the root;
+* ``delta`` is updated from the root down, stopping in a subtree where it no longer changes (partial
+  back-substitution).
 
-This is iSAM (Kaess, Ranganathan and Dellaert 2008) with batch steps for relinearization. iSAM2's Bayes tree
-goes further: it relinearizes only the variables whose change crossed the threshold, re-eliminates only the
-cliques on their paths to the root, reorders only that affected part (constrained COLAMD, recent variables last),
-and stops back-substitution where the change in delta falls below a tolerance; no periodic batch step is needed.
+When the top would be most of the tree, one sparse Cholesky of the whole ``H`` in a constrained order is
+faster (:mod:`posegraph_lesson.tree_rebuild`: CHOLMOD when installed, else SciPy's SuperLU); :meth:`finish`
+relinearizes everything that way until ``delta`` vanishes. This is iSAM2 (Kaess et al. 2012) with one pose per
+clique of its Bayes tree and Cholesky (not QR) on each front.
 """
 
 from __future__ import annotations
@@ -28,15 +30,13 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg as sla
-import scipy.sparse as sp
 from numpy.typing import NDArray
-from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from . import se2
+from .factor_tree import FactorTree
 from .graph import PoseGraph
 from .linearize import error_model
-from .sqrt_information import _quiet_stdout, sparse_qr_available, whiten
+from .tree_rebuild import rebuild
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -53,18 +53,28 @@ def arrival_steps(graph: PoseGraph, anchor: int = 0) -> IntArray:
 
 @dataclass
 class StepRecord:
-    """One arrival: the pose, the edges it brought, the block rows of R they changed, a rebuild, wall time (s)."""
+    """One arrival: the pose, its edges, the block rows of R re-eliminated, the poses relinearized, wall time (s).
+
+    ``rebuilt`` names the whole-factor path when one ran (``"cholmod"`` or ``"superlu"``), else ``""``.
+    """
 
     pose: int
     edges: int
     touched: int
-    relinearized: bool
+    relinearized: int
+    rebuilt: str
     seconds: float
+
+
+def _thresholds(value: float | tuple[float, float]) -> Array:
+    """(metres, metres, radians) from one number for both or a pair ``(metres, radians)``."""
+    m, rad = (value, value) if np.ndim(value) == 0 else value
+    return np.array([m, m, rad], dtype=float)
 
 
 @dataclass
 class IncrementalSmoother:
-    """An iSAM-style incremental smoother over a pose graph whose poses arrive in row order.
+    """An iSAM2-style incremental smoother over a pose graph whose poses arrive in row order.
 
     Parameters
     ----------
@@ -73,20 +83,25 @@ class IncrementalSmoother:
         (chained onto the current estimate of the previous pose).
     anchor : int
         The pose held fixed (it arrives first).
-    relinearize_threshold : float
-        Relinearize (and rebuild R) when some pose's ``max |delta|`` exceeds this (m and rad).
-    check_every : int
-        Steps between full back-substitutions that test the threshold.
-    reorder_every : int
-        Steps between periodic rebuilds with a fresh ordering (fill grows as poses are appended).
+    relinearize_threshold : float or (float, float)
+        A pose is relinearized when ``|delta_x|`` or ``|delta_y|`` exceeds the first number (metres) or
+        ``|delta_theta|`` the second (radians); one number for both.
+    relinearize_skip : int
+        Arrivals between relinearization checks.
+    wildfire : float
+        Partial back-substitution stops below a row whose ``delta`` changed by at most this.
+    rebuild_fraction : float
+        Refactor the whole tree by sparse Cholesky when the top to re-eliminate holds more than this
+        fraction of the poses (and at least 200).
     error : {"lesson", "logmap"}
     """
 
     graph: PoseGraph
     anchor: int = 0
-    relinearize_threshold: float = 0.25
-    check_every: int = 50
-    reorder_every: int = 1000
+    relinearize_threshold: float | tuple[float, float] = (0.1, 0.1)
+    relinearize_skip: int = 10
+    wildfire: float = 1e-3
+    rebuild_fraction: float = 0.5
     error: str = "lesson"
     history: list[StepRecord] = field(default_factory=list)
 
@@ -94,204 +109,101 @@ class IncrementalSmoother:
         g = self.graph
         if not 0 <= self.anchor < g.n_poses:
             raise ValueError(f"anchor {self.anchor} is outside the {g.n_poses} poses")
+        self._threshold = _thresholds(self.relinearize_threshold)
         self._fun, self._jac = error_model(self.error)
-        self._W = whiten(g.info)
         self._arrival = arrival_steps(g, self.anchor)
         self._by_step = np.argsort(self._arrival, kind="stable")
         self._starts = np.searchsorted(self._arrival[self._by_step], np.arange(g.n_poses + 1))
         self.theta = g.poses.copy()  # linearization point (rows of arrived poses are meaningful)
-        self.pos = np.full(g.n_poses, -1, np.int64)  # block position of each arrived free pose
-        self.order: list[int] = []  # pose row at each block position
-        self.edges: list[int] = []  # edges in the problem
-        self._cols: list[IntArray | None] = []  # block row k: its block columns (sorted, first == k) ...
-        self._vals: list[Array | None] = []  # ... its values (3, 3 * len(cols)) ...
-        self._rhs: list[Array | None] = []  # ... and its right-hand side (3,)
+        self.tree = FactorTree(g.n_poses, g.n_edges)
+        self.edges: list[int] = []  # edges in the problem, in arrival order
+        self._edges_of: list[list[int]] = [[] for _ in range(g.n_poses)]
         self.next_pose = 0
         self.rebuilds = 0
+        self.relinearizations = 0  # poses relinearized, counted once per relinearization
 
     # ------------------------------------------------------------------------------------------
-    # The square-root factor
+    # Linearization
     # ------------------------------------------------------------------------------------------
 
-    def _factor_rows(self, k: int) -> tuple[IntArray, Array, Array]:
-        """The three whitened rows of edge k at theta: block columns (sorted), values (3, 3w), rhs (3,)."""
-        g, x = self.graph, self.theta
-        i, j = int(g.i[k]), int(g.j[k])
-        e = self._fun(x[i], x[j], g.z[k])
-        A, B = self._jac(x[i], x[j], g.z[k])
-        W = self._W[k]
-        blocks = [(self.pos[p], W @ J) for p, J in ((i, A), (j, B)) if p != self.anchor]
-        blocks.sort(key=lambda b: b[0])
-        cols = np.array([b[0] for b in blocks], np.int64)
-        return cols, np.hstack([b[1] for b in blocks]), -(W @ e)
+    def _linearize(self, edges: IntArray) -> None:
+        """Cache each edge's ``J^T Omega J`` (6, 6) and ``-J^T Omega e`` (6,) at theta, and its free ends."""
+        if not len(edges):
+            return
+        g, x, t = self.graph, self.theta, self.tree
+        i, j = g.i[edges], g.j[edges]
+        e = self._fun(x[i], x[j], g.z[edges])
+        A, B = self._jac(x[i], x[j], g.z[edges])
+        J = np.concatenate([A, B], axis=2)
+        JtO = np.swapaxes(J, 1, 2) @ g.info[edges]
+        t.H[edges] = JtO @ J
+        t.b[edges] = -np.einsum("mij,mj->mi", JtO, e)
+        t.ends[edges] = np.where(np.stack([i, j], 1) == self.anchor, -1, np.stack([i, j], 1))
 
-    def _eliminate(self, cols: IntArray, vals: Array, rhs: Array) -> int:
-        """Fold three new rows into R: a small dense QR with each block row on their elimination path.
-
-        Returns the number of block rows of R changed.
-        """
-        touched = 0
-        while cols.size:
-            touched += 1
-            k = int(cols[0])
-            if self._cols[k] is None:  # an empty block row (a new pose): the rows become it
-                M = np.column_stack([vals, rhs])
-                _householder(M, 3)
-                self._cols[k], self._vals[k], self._rhs[k] = cols, M[:, :-1], M[:, -1]
-                return touched
-            rc, rv = self._cols[k], self._vals[k]
-            union = np.union1d(rc, cols)
-            M = np.zeros((6, 3 * union.size + 1))
-            for row0, c, v, b in ((0, rc, rv, self._rhs[k]), (3, cols, vals, rhs)):
-                at = (3 * np.searchsorted(union, c)[:, None] + np.arange(3)).reshape(-1)
-                M[row0 : row0 + 3, at] = v
-                M[row0 : row0 + 3, -1] = b
-            _householder(M, 3)  # rows 3-5 are now zero in block column k
-            self._cols[k], self._vals[k], self._rhs[k] = union, M[:3, :-1], M[:3, -1]
-            if union.size == 1:
-                return touched  # the new rows are absorbed (only their residual is left)
-            cols, vals, rhs = union[1:], M[3:, 3:-1], M[3:, -1]
-        return touched
-
-    def delta(self) -> Array:
-        """``delta`` (n_positions, 3) by back-substitution ``R delta = c`` over every block row."""
-        n = len(self._cols)
-        if n == 0:
-            return np.zeros((0, 3))
-        widths = np.array([c.size for c in self._cols])
-        a3 = np.arange(3)
-        cols = np.concatenate([np.repeat((3 * c[:, None] + a3).reshape(1, -1), 3, 0).reshape(-1) for c in self._cols])
-        rows = np.repeat(np.arange(3 * n), np.repeat(3 * widths, 3))
-        R = sp.csr_matrix((np.concatenate([v.reshape(-1) for v in self._vals]), (rows, cols)), shape=(3 * n, 3 * n))
-        c = np.concatenate(self._rhs)
-        return sp.linalg.spsolve_triangular(R, c, lower=False).reshape(n, 3)
-
-    def _last_delta(self) -> Array:
-        """``delta`` of the last block row alone (it depends on no later one)."""
-        vals = self._vals[-1]
-        return sla.solve_triangular(vals[:, :3], self._rhs[-1]) if vals is not None else np.zeros(3)
-
-    def estimate(self) -> Array:
-        """The current estimate ``theta + delta`` of every arrived pose (N, 3); later rows keep theta."""
-        x = self.theta.copy()
-        if self.order:
-            rows = np.array(self.order)
-            x[rows] += self.delta()
-            x[rows, 2] = se2.wrap(x[rows, 2])
-        return x
-
-    def _rebuild(self, x: Array) -> None:
-        """Relinearize every edge at x and refactor from scratch with a new fill-reducing block ordering."""
-        self.theta[np.array(self.order)] = x[np.array(self.order)]
-        poses = np.array(self.order, np.int64)
-        ordering = self._block_ordering(poses)
-        self.order = poses[ordering].tolist()
-        self.pos[poses] = -1
-        self.pos[self.order] = np.arange(len(self.order))
-        n = len(self.order)
-        if sparse_qr_available():
-            self._rebuild_spqr(n)
-        else:
-            self._cols, self._vals, self._rhs = [None] * n, [None] * n, [None] * n
-            for k in self.edges:
-                self._eliminate(*self._factor_rows(k))
-        self.rebuilds += 1
-
-    def _block_ordering(self, poses: IntArray) -> IntArray:
-        """A fill-reducing order of the poses (AMD through SuiteSparseQR, else reverse Cuthill-McKee)."""
-        g, e = self.graph, np.array(self.edges, np.int64)
-        local = np.full(g.n_poses, -1, np.int64)
-        local[poses] = np.arange(len(poses))
-        ends = np.concatenate([local[g.i[e]], local[g.j[e]]])
-        rows = np.concatenate([np.arange(len(e)), np.arange(len(e))])
-        ok = ends >= 0
-        P = sp.csc_matrix((np.ones(int(ok.sum())), (rows[ok], ends[ok])), shape=(len(e), len(poses)))
-        if sparse_qr_available():
-            import pyspqr
-
-            with _quiet_stdout():
-                _, _, E = pyspqr.qr(P, ordering="AMD")
-            return np.asarray(getattr(E, "permutation", np.arange(len(poses))), np.int64)
-        return reverse_cuthill_mckee((P.T @ P).tocsr(), symmetric_mode=True).astype(np.int64)
-
-    def _rebuild_spqr(self, n: int) -> None:
-        import pyspqr
-
-        g, x, e_ids = self.graph, self.theta, np.array(self.edges, np.int64)
-        i, j = g.i[e_ids], g.j[e_ids]
-        e = self._fun(x[i], x[j], g.z[e_ids])
-        A, B = self._jac(x[i], x[j], g.z[e_ids])
-        W = self._W[e_ids]
-        a3 = np.arange(3)
-        rows, cols, vals = [], [], []
-        for J, ends in ((W @ A, i), (W @ B, j)):
-            ok = ends != self.anchor
-            r = 3 * np.flatnonzero(ok)[:, None, None] + a3[None, :, None]
-            c = 3 * self.pos[ends[ok]][:, None, None] + a3[None, None, :]
-            rows.append(np.broadcast_to(r, (len(r), 3, 3)).reshape(-1))
-            cols.append(np.broadcast_to(c, (len(c), 3, 3)).reshape(-1))
-            vals.append(J[ok].reshape(-1))
-        Jw = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                           shape=(3 * len(e_ids), 3 * n))
-        with _quiet_stdout():
-            Q, R, _ = pyspqr.qr(Jw, ordering="FIXED")
-        c = np.asarray(Q.rmatvec(-np.einsum("mij,mj->mi", W, e).reshape(-1)))[: 3 * n]
-        R = sp.csr_matrix(R)[: 3 * n]
-        R.sum_duplicates()
-        self._cols, self._vals, self._rhs = [], [], []
-        for k in range(n):
-            lo, hi = R.indptr[3 * k], R.indptr[3 * k + 3]
-            idx, dat = R.indices[lo:hi], R.data[lo:hi]
-            row = np.repeat(np.arange(3), np.diff(R.indptr[3 * k : 3 * k + 4]))
-            bc = np.unique(idx // 3)
-            dense = np.zeros((3, 3 * bc.size))
-            dense[row, 3 * np.searchsorted(bc, idx // 3) + idx % 3] = dat
-            self._cols.append(bc)
-            self._vals.append(dense)
-            self._rhs.append(c[3 * k : 3 * k + 3])
+    def _relinearize(self) -> IntArray:
+        """Move theta to theta + delta for the poses past the threshold; relinearize their edges. Returns them."""
+        nodes = np.flatnonzero(self.tree.rank >= 0)
+        d = self.tree.delta[nodes]
+        moved = nodes[np.any(np.abs(d) > self._threshold, axis=1)]
+        if len(moved):
+            self.theta[moved] += self.tree.delta[moved]
+            self.theta[moved, 2] = se2.wrap(self.theta[moved, 2])
+            self.tree.delta[moved] = 0.0
+            self._linearize(np.unique(np.concatenate([self._edges_of[v] for v in moved.tolist()])).astype(np.int64))
+            self.relinearizations += len(moved)
+        return moved
 
     # ------------------------------------------------------------------------------------------
     # The stream
     # ------------------------------------------------------------------------------------------
 
     def step(self) -> StepRecord:
-        """Add the next pose with the edges that arrive with it; relinearize or reorder when due."""
+        """Add the next pose with the edges that arrive with it; relinearize when due; update R and delta."""
         t0 = time.perf_counter()
-        t = self.next_pose
-        g = self.graph
+        t, g, tree = self.next_pose, self.graph, self.tree
         if t >= g.n_poses:
             raise ValueError("every pose has arrived")
         self.next_pose += 1
-        arriving = self._by_step[self._starts[t] : self._starts[t + 1]].tolist()
-        relinearized = False
-        if t != self.anchor:
-            prev = t - 1 if t >= 1 else None
-            if prev is not None:
-                x_prev = self.theta[prev].copy()
-                if self.pos[prev] >= 0:
-                    x_prev += self._last_delta() if self.pos[prev] == len(self.order) - 1 else 0.0
-                self.theta[t] = se2.compose(x_prev, se2.relative_pose(g.poses[prev], g.poses[t]))
-            self.pos[t] = len(self.order)
-            self.order.append(t)
-            self._cols.append(None)
-            self._vals.append(None)
-            self._rhs.append(None)
-        touched = 0
-        for k in arriving:
+        arriving = self._by_step[self._starts[t] : self._starts[t + 1]].astype(np.int64)
+        if t != self.anchor and t >= 1:
+            prev = self.theta[t - 1] + (tree.delta[t - 1] if tree.rank[t - 1] >= 0 else 0.0)
+            self.theta[t] = se2.compose(prev, se2.relative_pose(g.poses[t - 1], g.poses[t]))
+        for k in arriving.tolist():
             self.edges.append(k)
-            touched += self._eliminate(*self._factor_rows(k))
-        n_steps = len(self.history) + 1
-        if self.order and n_steps % self.reorder_every == 0:
-            self._rebuild(self.estimate())
-            relinearized = True
-        elif self.order and n_steps % self.check_every == 0:
-            d = self.delta()
-            if np.abs(d).max() > self.relinearize_threshold:
-                self._rebuild(self.estimate())
-                relinearized = True
-        rec = StepRecord(t, len(arriving), touched, relinearized, time.perf_counter() - t0)
+            for p in (int(g.i[k]), int(g.j[k])):
+                self._edges_of[p].append(k)
+        self._linearize(arriving)
+        ends = tree.ends[arriving].reshape(-1)
+        new_vars = [v for v in np.unique(ends[ends >= 0]).tolist() if v != t] + ([t] if t != self.anchor else [])
+        seeds = list(new_vars)
+        moved = np.zeros(0, np.int64)
+        if (len(self.history) + 1) % self.relinearize_skip == 0:
+            moved = self._relinearize()
+            for v in moved.tolist():
+                seeds.extend(tree.users[v])
+                seeds.append(v)
+        touched, rebuilt = self._update(seeds, arriving, new_vars)
+        rec = StepRecord(t, len(arriving), touched, len(moved), rebuilt, time.perf_counter() - t0)
         self.history.append(rec)
         return rec
+
+    def _update(self, seeds: list[int], arriving: IntArray, last: list[int]) -> tuple[int, str]:
+        """Re-eliminate the top the seeds reach (or rebuild all); returns (block rows refactored, rebuild path)."""
+        tree = self.tree
+        if not seeds:
+            return 0, ""
+        top = tree.top(seeds)
+        in_tree = int((tree.rank >= 0).sum()) + sum(1 for v in top if tree.rank[v] < 0)
+        recent = np.asarray(sorted(set(last), key=lambda v: (v == self.next_pose - 1, v)), np.int64)
+        if len(top) >= max(200, self.rebuild_fraction * in_tree):
+            nodes = np.union1d(np.flatnonzero(tree.rank >= 0), np.asarray(top, np.int64))
+            path = rebuild(tree, nodes, np.asarray(self.edges, np.int64), recent)
+            self.rebuilds += 1
+            return len(nodes), path
+        order = tree.order_top(top, arriving, recent)
+        orphans = tree.reeliminate(order, arriving)
+        tree.back_substitute(order, orphans, self.wildfire)
+        return len(top), ""
 
     def run(self, steps: int | None = None) -> Array:
         """Process ``steps`` more arrivals (default all) and return the estimate (N, 3)."""
@@ -300,39 +212,45 @@ class IncrementalSmoother:
             self.step()
         return self.estimate()
 
-    def finish(self, tol: float = 1e-8, max_rebuilds: int = 10) -> Array:
-        """Relinearize until the step ``delta`` is below ``tol`` everywhere; return the estimate (N, 3).
+    def delta(self) -> Array:
+        """The exact ``delta`` (N, 3) of ``R delta = c`` by a full back-substitution (zero for poses not arrived)."""
+        return self.tree.solve_all().copy()
 
-        Between relinearizations the estimate carries the linearization error of a ``delta`` up to the
-        threshold; at the end of a stream (or whenever an exact answer is wanted) a few rebuilds, which are
-        Gauss-Newton iterations on the whole factor, remove it.
+    def estimate(self) -> Array:
+        """The current estimate ``theta + delta`` of every arrived pose (N, 3); later rows keep theta."""
+        x = self.theta.copy()
+        nodes = self.tree.nodes
+        if len(nodes):
+            x[nodes] += self.delta()[nodes]
+            x[nodes, 2] = se2.wrap(x[nodes, 2])
+        return x
+
+    def finish(self, tol: float = 1e-8, max_rebuilds: int = 10) -> Array:
+        """Relinearize every pose until ``delta`` is below ``tol`` everywhere; return the estimate (N, 3).
+
+        During the stream the estimate carries the linearization error of a ``delta`` up to the threshold;
+        at the end (or whenever an exact answer is wanted) a few whole-factor rebuilds, which are Gauss-Newton
+        iterations, remove it.
         """
+        tree = self.tree
         for _ in range(max_rebuilds):
-            if not self.order or np.abs(self.delta()).max() < tol:
+            nodes = tree.nodes
+            if not len(nodes) or np.abs(self.delta()[nodes]).max() < tol:
                 break
-            self._rebuild(self.estimate())
+            self.theta[nodes] += tree.delta[nodes]
+            self.theta[nodes, 2] = se2.wrap(self.theta[nodes, 2])
+            self._linearize(np.asarray(self.edges, np.int64))
+            rebuild(tree, nodes, np.asarray(self.edges, np.int64), nodes[-1:])
+            self.rebuilds += 1
         return self.estimate()
 
     def step_times(self) -> Array:
         """Wall time of each step so far (s), shape (steps,)."""
         return np.array([h.seconds for h in self.history])
 
-
-def _householder(M: Array, columns: int) -> None:
-    """Triangularize the first ``columns`` columns of M (rows x cols) in place by Householder reflections.
-
-    The reflections are applied to every column (the right-hand side rides along as the last one), so
-    M becomes ``Q^T M`` with zeros below the diagonal of its leading block: a QR step without forming Q.
-    """
-    for c in range(columns):
-        x = M[c:, c]
-        norm = float(np.sqrt(x @ x))
-        if norm == 0.0:
-            continue
-        v = x.copy()
-        v[0] += np.copysign(norm, x[0])
-        M[c:] -= np.outer(v * (2.0 / (v @ v)), v @ M[c:])
-        M[c + 1 :, c] = 0.0
+    def elimination_order(self) -> IntArray:
+        """The poses in the current elimination order (the root, the newest pose, last)."""
+        return self.tree.nodes
 
 
 def prefix_graph(graph: PoseGraph, n_poses: int, anchor: int = 0) -> PoseGraph:

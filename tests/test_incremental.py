@@ -1,8 +1,8 @@
-"""Tests of posegraph_lesson.incremental.
+"""Tests of posegraph_lesson.incremental, factor_tree, tree_rebuild and constrained_ordering.
 
-Oracles: the whitened Jacobian at the smoother's linearization point (R^T R = J^T J in its ordering, and
-R delta = c is the Gauss-Newton step there), SuiteSparseQR's batch factor against the block updates, and
-the batch Gauss-Newton optimum of the graph that has arrived.
+Oracles: the whitened Jacobian at the smoother's linearization point (R^T R = J^T J in its elimination order,
+and R delta = c is the least-squares step there, by dense lstsq), the multifrontal update matrices against the
+ones computed from a rebuild's factor, and the batch Gauss-Newton optimum of the graph that has arrived.
 """
 
 from __future__ import annotations
@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from conftest import needs_data
 
-from posegraph_lesson import datasets, linearize, solvers, synthetic
+from posegraph_lesson import constrained_ordering as co
+from posegraph_lesson import datasets, linearize, solvers, synthetic, tree_rebuild
 from posegraph_lesson import incremental as inc
 from posegraph_lesson import sqrt_information as sqi
 from posegraph_lesson.graph import PoseGraph
@@ -26,67 +27,152 @@ def looped_arc(n: int = 40, seed: int = 5) -> PoseGraph:
     return PoseGraph(g.poses, np.r_[g.i, extra_i], np.r_[g.j, extra_j], np.r_[g.z, z], np.r_[g.info, info])
 
 
-def dense_R(s: inc.IncrementalSmoother) -> np.ndarray:
-    n = len(s.order)
-    R = np.zeros((3 * n, 3 * n))
-    for k, (cols, vals) in enumerate(zip(s._cols, s._vals, strict=True)):
-        at = (3 * cols[:, None] + np.arange(3)).reshape(-1)
-        R[3 * k : 3 * k + 3, at] = vals
-    return R
+def random_graph(seed: int, n: int = 30, loops: int = 8) -> PoseGraph:
+    return synthetic.random_graph(np.random.default_rng(seed), n=n, loops=loops)[0]
 
 
-def whitened_in_order(s: inc.IncrementalSmoother, graph: PoseGraph):
-    """J_w and r_w at the smoother's theta over its edges, columns in its block ordering."""
-    sub = PoseGraph(s.theta, graph.i[s.edges], graph.j[s.edges], graph.z[s.edges], graph.info[s.edges])
-    w = sqi.whitened_system(sub, s.theta, anchor=s.anchor)
-    # whitened_system numbers the free poses in row order; map them to the smoother's positions
-    perm = np.concatenate([w.index[p] + np.arange(3) for p in s.order])
-    return w.J.toarray()[:, perm], w.r
-
-
-def test_block_updates_keep_R_the_factor_of_the_arrived_system():
-    graph = looped_arc()
-    s = inc.IncrementalSmoother(graph, relinearize_threshold=np.inf, reorder_every=10**9)
-    s.run(graph.n_poses)
-    assert s.rebuilds == 0
-    J, r = whitened_in_order(s, graph)
-    R = dense_R(s)
+def assert_exact_factor(s: inc.IncrementalSmoother, graph: PoseGraph) -> None:
+    """R^T R = J_w^T J_w at theta in the smoother's order, R upper triangular, delta = the least-squares step."""
+    nodes, R = s.tree.dense_R()
+    n = s.next_pose
+    sub = PoseGraph(s.theta[:n], graph.i[s.edges], graph.j[s.edges], graph.z[s.edges], graph.info[s.edges])
+    w = sqi.whitened_system(sub, s.theta[:n], anchor=s.anchor)
+    J = w.J.toarray()[:, np.concatenate([w.index[p] + np.arange(3) for p in nodes])]
     np.testing.assert_allclose(R.T @ R, J.T @ J, atol=1e-9 * np.abs(J.T @ J).max())
-    assert np.allclose(np.triu(R), R)
-    delta = np.linalg.lstsq(J, -r, rcond=None)[0]
-    np.testing.assert_allclose(s.delta().reshape(-1), delta, atol=1e-9)
+    assert np.array_equal(np.triu(R), R)
+    step = np.linalg.lstsq(J, -w.r, rcond=None)[0]
+    np.testing.assert_allclose(s.delta()[nodes].reshape(-1), step, atol=1e-8 * max(1.0, np.abs(step).max()))
 
 
-@pytest.mark.parametrize("spqr", [True, False])
-def test_a_rebuild_gives_the_same_factor_with_or_without_sparse_qr(spqr, monkeypatch):
-    if spqr and not sqi.sparse_qr_available():
-        pytest.skip("pyspqr (the fast extra) is not installed")
-    if not spqr:
-        monkeypatch.setattr(inc, "sparse_qr_available", lambda: False)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_partial_re_elimination_keeps_the_exact_factor(seed):
+    graph = random_graph(seed)
+    s = inc.IncrementalSmoother(graph, relinearize_threshold=0.05, relinearize_skip=3)
+    for _ in range(graph.n_poses):
+        s.step()
+        if s.next_pose in (10, 20, graph.n_poses):
+            assert_exact_factor(s, graph)
+    assert s.relinearizations > 0
+
+
+@pytest.mark.parametrize("method", ["cholmod", "superlu"])
+def test_a_rebuild_and_the_updates_after_it_keep_the_exact_factor(method, monkeypatch):
+    if method == "cholmod" and tree_rebuild.cholesky_method() != "cholmod":
+        pytest.skip("cvxopt (the fast extra) is not installed")
+    monkeypatch.setattr(tree_rebuild, "cholesky_method", lambda: method)
     graph = looped_arc()
-    s = inc.IncrementalSmoother(graph, relinearize_threshold=np.inf, reorder_every=25)
-    s.run(graph.n_poses)
-    assert s.rebuilds == 1
-    J, r = whitened_in_order(s, graph)
-    R = dense_R(s)
-    np.testing.assert_allclose(R.T @ R, J.T @ J, atol=1e-9 * np.abs(J.T @ J).max())
-    np.testing.assert_allclose(s.delta().reshape(-1), np.linalg.lstsq(J, -r, rcond=None)[0], atol=1e-9)
+    s = inc.IncrementalSmoother(graph, relinearize_threshold=np.inf)
+    s.run(22)
+    assert tree_rebuild.rebuild(s.tree, s.tree.nodes, np.array(s.edges), s.tree.nodes[-1:]) == method
+    assert_exact_factor(s, graph)
+    s.run()  # the loop closures at 25, 30, 38, 39 reach rows whose update matrices come from the rebuild's factor
+    assert_exact_factor(s, graph)
 
 
-def test_incremental_reaches_the_batch_optimum():
+def test_update_matrices_from_the_rebuild_equal_the_multifrontal_ones():
+    graph = random_graph(7, n=40, loops=12)
+    s = inc.IncrementalSmoother(graph, relinearize_threshold=np.inf)
+    s.run()
+    tree = s.tree
+    tree_rebuild.rebuild(tree, tree.nodes, np.array(s.edges), tree.nodes[-1:])
+    nodes = tree.nodes
+    from_factor = {v: (tree.struct[v][1:].copy(), *tree.snapshot.update_matrix(tree, v)) for v in nodes.tolist()}
+    tree.reeliminate(nodes, [])  # the same order, every row by its frontal matrix
+    for v, (sep, U, u) in from_factor.items():
+        assert sorted(sep.tolist()) == sorted(tree.struct[v][1:].tolist())  # the same separator ...
+        at = np.argsort(np.argsort(sep))  # ... possibly listed in another order
+        s = (3 * np.argsort(tree.struct[v][1:])[at][:, None] + np.arange(3)).reshape(-1)
+        scale = max(1.0, np.abs(U).max(initial=0))
+        np.testing.assert_allclose(U, tree.U[v][np.ix_(s, s)], atol=1e-10 * scale)
+        np.testing.assert_allclose(u, tree.u[v][s], atol=1e-10 * scale)
+
+
+def parents_before(s: inc.IncrementalSmoother) -> np.ndarray:
+    return s.tree.parent.copy()
+
+
+def path_length(parent: np.ndarray, v: int) -> int:
+    n = 0
+    while v >= 0:
+        n, v = n + 1, int(parent[v])
+    return n
+
+
+@needs_data
+def test_recent_poses_last_and_what_an_arrival_touches():
+    graph = inc.prefix_graph(datasets.load("m3500"), 400)
+    s = inc.IncrementalSmoother(graph, relinearize_threshold=np.inf)
+    loops = np.abs(graph.i - graph.j) > 1
+    steps = inc.arrival_steps(graph)
+    odometry_only = set(range(1, graph.n_poses)) - set(steps[loops].tolist())
+    for t in range(graph.n_poses):
+        parent = parents_before(s)
+        rec = s.step()
+        if t == 0:
+            continue
+        assert s.elimination_order()[-1] == t  # the newest pose is the root
+        old = [int(v) for k in np.flatnonzero(steps == t) for v in (graph.i[k], graph.j[k]) if v not in (0, t)]
+        union = set()
+        for v in old:  # the rows on the elimination paths of the arrival's old poses, and the new pose
+            while v >= 0 and v not in union:
+                union.add(v)
+                v = int(parent[v])
+        assert rec.touched == len(union) + 1
+        if t in odometry_only and t >= 2:
+            assert rec.touched == 2  # its predecessor (the old root) and itself
+    tree_rebuild.rebuild(s.tree, s.tree.nodes, np.array(s.edges), s.tree.nodes[-1:])
+    assert s.elimination_order()[-1] == graph.n_poses - 1
+
+
+def test_relinearization_thresholds_are_per_component():
     graph = looped_arc()
-    s = inc.IncrementalSmoother(graph, relinearize_threshold=1e-3, check_every=1)
-    x = s.run()
+    s = inc.IncrementalSmoother(graph, relinearize_threshold=(0.5, 0.01), relinearize_skip=10**9)
+    s.run(10)
+    s.tree.delta[1:10] = 0.0
+    s.tree.delta[3] = [0.4, -0.4, 0.0]  # below 0.5 m
+    s.tree.delta[4] = [0.0, 0.6, 0.0]  # y past 0.5 m
+    s.tree.delta[5] = [0.0, 0.0, -0.02]  # heading past 0.01 rad
+    s.tree.delta[6] = [0.3, 0.0, 0.009]
+    theta = s.theta.copy()
+    moved = s._relinearize()
+    assert moved.tolist() == [4, 5]
+    np.testing.assert_allclose(s.theta[4], theta[4] + [0.0, 0.6, 0.0])
+    assert np.all(s.tree.delta[[4, 5]] == 0.0) and np.all(s.theta[[3, 6]] == theta[[3, 6]])
+    assert np.array_equal(inc._thresholds(0.2), [0.2, 0.2, 0.2])
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_incremental_equals_batch_after_finish(seed):
+    graph = random_graph(seed, n=50, loops=15)
+    s = inc.IncrementalSmoother(graph)
+    s.run()
+    x = s.finish()
     batch = solvers.gauss_newton(graph)
     assert abs(linearize.cost(graph, x) - batch.cost) <= 1e-6 * batch.cost
-    assert s.rebuilds >= 1 and len(s.history) == graph.n_poses
+    assert np.abs(s.delta()).max() < 1e-8
 
 
 def test_stale_linearization_is_visible_without_relinearization():
     graph = looped_arc()
-    frozen = inc.IncrementalSmoother(graph, relinearize_threshold=np.inf, reorder_every=10**9).run()
+    frozen = inc.IncrementalSmoother(graph, relinearize_threshold=np.inf).run()
+    fresh = inc.IncrementalSmoother(graph, relinearize_threshold=1e-4, relinearize_skip=1).run()
     batch = solvers.gauss_newton(graph)
-    assert linearize.cost(graph, frozen) > batch.cost * (1 + 1e-6)  # the threshold test above can fail
+    gap_frozen = linearize.cost(graph, frozen) - batch.cost
+    gap_fresh = linearize.cost(graph, fresh) - batch.cost
+    assert gap_frozen > 1e-4 * batch.cost  # one linearization for the whole stream: far from the optimum
+    assert 0 <= gap_fresh < gap_frozen / 10  # relinearized: only the last arrivals' linearization error is left
+
+
+@needs_data
+def test_incremental_m3500_prefix_matches_batch():
+    graph = datasets.load("m3500")
+    s = inc.IncrementalSmoother(graph, rebuild_fraction=0.2)
+    s.run(600)
+    x = s.finish()
+    pg = inc.prefix_graph(graph, 600)
+    batch = solvers.gauss_newton(pg)
+    assert abs(linearize.cost(pg, x[:600]) - batch.cost) <= 1e-6 * batch.cost
+    assert any(h.rebuilt for h in s.history) or s.rebuilds >= 1
 
 
 def test_prefix_graph_and_arrivals():
@@ -98,7 +184,7 @@ def test_prefix_graph_and_arrivals():
     assert pg.n_edges == int((np.maximum(graph.i, graph.j) < 26).sum())
 
 
-def test_bad_anchor_and_overrun():
+def test_bad_anchor_overrun_and_an_undetermined_pose():
     graph = looped_arc()
     with pytest.raises(ValueError, match="outside"):
         inc.IncrementalSmoother(graph, anchor=graph.n_poses)
@@ -106,25 +192,22 @@ def test_bad_anchor_and_overrun():
     s.run()
     with pytest.raises(ValueError, match="every pose"):
         s.step()
+    lonely = PoseGraph(graph.poses[:3], np.array([0]), np.array([1]), graph.z[:1], graph.info[:1])
+    with pytest.raises(ValueError, match="pose 2 is not determined"):
+        inc.IncrementalSmoother(lonely).run()
 
 
-@needs_data
-def test_incremental_m3500_prefix_matches_batch():
-    graph = datasets.load("m3500")
-    s = inc.IncrementalSmoother(graph)
-    x = s.run(600)
-    pg = inc.prefix_graph(graph, 600)
-    batch = solvers.gauss_newton(pg)
-    assert abs(linearize.cost(pg, x[:600]) - batch.cost) <= 1e-6 * batch.cost
-
-
-def test_finish_relinearizes_to_the_optimum():
-    graph = looped_arc()
-    s = inc.IncrementalSmoother(graph, relinearize_threshold=0.5, check_every=50)
-    s.run()
-    before = s.rebuilds
-    x = s.finish()
-    batch = solvers.gauss_newton(graph)
-    assert s.rebuilds > before
-    assert abs(linearize.cost(graph, x) - batch.cost) <= 1e-9 * batch.cost
-    assert np.abs(s.delta()).max() < 1e-8
+@pytest.mark.parametrize("backend", ["amd", "superlu"])
+def test_constrained_order_puts_the_chosen_nodes_last(backend, monkeypatch):
+    if backend == "superlu":
+        monkeypatch.setattr(co, "_amd", lambda: None)
+    elif co._amd() is None:
+        pytest.skip("cvxopt (the fast extra) is not installed")
+    g = random_graph(11, n=60, loops=30)
+    order = co.constrained_order(60, g.i, g.j, last=[7, 59])
+    assert sorted(order.tolist()) == list(range(60)) and order[-2:].tolist() == [7, 59]
+    H = linearize.NormalEquations(g, ()).pattern[::3, ::3]
+    # fill-reducing: the minimum-degree order's factor is smaller than the natural order's on this graph
+    assert sqi.factor_nonzeros(H, co.minimum_degree(60, g.i, g.j)) < sqi.factor_nonzeros(H)
+    with pytest.raises(ValueError, match="distinct"):
+        co.constrained_order(60, g.i, g.j, last=[3, 3])

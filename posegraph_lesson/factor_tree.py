@@ -1,0 +1,285 @@
+r"""The square-root factor kept along its elimination tree, re-eliminated only where a change reaches.
+
+The normal equations ``H delta = b`` (``b = -g``) of a pose graph are factored as ``H = R^T R`` in an
+elimination order. Row ``v`` of R (three scalar rows, one pose) has nonzero blocks in the columns of
+``struct(v)``: pose v itself and some poses eliminated after it. Its **parent** in the elimination tree is
+the first of those to be eliminated; the poses whose structure holds pose a are its **users**.
+
+Each block row is computed from a dense **frontal matrix** (multifrontal Cholesky): the measurements
+assigned to v (those whose other end is eliminated later) plus the **update matrices** of its children.
+Eliminating v gives its block row ``[R_vv R_vA]``, ``c_v`` (``R delta = c``) and its own update matrix,
+the Schur complement its subtree passes up,
+
+    U_v = F_AA - R_vA^T R_vA,   u_v = f_A - R_vA^T c_v,
+
+which is what iSAM2's Bayes tree caches in each clique (here one pose per clique). A change (a new
+measurement, a relinearized pose) alters the frontal matrices of its poses and of all their ancestors,
+and nothing below: :meth:`FactorTree.reeliminate` redoes exactly that top of the tree, in a new order,
+from the measurements assigned there and the cached update matrices of the subtrees hanging from it
+(the **orphans**), which are re-attached unchanged. :meth:`FactorTree.rebuild` refactors everything by one
+sparse Cholesky (:mod:`posegraph_lesson.tree_rebuild`); its rows' update matrices are then computed the
+first time an orphan needs one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .constrained_ordering import constrained_order
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+_A3 = np.arange(3)
+
+
+def _scalar(blocks: IntArray) -> IntArray:
+    """Scalar positions ``3 b + (0, 1, 2)`` of block positions b, shape (3 len(b),)."""
+    return (3 * np.asarray(blocks)[:, None] + _A3).reshape(-1)
+
+
+def _cholesky3(A: Array, v: int) -> tuple[Array, Array]:
+    """``L`` (lower) with ``L L^T = A`` and ``L^-1`` for a 3x3 block, in closed form (no LAPACK call per row)."""
+    (a00, _, _), (a10, a11, _), (a20, a21, a22) = A.tolist()
+    d1 = a11 - (a10 * a10 / a00 if a00 > 0 else 0.0)
+    if a00 <= 0 or d1 <= 0:
+        raise ValueError(f"pose {v} is not determined by the measurements so far (singular H)")
+    l00 = a00**0.5
+    l10, l20 = a10 / l00, a20 / l00
+    l11 = d1**0.5
+    l21 = (a21 - l20 * l10) / l11
+    d2 = a22 - l20 * l20 - l21 * l21
+    if d2 <= 0:
+        raise ValueError(f"pose {v} is not determined by the measurements so far (singular H)")
+    l22 = d2**0.5
+    i00, i11, i22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
+    i10 = -l10 * i00 * i11
+    i21 = -l21 * i11 * i22
+    i20 = -(l20 * i00 + l21 * i10) * i22
+    L = np.array([[l00, 0.0, 0.0], [l10, l11, 0.0], [l20, l21, l22]])
+    return L, np.array([[i00, 0.0, 0.0], [i10, i11, 0.0], [i20, i21, i22]])
+
+
+class FactorTree:
+    """R by block rows along the elimination tree, with each row's update matrix and ``delta``.
+
+    Parameters
+    ----------
+    n_poses : int
+        Poses of the whole graph (rows of the per-pose arrays).
+    n_edges : int
+        Measurements of the whole graph.
+
+    Attributes
+    ----------
+    ends : ndarray of int, shape (M, 2)
+        The free poses of each measurement, -1 for an anchored end.
+    H, b : ndarray, shapes (M, 6, 6) and (M, 6)
+        Each measurement's ``J^T Omega J`` and ``-J^T Omega e`` at its linearization point.
+    rank : ndarray of int, shape (N,)
+        Elimination rank of each pose in the tree (larger: later), -1 outside.
+    delta : ndarray, shape (N, 3)
+        The current solution of ``R delta = c`` (kept by partial back-substitution).
+    """
+
+    def __init__(self, n_poses: int, n_edges: int) -> None:
+        N = n_poses
+        self.ends = np.full((n_edges, 2), -1, np.int64)
+        self.H = np.zeros((n_edges, 6, 6))
+        self.b = np.zeros((n_edges, 6))
+        self.rank = np.full(N, -1, np.int64)
+        self.next_rank = 0
+        self.parent = np.full(N, -1, np.int64)
+        self.delta = np.zeros((N, 3))
+        self.struct: list[IntArray | None] = [None] * N
+        self.R: list[Array | None] = [None] * N
+        self.c: list[Array | None] = [None] * N
+        self.U: list[Array | None] = [None] * N
+        self.u: list[Array | None] = [None] * N
+        self.K: list[Array | None] = [None] * N  # R_vv^-1 R_vA: back-substitution is one product per row
+        self.k: list[Array | None] = [None] * N  # R_vv^-1 c_v
+        self.children: list[set[int]] = [set() for _ in range(N)]
+        self.users: list[set[int]] = [set() for _ in range(N)]
+        self.assigned: list[list[int]] = [[] for _ in range(N)]
+        self.snapshot = None  # the last rebuild's factor, for update matrices computed on demand
+        self._mark = np.zeros(N, bool)
+        self._where = np.zeros(N, np.int64)
+
+    @property
+    def nodes(self) -> IntArray:
+        """The poses in the tree, in elimination order (the root last)."""
+        inside = np.flatnonzero(self.rank >= 0)
+        return inside[np.argsort(self.rank[inside], kind="stable")]
+
+    # ------------------------------------------------------------------------------------------
+    # The top of the tree a change reaches
+    # ------------------------------------------------------------------------------------------
+
+    def top(self, seeds) -> list[int]:
+        """The seeds and all their ancestors (each once): the block rows a change at the seeds alters."""
+        mark, parent, out = self._mark, self.parent, []
+        for v in seeds:
+            while v >= 0 and not mark[v]:
+                mark[v] = True
+                out.append(v)
+                v = int(parent[v])
+        mark[out] = False
+        return out
+
+    def order_top(self, top: list[int], new_edges: IntArray, last: IntArray) -> IntArray:
+        """A constrained order of the top: minimum degree on its graph, ``last`` last.
+
+        The top's graph: its measurements (with ``new_edges``) and a clique on each orphan's separator.
+        """
+        top_arr = np.asarray(top, np.int64)
+        where = self._where
+        where[top_arr] = np.arange(len(top_arr))
+        edges = [k for v in top for k in self.assigned[v]] + list(new_edges)
+        e = self.ends[np.asarray(edges, np.int64)] if edges else np.zeros((0, 2), np.int64)
+        both = (e >= 0).all(1)
+        rows, cols = [where[e[both, 0]]], [where[e[both, 1]]]
+        self._mark[top_arr] = True
+        for v in top:
+            for o in self.children[v]:
+                if not self._mark[o]:
+                    sep = where[self.struct[o][1:]]
+                    rows.append(np.repeat(sep, len(sep)))
+                    cols.append(np.tile(sep, len(sep)))
+        self._mark[top_arr] = False
+        local = constrained_order(len(top_arr), np.concatenate(rows), np.concatenate(cols), where[last])
+        return top_arr[local]
+
+    def reeliminate(self, order: IntArray, new_edges: IntArray) -> list[int]:
+        """Re-eliminate the top ``order`` (pose ids, ancestor-closed, in the new order); returns the orphans.
+
+        The top's measurements are those assigned to its poses and ``new_edges``; the subtrees hanging from
+        it keep their rows and pass up their cached update matrices.
+        """
+        order = np.asarray(order, np.int64)
+        top = order.tolist()
+        mark = self._mark
+        mark[order] = True
+        edges = [k for v in top for k in self.assigned[v]] + [int(k) for k in new_edges]
+        orphans = [o for v in top for o in self.children[v] if not mark[o]]
+        mark[order] = False
+        for v in top:
+            self.assigned[v] = []
+            self.children[v] = set()
+        self.rank[order] = self.next_rank + np.arange(len(order))
+        self.next_rank += len(order)
+        self._assign(np.asarray(edges, np.int64))
+        for o in orphans:
+            if self.U[o] is None:
+                self.U[o], self.u[o] = self.snapshot.update_matrix(self, o)
+            sep = self.struct[o][1:]
+            p = int(sep[np.argmin(self.rank[sep])])
+            self.parent[o] = p
+            self.children[p].add(o)
+        for v in top:
+            self._eliminate(v)
+        return orphans
+
+    def _assign(self, edges: IntArray) -> None:
+        """Give each measurement to its free end eliminated first."""
+        if not len(edges):
+            return
+        e = self.ends[edges]
+        r = np.where(e >= 0, self.rank[np.maximum(e, 0)], np.iinfo(np.int64).max)
+        first = e[np.arange(len(e)), np.argmin(r, axis=1)]
+        for k, v in zip(edges.tolist(), first.tolist(), strict=True):
+            self.assigned[v].append(k)
+
+    def _frontal(self, v: int) -> tuple[IntArray, Array, Array]:
+        """The poses of v's front (v first), its frontal matrix F and vector f."""
+        ek = self.assigned[v]
+        kids = self.children[v]
+        parts = [self.ends[ek].reshape(-1)] + [self.struct[c][1:] for c in kids]
+        idx = np.unique(np.concatenate(parts))
+        idx = np.concatenate([[v], idx[(idx >= 0) & (idx != v)]]).astype(np.int64)
+        w3 = 3 * len(idx)
+        where = self._where
+        where[idx] = np.arange(len(idx))
+        F, f = np.zeros((w3, w3)), np.zeros(w3)
+        for k in ek:
+            e = self.ends[k]
+            if e[1] >= 0 and e[0] >= 0:
+                s = (3 * where[e][:, None] + _A3).reshape(-1)
+                F[s[:, None], s] += self.H[k]
+                f[s] += self.b[k]
+            else:
+                j = 0 if e[0] >= 0 else 1
+                s = 3 * where[e[j]] + _A3
+                F[s[:, None], s] += self.H[k, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3]
+                f[s] += self.b[k, 3 * j : 3 * j + 3]
+        for c in kids:
+            s = (3 * where[self.struct[c][1:]][:, None] + _A3).reshape(-1)
+            F[s[:, None], s] += self.U[c]
+            f[s] += self.u[c]
+        return idx, F, f
+
+    def _eliminate(self, v: int) -> None:
+        """Eliminate pose v from its frontal matrix: its block row of R, ``c_v`` and its update matrix."""
+        idx, F, f = self._frontal(v)
+        L, Linv = _cholesky3(F[:3, :3], v)
+        RvA = Linv @ F[:3, 3:]
+        cv = Linv @ f[:3]
+        self.U[v] = F[3:, 3:] - RvA.T @ RvA
+        self.u[v] = f[3:] - RvA.T @ cv
+        self.R[v] = np.hstack([L.T, RvA])
+        self.c[v] = cv
+        self.K[v], self.k[v] = Linv.T @ RvA, Linv.T @ cv  # delta_v = k_v - K_v delta_A
+        old = self.struct[v]
+        if old is not None:
+            for a in old[1:].tolist():
+                self.users[a].discard(v)
+        sep = idx[1:]
+        for a in sep.tolist():
+            self.users[a].add(v)
+        self.struct[v] = idx
+        p = int(sep[np.argmin(self.rank[sep])]) if len(sep) else -1
+        self.parent[v] = p
+        if p >= 0:
+            self.children[p].add(v)
+
+    # ------------------------------------------------------------------------------------------
+    # Back-substitution
+    # ------------------------------------------------------------------------------------------
+
+    def _solve_row(self, v: int) -> Array:
+        sep = self.struct[v][1:]
+        return self.k[v] - self.K[v] @ self.delta[sep].reshape(-1) if len(sep) else self.k[v]
+
+    def back_substitute(self, order: IntArray, orphans: list[int], tol: float) -> int:
+        """``delta`` of the re-eliminated rows (root first), then down the orphans' subtrees while it changes.
+
+        Descends into a row's children only when its ``delta`` moved by more than ``tol`` (iSAM2's partial,
+        "wildfire" back-substitution). Returns the number of block rows solved.
+        """
+        for v in np.asarray(order)[::-1].tolist():
+            self.delta[v] = self._solve_row(v)
+        stack, solved = list(orphans), len(order)
+        while stack:
+            o = stack.pop()
+            new = self._solve_row(o)
+            change = float(np.abs(new - self.delta[o]).max())
+            self.delta[o] = new
+            solved += 1
+            if change > tol:
+                stack.extend(self.children[o])
+        return solved
+
+    def solve_all(self) -> Array:
+        """The exact ``delta`` (N, 3) of every row, root first; also stored in :attr:`delta`."""
+        for v in self.nodes[::-1].tolist():
+            self.delta[v] = self._solve_row(v)
+        return self.delta
+
+    def dense_R(self) -> tuple[IntArray, Array]:
+        """(poses in elimination order, R as a dense (3n, 3n) array in that order): for checks on small graphs."""
+        nodes = self.nodes
+        pos = np.full(len(self.rank), -1, np.int64)
+        pos[nodes] = np.arange(len(nodes))
+        R = np.zeros((3 * len(nodes), 3 * len(nodes)))
+        for k, v in enumerate(nodes.tolist()):
+            R[3 * k : 3 * k + 3, _scalar(pos[self.struct[v]])] = self.R[v]
+        return nodes, R

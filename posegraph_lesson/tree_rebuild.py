@@ -1,0 +1,253 @@
+r"""Refactor the whole factor tree by one sparse Cholesky of ``H`` in a constrained order.
+
+A rebuild relinearizes nothing by itself: it takes every measurement's cached ``J^T Omega J`` and
+``-J^T Omega e`` (:class:`~posegraph_lesson.factor_tree.FactorTree`), assembles ``H`` and ``b`` in a
+constrained minimum-degree order (the given recent poses last, :mod:`posegraph_lesson.constrained_ordering`),
+and factors ``H = L L^T``: ``R = L^T`` is the square-root factor, the same as QR of the whitened Jacobian
+would give up to the signs of its rows, at the cost of one sparse Cholesky. CHOLMOD (the ``fast`` extra's
+cvxopt) factors in the given order; without it SciPy's SuperLU in the natural order of the permuted ``H``
+(no pivoting: ``H`` is positive definite, so ``U = D L^T``).
+
+The order is then replaced by a postorder of its elimination tree (same factor, rows and columns permuted),
+in which every subtree is a contiguous range of rows. That is what lets an orphan's update matrix be computed
+later from the rebuild's factor alone (:meth:`Snapshot.update_matrix`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numpy.typing import NDArray
+
+from .constrained_ordering import constrained_order
+from .factor_tree import FactorTree, _scalar
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+def cholesky_method() -> str:
+    """The sparse Cholesky a rebuild uses here: ``"cholmod"`` (cvxopt installed) or ``"superlu"``."""
+    try:
+        import cvxopt.cholmod  # noqa: F401
+    except ImportError:
+        return "superlu"
+    return "cholmod"
+
+
+def cholesky_lower(U: sp.csc_matrix) -> sp.csc_matrix:
+    """L with ``L L^T = H`` in the natural order, from H's upper triangle U (n, n, CSC, sorted)."""
+    n = U.shape[0]
+    if cholesky_method() == "cholmod":
+        import cvxopt
+        import cvxopt.cholmod
+
+        ints = np.asarray(cvxopt.matrix(0, (1, 1), "i")).dtype
+        A = cvxopt.spmatrix(cvxopt.matrix(U.data), cvxopt.matrix(U.indices.astype(ints)),
+                            cvxopt.matrix(np.repeat(np.arange(n), np.diff(U.indptr)).astype(ints)), (n, n))
+        saved = dict(cvxopt.cholmod.options)
+        cvxopt.cholmod.options.clear()
+        cvxopt.cholmod.options.update({"supernodal": 2, "nmethods": 1, "postorder": False})
+        try:
+            F = cvxopt.cholmod.symbolic(A, p=cvxopt.matrix(np.arange(n, dtype=ints)), uplo="U")
+            cvxopt.cholmod.numeric(A, F)
+        except ArithmeticError as exc:
+            raise ValueError(f"H is not positive definite (pivot {exc}): some pose is undetermined") from None
+        finally:
+            cvxopt.cholmod.options.clear()
+            cvxopt.cholmod.options.update(saved)
+        L = cvxopt.cholmod.getfactor(F)
+        L = sp.csc_matrix((np.asarray(L.V).reshape(-1), (np.asarray(L.I).reshape(-1), np.asarray(L.J).reshape(-1))),
+                          shape=(n, n))
+    else:
+        full = (U + sp.triu(U, k=1).T).tocsc()
+        lu = spla.splu(full, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        d = lu.U.diagonal()
+        if np.any(d <= 0) or not np.all(np.isfinite(d)):
+            raise ValueError("H is not positive definite: some pose is undetermined")
+        L = sp.csc_matrix(lu.U.T @ sp.diags(1.0 / np.sqrt(d)))
+    L.eliminate_zeros()  # CHOLMOD's supernodes store explicit zeros: keep the true structure
+    return L
+
+
+def _postorder(parent: IntArray) -> IntArray:
+    """A postorder of the forest ``parent`` (-1: root), children in increasing index; shape (n,)."""
+    n = len(parent)
+    kids: list[list[int]] = [[] for _ in range(n)]
+    for v, p in enumerate(parent.tolist()):
+        if p >= 0:
+            kids[p].append(v)
+    out: list[int] = []
+    for root in np.flatnonzero(parent < 0).tolist():
+        stack = [(root, 0)]
+        while stack:
+            v, i = stack.pop()
+            if i < len(kids[v]):
+                stack.append((v, i + 1))
+                stack.append((kids[v][i], 0))
+            else:
+                out.append(v)
+    return np.asarray(out, np.int64)
+
+
+def _assemble(tree: FactorTree, edges: IntArray, pos: IntArray, n: int) -> tuple[sp.csc_matrix, Array]:
+    """H's upper triangle (3n, 3n) and b (3n,) from the measurements' cached blocks, poses at block ``pos``."""
+    e = tree.ends[edges]
+    Hk, bk = tree.H[edges], tree.b[edges]
+    rows, cols, vals, g_rows, g_vals = [], [], [], [], []
+    a, bb = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
+    for s in (0, 1):
+        ok = e[:, s] >= 0
+        g_rows.append(_scalar(pos[e[ok, s]]))
+        g_vals.append(bk[ok, 3 * s : 3 * s + 3].reshape(-1))
+        for t in (0, 1):
+            both = ok & (e[:, t] >= 0)
+            r = 3 * pos[e[both, s]][:, None, None] + a
+            c = 3 * pos[e[both, t]][:, None, None] + bb
+            rows.append(r.reshape(-1))
+            cols.append(c.reshape(-1))
+            vals.append(Hk[both, 3 * s : 3 * s + 3, 3 * t : 3 * t + 3].reshape(-1))
+    r, c, v = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+    upper = r <= c
+    U = sp.csc_matrix((v[upper], (r[upper], c[upper])), shape=(3 * n, 3 * n))
+    U.sum_duplicates()
+    U.sort_indices()
+    b = np.bincount(np.concatenate(g_rows), weights=np.concatenate(g_vals), minlength=3 * n)
+    return U, b
+
+
+@dataclass
+class Snapshot:
+    """The rebuild's factor in its postorder, for update matrices computed when an orphan first needs one.
+
+    Attributes
+    ----------
+    pos : ndarray of int, shape (N,)
+        Block position of each pose in the rebuild's order.
+    first : ndarray of int, shape (n,)
+        First position of each position's subtree (the subtree is ``first[p] .. p``).
+    R : csr_matrix, shape (3n, 3n)
+    c : ndarray, shape (3n,)
+    edge_ids, lo, hi : ndarray of int, shape (M',)
+        The measurements with two free ends, their earlier and later end's positions.
+    hi_end : ndarray of int, shape (M',)
+        Which end (0 or 1) is the later one.
+    """
+
+    pos: IntArray
+    first: IntArray
+    R: sp.csr_matrix
+    c: Array
+    edge_ids: IntArray
+    lo: IntArray
+    hi: IntArray
+    hi_end: IntArray
+
+    def update_matrix(self, tree: FactorTree, o: int) -> tuple[Array, Array]:
+        r"""``U_o, u_o`` of a row untouched since the rebuild: what its subtree T passes to its separator A.
+
+        ``U_o = sum of the A-end blocks of the measurements from T to A  -  R_TA^T R_TA`` and
+        ``u_o = (their b at the A ends) - R_TA^T c_T``: the Schur complement of T's rows, from the factor.
+        """
+        p = int(self.pos[o])
+        lo = int(self.first[p])
+        sep = tree.struct[o][1:]
+        s = _scalar(self.pos[sep])
+        X = self.R[3 * lo : 3 * p + 3][:, s]
+        U = -(X.T @ X).toarray()
+        u = -(X.T @ self.c[3 * lo : 3 * p + 3])
+        cross = (self.lo >= lo) & (self.lo <= p) & (self.hi > p)
+        where = np.full(len(self.pos), -1, np.int64)
+        where[sep] = np.arange(len(sep))
+        for k, j in zip(self.edge_ids[cross].tolist(), self.hi_end[cross].tolist(), strict=True):
+            at = 3 * where[tree.ends[k, j]] + np.arange(3)
+            U[np.ix_(at, at)] += tree.H[k, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3]
+            u[at] += tree.b[k, 3 * j : 3 * j + 3]
+        return U, u
+
+
+def rebuild(tree: FactorTree, nodes: IntArray, edges: IntArray, last: IntArray) -> str:
+    """Refactor the tree over ``nodes`` with ``edges`` (cached blocks), ``last`` eliminated last; returns the method."""
+    nodes, edges = np.asarray(nodes, np.int64), np.asarray(edges, np.int64)
+    n, N = len(nodes), len(tree.rank)
+    local = np.full(N, -1, np.int64)
+    local[nodes] = np.arange(n)
+    e = tree.ends[edges]
+    both = (e >= 0).all(1)
+    order = nodes[constrained_order(n, local[e[both, 0]], local[e[both, 1]], local[np.asarray(last, np.int64)])]
+    pos = np.full(N, -1, np.int64)
+    pos[order] = np.arange(n)
+    U, b = _assemble(tree, edges, pos, n)
+    L = cholesky_lower(U)
+    Rb = sp.bsr_matrix(L.T.tocsr(), blocksize=(3, 3))
+    Rb.sort_indices()
+    has_parent = np.diff(Rb.indptr) > 1
+    parent = np.where(has_parent, Rb.indices[np.minimum(Rb.indptr[:-1] + 1, len(Rb.indices) - 1)], -1)
+    post = _postorder(parent.astype(np.int64))
+    if not np.array_equal(post, np.arange(n)):
+        sc = _scalar(post)
+        L = L[sc][:, sc].tocsc()
+        b = b[sc]
+        order = order[post]
+        pos[order] = np.arange(n)
+        Rb = sp.bsr_matrix(L.T.tocsr(), blocksize=(3, 3))
+        Rb.sort_indices()
+    R = L.T.tocsr()
+    c = spla.spsolve_triangular(L.tocsr(), b, lower=True)
+    _store(tree, order, Rb, c)
+    tree._assign(edges)
+    lo_hi = np.sort(pos[e[both]], axis=1)
+    hi_end = (pos[e[both, 1]] > pos[e[both, 0]]).astype(np.int64)
+    tree.snapshot = Snapshot(pos, _first_descendants(tree.parent, order, pos), R, c, edges[both],
+                             lo_hi[:, 0], lo_hi[:, 1], hi_end)
+    tree.delta[order] = spla.spsolve_triangular(R, c, lower=False).reshape(-1, 3)
+    return cholesky_method()
+
+
+def _store(tree: FactorTree, order: IntArray, Rb: sp.bsr_matrix, c: Array) -> None:
+    """Copy R's block rows (postorder ``order``) into the tree: structure, values, parents, children, users."""
+    n = len(order)
+    tree.rank[:] = -1
+    tree.rank[order] = tree.next_rank + np.arange(n)
+    tree.next_rank += n
+    tree.parent[:] = -1
+    for v in order.tolist():
+        tree.children[v] = set()
+        tree.users[v] = set()
+        tree.assigned[v] = []
+    ip, blocks, data = Rb.indptr, order[Rb.indices], Rb.data
+    diag_inv = np.linalg.inv(data[ip[:-1]])  # R_vv^-1 of every row, (n, 3, 3)
+    k_all = np.einsum("nij,nj->ni", diag_inv, c.reshape(-1, 3))
+    for k, v in enumerate(order.tolist()):
+        lo, hi = ip[k], ip[k + 1]
+        tree.struct[v] = blocks[lo:hi]
+        tree.R[v] = row = data[lo:hi].transpose(1, 0, 2).reshape(3, -1)
+        tree.c[v] = c[3 * k : 3 * k + 3]
+        tree.K[v], tree.k[v] = diag_inv[k] @ row[:, 3:], k_all[k]
+        tree.U[v] = tree.u[v] = None
+        if hi - lo > 1:
+            p = int(blocks[lo + 1])
+            tree.parent[v] = p
+            tree.children[p].add(v)
+    rows = np.repeat(order, np.diff(ip))
+    off = rows != blocks
+    by_col = np.argsort(blocks[off], kind="stable")
+    cols_sorted, rows_sorted = blocks[off][by_col], rows[off][by_col]
+    cut = np.flatnonzero(np.diff(cols_sorted)) + 1
+    for col, users in zip(cols_sorted[np.r_[0, cut]].tolist() if len(cols_sorted) else [],
+                          np.split(rows_sorted, cut), strict=True):
+        tree.users[col] = set(users.tolist())
+
+
+def _first_descendants(parent: IntArray, order: IntArray, pos: IntArray) -> IntArray:
+    """In a postorder, the first position of each position's subtree, shape (n,)."""
+    n = len(order)
+    size = np.ones(n, np.int64)
+    ppos = np.where(parent[order] >= 0, pos[np.maximum(parent[order], 0)], -1)
+    for k in range(n):  # children come before their parent in a postorder
+        if ppos[k] >= 0:
+            size[ppos[k]] += size[k]
+    return np.arange(n) - size + 1
