@@ -1,22 +1,25 @@
-"""Benchmark: incremental smoothing of city10000 in file order, against batch re-solves and GTSAM's ISAM2.
+"""Benchmark: incremental smoothing of M3500 and city10000 in file order, against batch re-solves and GTSAM's ISAM2.
 
 Poses arrive one at a time in row order with the edges whose later end they are (the loop closures arrive
-with the pose that closes them). Three ways to keep an estimate of the whole trajectory after every arrival:
+with the pose that closes them). Three ways to keep an estimate of the whole trajectory after every arrival, run
+one after the other in one process so that their times share the machine's load:
 
-* ``posegraph_lesson.incremental.IncrementalSmoother`` (iSAM-style: block updates of the square-root factor,
-  relinearization past a threshold, periodic reordering): the wall time of every step is recorded;
-* a batch re-solve: Gauss-Newton on the graph that has arrived, started from the previous estimate (the new
-  pose chained onto it). Running it after all 10000 arrivals would take an hour, so it is timed at every
-  ``--batch-every``-th arrival and the total over the stream is the trapezoid sum of those samples;
-* GTSAM's ``ISAM2`` (defaults, ``relinearizeThreshold=0.1``) fed the same stream, when GTSAM is installed.
+* ``posegraph_lesson.incremental.IncrementalSmoother`` (iSAM2-style: partial re-elimination of the top of the
+  elimination tree, constrained ordering, fluid relinearization per component), with its defaults and with a
+  threshold checked at every arrival; then ``finish()``;
+* GTSAM's ``ISAM2`` with its defaults (relinearizeThreshold 0.1, relinearizeSkip 10) and with the same
+  threshold checked at every arrival (relinearizeSkip 1), factor construction in Python included;
+* optionally (``--batch-every``) a batch re-solve: Gauss-Newton on the graph that has arrived, warm-started,
+  timed every n-th arrival; the total over the stream is the trapezoid sum of those samples.
 
-It prints a Markdown summary, writes the per-step times to ``--out`` (``.npz``) and, with ``--plot``, a PNG of
-the time per step. Nothing here asserts on time; the final costs are the lesson's F of each estimate.
+It prints Markdown tables (totals, median and 99th-percentile step) and, with ``--out``, saves the per-step
+times (``.npz``). Nothing here asserts on time; the final costs are the lesson's F of each estimate.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -28,16 +31,20 @@ sys.path.insert(0, str(HERE.parent))
 
 from posegraph_lesson import datasets, linearize, peers, se2, solvers  # noqa: E402
 from posegraph_lesson.incremental import IncrementalSmoother, arrival_steps, prefix_graph  # noqa: E402
+from posegraph_lesson.tree_rebuild import cholesky_method  # noqa: E402
 
 
-def run_incremental(graph, **options) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float, int]:
-    """Estimates after the last arrival and after finish(), per-step seconds, seconds of both, rebuilds."""
+def run_incremental(graph, **options) -> dict:
+    """Our smoother over the stream: estimate after the last arrival and after finish(), step seconds, counts."""
     s = IncrementalSmoother(graph, **options)
     t0 = time.perf_counter()
     x_run = s.run()
     t1 = time.perf_counter()
     x = s.finish()
-    return x_run, x, s.step_times(), t1 - t0, time.perf_counter() - t1, s.rebuilds
+    paths = sorted({h.rebuilt for h in s.history if h.rebuilt})
+    return {"x_run": x_run, "x": x, "steps": s.step_times(), "total": t1 - t0, "finish": time.perf_counter() - t1,
+            "rebuilds": sum(bool(h.rebuilt) for h in s.history), "paths": paths or ["none"],
+            "touched": np.array([h.touched for h in s.history])}
 
 
 def batch_samples(graph, every: int) -> tuple[np.ndarray, np.ndarray]:
@@ -61,12 +68,15 @@ def batch_samples(graph, every: int) -> tuple[np.ndarray, np.ndarray]:
     return sizes, np.array(seconds)
 
 
-def run_isam2(graph) -> tuple[np.ndarray, np.ndarray, float] | None:
-    """(final estimate, per-step seconds, total seconds) of GTSAM's ISAM2 on the same stream, or None."""
+def run_isam2(graph, threshold: float = 0.1, skip: int = 10) -> dict | None:
+    """GTSAM's ISAM2 on the same stream (Gauss-Newton, Cholesky; ``threshold`` and ``skip`` its relinearization)."""
     if not peers.have_gtsam():
         return None
     gtsam = peers.gtsam_module()
-    isam = gtsam.ISAM2(gtsam.ISAM2Params())
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(threshold)
+    params.relinearizeSkip = skip
+    isam = gtsam.ISAM2(params)
     steps = arrival_steps(graph)
     order = np.argsort(steps, kind="stable")
     starts = np.searchsorted(steps[order], np.arange(graph.n_poses + 1))
@@ -90,63 +100,75 @@ def run_isam2(graph) -> tuple[np.ndarray, np.ndarray, float] | None:
         est[t] = (p.x(), p.y(), p.theta())
         times.append(time.perf_counter() - t0)
     total = time.perf_counter() - t_all
-    values = isam.calculateEstimate()
-    return peers.gtsam_poses(values, graph.n_poses), np.array(times), total
+    return {"x": peers.gtsam_poses(isam.calculateEstimate(), graph.n_poses), "steps": np.array(times), "total": total}
+
+
+def _ms(steps: np.ndarray, q: float) -> str:
+    return f"{1e3 * np.percentile(steps, q):.2f}"
+
+
+def report(name: str, graph, batch_F: float, args) -> dict:
+    """Run every method on ``graph`` one after the other and print the Markdown table; returns the step times."""
+    rel = lambda F: f"{(F - batch_F) / batch_F:+.1e}"  # noqa: E731
+    cost = lambda x: linearize.cost(graph, x)  # noqa: E731
+    thr = args.matched_threshold
+    rows, saved = [], {}
+    for label, opts in (("defaults: threshold 0.1 m / 0.1 rad, check every 10", {}),
+                        (f"threshold {thr} m / {thr} rad, check every arrival",
+                         {"relinearize_threshold": thr, "relinearize_skip": 1})):
+        r = run_incremental(graph, **opts)
+        saved[f"ours {label}"] = r["steps"]
+        touched = f"{int(np.median(r['touched']))} / {int(np.percentile(r['touched'], 99))}"
+        rows.append(f"| posegraph_lesson incremental ({label}; {r['rebuilds']} whole-factor rebuilds, "
+                    f"path {'/'.join(r['paths'])}) | {r['total']:.1f} | {_ms(r['steps'], 50)} | "
+                    f"{_ms(r['steps'], 99)} | {touched} | {rel(cost(r['x_run']))} |")
+        rows.append(f"| ... then finish() | +{r['finish']:.1f} | | | | {rel(cost(r['x']))} |")
+    for label, (t, k) in (("defaults: relinearizeThreshold 0.1, relinearizeSkip 10", (0.1, 10)),
+                          (f"relinearizeThreshold {thr}, relinearizeSkip 1", (thr, 1))):
+        g = run_isam2(graph, t, k)
+        if g is None:
+            rows.append("| GTSAM ISAM2 | not installed (the peers extra) | | | | |")
+            break
+        saved[f"isam2 {label}"] = g["steps"]
+        rows.append(f"| GTSAM ISAM2 ({label}) | {g['total']:.1f} | {_ms(g['steps'], 50)} | {_ms(g['steps'], 99)} | | "
+                    f"{rel(cost(g['x']))} |")
+    if args.batch_every:
+        sizes, sec = batch_samples(graph, args.batch_every)
+        grid = np.arange(1, graph.n_poses + 1)
+        total = float(np.trapezoid(np.interp(grid, sizes, sec), grid))
+        rows.append(f"| batch re-solve after every arrival (GN, warm start; sampled every {args.batch_every}, "
+                    f"trapezoid sum) | {total:.0f} (est.) | {1e3 * sec[-1]:.0f} (at {sizes[-1]} poses) | | | 0 |")
+    print(f"### {name}: {graph.n_poses} poses, {graph.n_edges} edges, file order (batch optimum F = {batch_F:.6f})\n")
+    print("| method | total for the stream [s] | median step [ms] | 99th percentile step [ms] | "
+          "block rows re-eliminated, median / p99 | final F rel. to batch |")
+    print("|---|---:|---:|---:|---:|---:|")
+    print("\n".join(rows) + "\n", flush=True)
+    return saved
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--map", default="city10000")
-    ap.add_argument("--batch-every", type=int, default=1000)
-    ap.add_argument("--out", default=str(HERE / "incremental_steps.npz"))
-    ap.add_argument("--plot", default="")
+    ap.add_argument("--maps", nargs="+", default=["m3500", "city10000"])
+    ap.add_argument("--prefix", type=int, nargs="+", default=[0],
+                    help="poses of each map's stream to run (0: all); one number for all maps or one per map")
+    ap.add_argument("--matched-threshold", type=float, default=0.05)
+    ap.add_argument("--batch-every", type=int, default=0, help="sample the batch re-solve every n arrivals (0: skip)")
+    ap.add_argument("--out", default="")
     args = ap.parse_args(argv)
-
-    graph = datasets.load(args.map)
-    t0 = time.perf_counter()
-    batch = solvers.gauss_newton(graph)
-    one_batch = time.perf_counter() - t0
-    x_run, x_inc, steps_inc, total_inc, finish_s, rebuilds = run_incremental(graph)
-    F_run, F_inc = linearize.cost(graph, x_run), linearize.cost(graph, x_inc)
-    sizes, batch_sec = batch_samples(graph, args.batch_every)
-    grid = np.arange(1, graph.n_poses + 1)
-    batch_total = float(np.trapezoid(np.interp(grid, sizes, batch_sec), grid))
-    isam2 = run_isam2(graph)
-
-    print(f"## Incremental smoothing of {args.map} ({graph.n_poses} poses, {graph.n_edges} edges, file order)\n")
-    print(f"One batch Gauss-Newton solve from the file's guess: {one_batch:.3f} s, F = {batch.cost:.6f}\n")
-    print("| method | total for the stream [s] | median step, last 1000 [ms] | final F | rel. to batch |")
-    print("|---|---:|---:|---:|---:|")
-    print(f"| posegraph_lesson incremental, after the last arrival ({rebuilds} rebuilds in all) | {total_inc:.1f} | "
-          f"{1e3 * np.median(steps_inc[-1000:]):.2f} | {F_run:.6f} | {abs(F_run - batch.cost) / batch.cost:.1e} |")
-    print(f"| ... then finish() (relinearize until delta < 1e-8) | +{finish_s:.1f} | | {F_inc:.6f} | "
-          f"{abs(F_inc - batch.cost) / batch.cost:.1e} |")
-    print(f"| batch re-solve per step (GN, warm start; sampled every {args.batch_every}) | {batch_total:.0f} (est.) | "
-          f"{1e3 * batch_sec[-1]:.0f} (at {sizes[-1]} poses) | {batch.cost:.6f} | 0 |")
-    if isam2 is not None:
-        x_g, steps_g, total_g = isam2
-        F_g = linearize.cost(graph, x_g)
-        print(f"| GTSAM ISAM2 (defaults) | {total_g:.1f} | {1e3 * np.median(steps_g[-1000:]):.2f} | {F_g:.6f} | "
-              f"{abs(F_g - batch.cost) / batch.cost:.1e} |")
-    else:
-        steps_g = np.zeros(0)
-        print("| GTSAM ISAM2 | not installed (make venv EXTRAS=dev,peers) | | | |")
-    np.savez(args.out, incremental=steps_inc, isam2=steps_g, batch_sizes=sizes, batch_seconds=batch_sec)
-    if args.plot:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(8, 4))
-        ax.semilogy(grid, steps_inc, ".", ms=1, label="posegraph_lesson incremental")
-        if steps_g.size:
-            ax.semilogy(grid, steps_g, ".", ms=1, label="GTSAM ISAM2")
-        ax.semilogy(sizes, batch_sec, "o-", label="batch re-solve (GN, warm start)")
-        ax.set_xlabel("poses arrived")
-        ax.set_ylabel("time per step [s]")
-        ax.legend()
-        fig.savefig(args.plot, dpi=120, facecolor="white")
+    prefixes = args.prefix * len(args.maps) if len(args.prefix) == 1 else args.prefix
+    print(f"load average at start: {os.getloadavg()[0]:.2f}, {os.getloadavg()[1]:.2f}, {os.getloadavg()[2]:.2f}; "
+          f"rebuild Cholesky: {cholesky_method()}\n", flush=True)
+    saved = {}
+    for name, n in zip(args.maps, prefixes, strict=True):
+        graph = datasets.load(name)
+        if n and n < graph.n_poses:
+            graph = prefix_graph(graph, n)
+        batch = solvers.gauss_newton(graph)
+        for k, v in report(name + (f" (first {n} poses)" if n else ""), graph, batch.cost, args).items():
+            saved[f"{name}: {k}"] = v
+    print(f"load average at the end: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    if args.out:
+        np.savez(args.out, **saved)
     return 0
 
 
