@@ -26,6 +26,7 @@ clique of its Bayes tree and Cholesky (not QR) on each front.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -115,6 +116,9 @@ class IncrementalSmoother:
         self._by_step = np.argsort(self._arrival, kind="stable")
         self._starts = np.searchsorted(self._arrival[self._by_step], np.arange(g.n_poses + 1))
         self.theta = g.poses.copy()  # linearization point (rows of arrived poses are meaningful)
+        self._odometry = np.zeros((g.n_poses, 3))  # the file's guess of each pose relative to the one before
+        if g.n_poses > 1:
+            self._odometry[1:] = se2.relative_pose(g.poses[:-1], g.poses[1:])
         self.tree = FactorTree(g.n_poses, g.n_edges)
         self.edges: list[int] = []  # edges in the problem, in arrival order
         self._edges_of: list[list[int]] = [[] for _ in range(g.n_poses)]
@@ -165,9 +169,11 @@ class IncrementalSmoother:
             raise ValueError("every pose has arrived")
         self.next_pose += 1
         arriving = self._by_step[self._starts[t] : self._starts[t + 1]].astype(np.int64)
-        if t != self.anchor and t >= 1:
-            prev = self.theta[t - 1] + (tree.delta[t - 1] if tree.rank[t - 1] >= 0 else 0.0)
-            self.theta[t] = se2.compose(prev, se2.relative_pose(g.poses[t - 1], g.poses[t]))
+        if t != self.anchor and t >= 1:  # chained onto the estimate theta + delta of the previous pose
+            x, y, h = (self.theta[t - 1] + (tree.delta[t - 1] if tree.rank[t - 1] >= 0 else 0.0)).tolist()
+            dx, dy, dh = self._odometry[t].tolist()
+            c, s = math.cos(h), math.sin(h)
+            self.theta[t] = (x + c * dx - s * dy, y + s * dx + c * dy, float(se2.wrap(h + dh)))
         for k in arriving.tolist():
             self.edges.append(k)
             for p in (int(g.i[k]), int(g.j[k])):

@@ -491,6 +491,22 @@ class NormalEquations:
             return sp.csc_matrix((data, self._upper.indices, self._upper.indptr), shape=(self.n, self.n)), g, F
         return self._full(data), g, F
 
+    def gradient(self, poses: ArrayLike, residuals: ArrayLike | None = None, *,
+                 weights: ArrayLike | None = None) -> tuple[Array, float]:
+        """g (n,) and F (priors included) at ``poses``, without H: :meth:`assemble`'s g and F for less work."""
+        x = np.asarray(poses, dtype=float)
+        e, A, B = self.linearize(x, residuals)
+        Oe = np.einsum("mij,mj->mi", self._information(weights), e)
+        F = float(np.einsum("mi,mi->", e, Oe))
+        g_values = np.concatenate([np.einsum("mki,mk->mi", A, Oe), np.einsum("mki,mk->mi", B, Oe)], axis=1)
+        g = np.bincount(self._g_rows, weights=g_values.reshape(-1), minlength=self.n + 1)[: self.n]
+        for pr, v in zip(self.priors, self._prior_rows, strict=True):
+            r = pr.residual(x)
+            F += float(r @ pr.info @ r)
+            if v >= 0:
+                g[v : v + 3] += pr.jacobian(x, self.update).T @ pr.info @ r
+        return g, F
+
     def _full(self, upper_data: Array) -> sp.csc_matrix:
         """The full symmetric H from the data of its upper triangle (one gather; H == H^T bit for bit)."""
         source, indices, indptr = self._full_layout

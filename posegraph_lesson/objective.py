@@ -139,7 +139,13 @@ class Objective:
             raise ValueError(f"{what} could not be solved: the step contains NaN or inf (singular or ill-posed system)")
         return dx
 
-    def gradient_norm(self, x: Array) -> float:
-        """``max |g|`` at x (one assembly; nan when F is not finite there)."""
-        _, g, F = self.assemble(x)
+    def gradient_norm(self, x: Array, e: Array | None = None) -> float:
+        """``max |g|`` at x (nan when F is not finite there); ``e``: its residuals if at hand.
+
+        Without a robust kernel only g is computed (no H); with one, through the reweighted assembly.
+        """
+        if isinstance(self.equations, robust.RobustNormalEquations):
+            _, g, F = self.assemble(x, e)
+        else:
+            g, F = self.equations.gradient(x, e)
         return float(np.max(np.abs(g), initial=0.0)) if np.isfinite(F) else float("nan")

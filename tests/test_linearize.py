@@ -373,3 +373,17 @@ def test_checked_poses_is_the_one_pose_check():
         graph.checked_poses(truth[:, :2])
     with pytest.raises(ValueError, match="NaN"):
         graph.with_poses(bad)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_gradient_without_H_equals_the_assembled_gradient(seed):
+    rng = np.random.default_rng(seed)
+    g = synthetic.random_graph(rng, n=25, loops=8)[0]
+    priors = [L.Prior(4, rng.normal(size=3), np.diag(rng.uniform(1.0, 3.0, 3)))]
+    ne = L.NormalEquations(g, (), priors)
+    w = rng.uniform(0.0, 2.0, g.n_edges)
+    for weights in (None, w):
+        _, g_full, F_full = ne.assemble(g.poses, weights=weights)
+        g_only, F_only = ne.gradient(g.poses, weights=weights)
+        np.testing.assert_allclose(g_only, g_full, rtol=0, atol=1e-12 * np.abs(g_full).max())
+        assert abs(F_only - F_full) <= 1e-12 * F_full
