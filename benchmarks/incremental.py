@@ -30,8 +30,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from posegraph_lesson import datasets, linearize, peers, se2, solvers  # noqa: E402
-from posegraph_lesson.incremental import IncrementalSmoother, arrival_steps, prefix_graph  # noqa: E402
-from posegraph_lesson.tree_rebuild import cholesky_method  # noqa: E402
+from posegraph_lesson.analysis.incremental import IncrementalSmoother, arrival_steps, prefix_graph  # noqa: E402
+from posegraph_lesson.analysis.tree_rebuild import cholesky_method  # noqa: E402
 
 
 def run_incremental(graph, **options) -> dict:

@@ -15,7 +15,7 @@ from posegraph_lesson import constrained_ordering as co
 from posegraph_lesson import datasets, linearize, solvers, synthetic, tree_rebuild
 from posegraph_lesson import incremental as inc
 from posegraph_lesson import sqrt_information as sqi
-from posegraph_lesson.graph import PoseGraph
+from posegraph_lesson.core.graph import PoseGraph
 
 
 def looped_arc(n: int = 40, seed: int = 5) -> PoseGraph:

@@ -1,4 +1,4 @@
-"""Tests of posegraph_lesson.robust and the solvers' ``kernel=`` option.
+"""Tests of posegraph_lesson.optimize.robust and the solvers' ``kernel=`` option.
 
 Oracles: finite differences of rho (the weight is its derivative), GTSAM's mEstimators (same scale
 conventions) where installed, the lesson's loop assembly on a graph whose information is scaled by
@@ -13,9 +13,9 @@ from conftest import needs_data
 
 from posegraph_lesson import datasets, peers, robust, se2, synthetic
 from posegraph_lesson import linearize as L
-from posegraph_lesson.graph import PoseGraph
-from posegraph_lesson.solvers import gauss_newton, levenberg_marquardt
-from posegraph_lesson.trust_region import dogleg
+from posegraph_lesson.core.graph import PoseGraph
+from posegraph_lesson.optimize.solvers import gauss_newton, levenberg_marquardt
+from posegraph_lesson.optimize.trust_region import dogleg
 
 RNG = np.random.default_rng(2024)
 
@@ -80,9 +80,9 @@ def test_weights_match_gtsam_mestimators(name, gname):
         ours = robust.make_kernel(name, scale)
         theirs = np.array([est.weight(float(np.sqrt(v))) for v in s])
         np.testing.assert_allclose(ours.weight(s), theirs, rtol=1e-12)
-        if name != "dcs":  # GTSAM's rho is half ours (its cost has the 1/2); its DCS loss is a different closed form
-            loss = np.array([est.loss(float(np.sqrt(v))) for v in s])
-            np.testing.assert_allclose(ours.rho(s), 2 * loss, rtol=1e-10)
+        # GTSAM's rho is half ours (its cost has the 1/2); its DCS loss, too, is the integral of its weight.
+        loss = np.array([est.loss(float(np.sqrt(v))) for v in s])
+        np.testing.assert_allclose(ours.rho(s), 2 * loss, rtol=1e-10)
 
 
 def test_bad_kernel_options_are_refused():
