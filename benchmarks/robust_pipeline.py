@@ -2,9 +2,10 @@
 
 For each map and each outlier setting (random wrong closures; consistent groups,
 :func:`posegraph_lesson.core.synthetic.add_outliers` with ``kind="consistent"``) and seed, side by side in one
-process, every solver starts from the odometry and reports the position RMS [m] against the outlier-free
-optimum of its own software (ours: LM with the lesson's error; GTSAM: its LM with its log-map error), the
-precision / recall of the closures it rejected, and its wall time:
+process, every solver starts from the odometry and reports the position RMS [m] against one reference, the
+outlier-free optimum of our LM (GTSAM's own LM on the outlier-free graph is reported beside it per map: on
+intel it does not reach that optimum from the odometry), the precision / recall of the closures it rejected,
+and its wall time:
 
 * ``robust_solve``: the package's pipeline with its defaults (no scale given);
 * ``gnc_tls``, ``gnc_gm``: :func:`posegraph_lesson.optimize.gnc.gnc` at the default ``cbar^2 = chi2_3(0.99)``;
@@ -108,13 +109,15 @@ def bench(name: str, seeds: list[int], use_gtsam: bool, rows: list[dict], solver
     graph = datasets.load(name)
     ref = levenberg_marquardt(graph, init="odometry").poses
     x0 = initial_guess(graph, "odometry")
-    ref_gt = gtsam_ls(graph, x0) if use_gtsam else None
+    if use_gtsam:
+        rows.append({"map": name, "setting": "none", "solver": "GTSAM LM (outlier-free)", "seed": -1,
+                     "rms": _rms(gtsam_ls(graph, x0), ref), "p": float("nan"), "r": float("nan"), "t": float("nan")})
     for kind, count, size in settings:
         for seed in seeds:
             bad, out = synthetic.add_outliers(graph, count, kind=kind, seed=seed, group_size=size)
             runs = [(lab, *ours(bad, lab), ref) for lab in solvers if not lab.startswith("GTSAM")]
             if use_gtsam:
-                runs += [(lab, *gtsam_gnc(bad, x0, lab[-3:].strip("-").lower()), ref_gt) for lab in solvers
+                runs += [(lab, *gtsam_gnc(bad, x0, lab[-3:].strip("-").lower()), ref) for lab in solvers
                          if lab.startswith("GTSAM")]
             for lab, poses, rej, dt, r0 in runs:
                 p, r = _scores(rej, out)
@@ -130,7 +133,8 @@ def table(rows: list[dict], argv: list[str]) -> list[str]:
            f"- Date: {_dt.datetime.now(_dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}; command: "
            f"`python benchmarks/robust.py {' '.join(argv)}`; load average at the end {load:.1f} (2 shared cores: "
            "times are for comparison within a row group only).",
-           "- From the odometry; rms opt = position RMS [m] against the outlier-free optimum of the same software; "
+           "- From the odometry; rms opt = position RMS [m] against our outlier-free LM optimum, for every solver "
+           "(the 'GTSAM LM (outlier-free)' row: where GTSAM's own LM ends on the outlier-free graph); "
            "P / R = precision / recall of the rejected closures (worst seed); medians over the seeds.", "",
            "| map | outliers | solver | rms opt (median / worst) | P / R (worst) | time [s] |",
            "|---|---|---|---:|---:|---:|"]
@@ -138,9 +142,9 @@ def table(rows: list[dict], argv: list[str]) -> list[str]:
     for m, s, lab in keys:
         sel = [r for r in rows if (r["map"], r["setting"], r["solver"]) == (m, s, lab)]
         rms = np.array([r["rms"] for r in sel])
-        out.append(f"| {m} | {s} | {lab} | {np.median(rms):.3g} / {rms.max():.3g} | "
-                   f"{min(r['p'] for r in sel):.2f} / {min(r['r'] for r in sel):.2f} | "
-                   f"{np.median([r['t'] for r in sel]):.1f} |")
+        pr = "-" if s == "none" else f"{min(r['p'] for r in sel):.2f} / {min(r['r'] for r in sel):.2f}"
+        t = "-" if s == "none" else f"{np.median([r['t'] for r in sel]):.1f}"
+        out.append(f"| {m} | {s} | {lab} | {np.median(rms):.3g} / {rms.max():.3g} | {pr} | {t} |")
     return out + ["", END]
 
 
