@@ -328,3 +328,20 @@ def test_result_carries_its_options_to_the_covariance(manhattan):
     assert (H != H2).nnz == 0
     with pytest.raises(ValueError, match="come from"):
         cv.marginal_covariances(result, error="lesson")
+
+
+def test_covariances_of_a_robust_result_use_its_final_weights():
+    """The kernel travels on the result's Problem: H at the optimum has each edge's Omega scaled by rho'(s)."""
+    from posegraph_lesson.core import synthetic as syn
+    from posegraph_lesson.core.outliers import add_outliers
+
+    graph, _ = syn.manhattan_world(80, seed=3)
+    bad, _ = add_outliers(graph, 3, seed=4)
+    res = solvers.levenberg_marquardt(bad, kernel="cauchy", kernel_scale=1.0)
+    assert res.problem.kernel == "cauchy" and np.min(res.weights) < 0.5  # some edge really down-weighted
+    spelled = PoseGraph(poses=bad.poses, i=bad.i, j=bad.j, z=bad.z, info=bad.info * res.weights[:, None, None])
+    expected = cv.marginal_covariances(spelled, res.poses)
+    got = cv.marginal_covariances(res)
+    np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-12)
+    plain = cv.marginal_covariances(bad, res.poses)
+    assert np.max(np.abs(plain - got)) > 1e-6  # without the weights the answer differs

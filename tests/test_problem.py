@@ -14,7 +14,10 @@ def test_build_resolves_defaults():
     np.testing.assert_array_equal(p.initial, g.poses)
     q = p.with_options(error="logmap")
     assert q.error == "logmap" and p.error == "lesson"
-    assert q.options() == {"error": "logmap", "gauge": "anchor", "anchor": 0, "prior_info": None}
+    assert q.options() == {"error": "logmap", "gauge": "anchor", "anchor": 0, "prior_info": None,
+                           "update": "additive", "kernel": None, "kernel_scale": None, "robust_edges": "loop_closures"}
+    r = Problem.build(g, kernel="dcs", kernel_scale=2.0)
+    assert (r.kernel, r.kernel_scale, r.robust_edges) == ("dcs", 2.0, "loop_closures")
 
 
 def test_given_poses_and_bad_options():

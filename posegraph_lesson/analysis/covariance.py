@@ -34,7 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..core import se2
 from ..core.graph import PoseGraph
-from ..optimize import linalg
+from ..optimize import linalg, robust
 from ..optimize.gauge import gauge_directions, gauge_fix
 from ..optimize.linearize import NormalEquations
 from ..optimize.problem import Problem
@@ -107,7 +107,10 @@ def _normal_equations(problem: Problem, x: Array) -> NormalEquations:
             "covariances are infinite along the global x, y, yaw directions; use 'anchor' or 'prior'"
         )
     fixed, priors = gauge_fix(problem, x, require=True)
-    return NormalEquations(problem.graph, fixed, priors, problem.error)
+    # The problem's robust kernel, if any: H at the optimum with each edge's final IRLS weight rho'(s).
+    # Covariances stay in the global [x, y, theta] coordinates whatever the problem's update.
+    return robust.robustify(NormalEquations(problem.graph, fixed, priors, problem.error),
+                            problem.kernel, problem.kernel_scale, problem.robust_edges)
 
 
 def posterior_information(

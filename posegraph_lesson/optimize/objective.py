@@ -31,8 +31,9 @@ def resolve_problem(
 ) -> Problem:
     """The problem a solver works on: ``problem`` itself, or ``Problem.build(graph, **options)``.
 
-    ``options`` are the solvers' keywords ``poses, init, error, gauge, anchor, prior_info, update``;
-    with ``problem`` given they must keep their defaults (the problem already says them).
+    ``options`` are the solvers' keywords ``poses, init, error, gauge, anchor, prior_info, update, kernel,
+    kernel_scale, robust_edges``; with ``problem`` given they must keep their defaults (the problem already
+    says them).
     """
     if problem is None:
         if graph is None:
@@ -40,8 +41,10 @@ def resolve_problem(
         return Problem.build(graph, **options)
     if graph is not None and graph is not problem.graph:
         raise ValueError("problem= already holds a graph; pass one or the other")
-    defaults = {"init": "file", "error": "lesson", "gauge": "anchor", "update": "additive"}  # others: None
-    changed = [k for k, v in options.items() if (v != defaults[k] if k in defaults else v is not None)]
+    defaults = {"init": "file", "error": "lesson", "gauge": "anchor", "update": "additive",
+                "robust_edges": "loop_closures"}  # others: None
+    changed = [k for k, v in options.items()
+               if (not (isinstance(v, str) and v == defaults[k]) if k in defaults else v is not None)]
     if changed:
         raise ValueError(f"problem= already sets the objective; do not pass {', '.join(changed)} as well")
     return problem
@@ -62,24 +65,20 @@ class Objective:
         ``"auto"`` or a name from :data:`posegraph_lesson.optimize.linalg.SOLVERS`.
     require_gauge : bool
         Raise when the problem leaves H singular (no anchor or prior on some piece).
-    kernel, kernel_scale, robust_edges
-        A robust kernel (:func:`posegraph_lesson.optimize.robust.robustify`): H, g and F become IRLS's, with
-        each edge's information scaled by its weight ``rho'(s)``, and F the robust cost.
+
+    With a robust kernel on the problem (:func:`posegraph_lesson.optimize.robust.robustify`), H, g and F are
+    IRLS's: each edge's information scaled by its weight ``rho'(s)``, and F the robust cost.
     """
 
-    def __init__(self, problem: Problem, linear_solver: str = "auto", require_gauge: bool = True, *,
-                 kernel: str | None = None, kernel_scale: float | None = None,
-                 robust_edges="loop_closures") -> None:
+    def __init__(self, problem: Problem, linear_solver: str = "auto", require_gauge: bool = True) -> None:
         self.problem = problem
         self.fixed, priors = gauge_fix(problem.graph, problem.initial, problem.gauge, problem.anchors,
                                        problem.prior_info, require=require_gauge)
         self.has_priors = bool(priors)
         self.equations = robust.robustify(
             NormalEquations(problem.graph, self.fixed, priors, problem.error, problem.update),
-            kernel, kernel_scale, robust_edges)
+            problem.kernel, problem.kernel_scale, problem.robust_edges)
         self.solver = linalg.make_solver(linear_solver)
-        #: H is kept as its upper triangle with the diagonal: what every linear solver reads.
-        self.upper = True
         self._diagonal = self.equations.upper_diagonal_slots
 
     def residuals(self, x: Array) -> Array:
@@ -122,14 +121,12 @@ class Objective:
 
     def matvec(self, H: sp.csc_matrix, v: Array) -> Array:
         """``H v`` (n,) for :meth:`assemble`'s H (the upper triangle stands for the symmetric whole)."""
-        if not self.upper:
-            return H @ v
         return H @ v + H.T @ v - self.diagonal(H) * v
 
     def solve(self, A: sp.csc_matrix, g: Array, what: str = "H") -> Array:
         """The step ``dx = -A^{-1} g`` (n,), or a ValueError saying why A could not be solved."""
         try:
-            self.solver.factor(A, upper=self.upper)
+            self.solver.factor(A, upper=True)  # assemble() keeps H as its upper triangle
             dx = -self.solver.solve(g)
         except linalg.SingularSystemError as exc:
             raise ValueError(

@@ -54,6 +54,13 @@ class Problem:
         The initial guess itself (priors are centred on it).
     update : {"additive", "manifold"}
         How a step is applied to the poses.
+    kernel : str, Kernel or None
+        A robust kernel (:mod:`posegraph_lesson.optimize.robust`): F is then ``sum rho(s_k)`` over the
+        robust edges, minimised by iteratively reweighted least squares. None: plain least squares.
+    kernel_scale : float or None
+        The kernel's scale (its default, :data:`posegraph_lesson.optimize.robust.DEFAULT_SCALES`, when None).
+    robust_edges : {"loop_closures", "all"} or ndarray of bool, shape (M,)
+        Which edges get the kernel (odometry stays quadratic by default).
     """
 
     graph: PoseGraph
@@ -64,6 +71,9 @@ class Problem:
     prior_info: Array | None = None
     init: str = "file"
     update: str = "additive"
+    kernel: object = None
+    kernel_scale: float | None = None
+    robust_edges: object = "loop_closures"
 
     def __post_init__(self) -> None:
         for name, value, allowed in (("error", self.error, ERRORS), ("gauge", self.gauge, GAUGES),
@@ -84,6 +94,9 @@ class Problem:
         anchor: int | Sequence[int] | None = None,
         prior_info: ArrayLike | None = None,
         update: str = "additive",
+        kernel: object = None,
+        kernel_scale: float | None = None,
+        robust_edges: str | ArrayLike = "loop_closures",
     ) -> Problem:
         """The problem of ``graph`` with the solvers' keyword options.
 
@@ -100,7 +113,8 @@ class Problem:
             x = initial_guess(graph, init)
         info = None if prior_info is None else np.array(prior_info, dtype=float)
         return cls(graph=graph, initial=x, error=error, gauge=gauge, anchors=default_anchors(graph, anchor),
-                   prior_info=info, init=init, update=update)
+                   prior_info=info, init=init, update=update, kernel=kernel, kernel_scale=kernel_scale,
+                   robust_edges=robust_edges)
 
     def with_options(self, **changes) -> Problem:
         """A copy with some fields changed (e.g. ``problem.with_options(error="logmap")``)."""
@@ -112,8 +126,10 @@ class Problem:
         return int(self.anchors[0]) if self.anchors.size == 1 else self.anchors
 
     def options(self) -> dict:
-        """The keyword options that rebuild this problem's objective: ``error, gauge, anchor, prior_info``."""
-        return {"error": self.error, "gauge": self.gauge, "anchor": self.anchor, "prior_info": self.prior_info}
+        """The keyword options that rebuild this problem's objective (everything but the graph and the guess)."""
+        return {"error": self.error, "gauge": self.gauge, "anchor": self.anchor, "prior_info": self.prior_info,
+                "update": self.update, "kernel": self.kernel, "kernel_scale": self.kernel_scale,
+                "robust_edges": self.robust_edges}
 
 
 def default_anchors(graph: PoseGraph, anchor: int | Sequence[int] | ArrayLike | None = None) -> NDArray[np.int64]:

@@ -320,9 +320,9 @@ def gauss_newton(
     """
     t0 = time.perf_counter()
     problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
-                              prior_info=prior_info, update=update)
-    obj = Objective(problem, linear_solver, require_gauge=True, kernel=kernel, kernel_scale=kernel_scale,
-                    robust_edges=robust_edges)
+                              prior_info=prior_info, update=update, kernel=kernel, kernel_scale=kernel_scale,
+                              robust_edges=robust_edges)
+    obj = Objective(problem, linear_solver, require_gauge=True)
     stop = StoppingTest(step_tol, cost_tol, rate_tol)
     x = problem.initial.copy()
     H, g, F = obj.assemble(x)
@@ -496,10 +496,10 @@ def levenberg_marquardt(
     """
     t0 = time.perf_counter()
     problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
-                              prior_info=prior_info, update=update)
+                              prior_info=prior_info, update=update, kernel=kernel, kernel_scale=kernel_scale,
+                              robust_edges=robust_edges)
     damping_diagonal(np.zeros(0), damping)  # reject an unknown damping before any work
-    obj = Objective(problem, linear_solver, require_gauge=problem.gauge != "none", kernel=kernel,
-                    kernel_scale=kernel_scale, robust_edges=robust_edges)
+    obj = Objective(problem, linear_solver, require_gauge=problem.gauge != "none")
     stop = StoppingTest(step_tol, cost_tol, rate_tol)
     trials = GaussNewtonTrials(enabled=try_gauss_newton and problem.gauge != "none")
     x = problem.initial.copy()

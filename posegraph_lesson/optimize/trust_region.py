@@ -119,9 +119,9 @@ def dogleg(
     """
     t0 = time.perf_counter()
     problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
-                              prior_info=prior_info, update=update)
-    obj = Objective(problem, linear_solver, require_gauge=True, kernel=kernel, kernel_scale=kernel_scale,
-                    robust_edges=robust_edges)
+                              prior_info=prior_info, update=update, kernel=kernel, kernel_scale=kernel_scale,
+                              robust_edges=robust_edges)
+    obj = Objective(problem, linear_solver, require_gauge=True)
     stop = StoppingTest(step_tol, cost_tol, rate_tol)
     trials = GaussNewtonTrials(enabled=lookahead > 0)
     x = problem.initial.copy()
