@@ -2,7 +2,9 @@
 
 Each notebook runs in a fresh kernel with its own folder as the working directory, the same
 environment nbval uses in ``make test``. Outputs and execution counts are kept (nbval compares
-them); saved widget state and per-cell execution timestamps are removed so re-runs diff cleanly.
+them); saved widget state and per-cell execution timestamps are removed so re-runs diff cleanly, and
+the stored kernelspec is the course's kernel (the one ``make`` registers), so JupyterLab does not
+mark the notebook modified on opening.
 
 Usage: python tools/execute_notebooks.py NOTEBOOK.ipynb [...]
 """
@@ -18,10 +20,13 @@ import nbformat
 from jupyter_client.manager import KernelManager
 from nbclient import NotebookClient
 
+from posegraph_lesson.exercises.generator import KERNELSPEC
+
 
 def clean(nb: nbformat.NotebookNode) -> None:
-    """Remove metadata that changes on every run (widget state, timings, collapsed flags)."""
+    """Remove metadata that changes on every run (widget state, timings, collapsed flags); set the kernelspec."""
     nb.metadata.pop("widgets", None)
+    nb.metadata["kernelspec"] = dict(KERNELSPEC)
     for cell in nb.cells:
         for key in ("execution", "collapsed", "scrolled", "ExecuteTime"):
             cell.metadata.pop(key, None)

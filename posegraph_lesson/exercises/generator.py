@@ -13,7 +13,8 @@ whose metadata changed is rewritten in place, outputs kept):
   source is written too (``check("<ex>", "<task>", <function>)``);
 * a question's answer cell ``<ex>-<question>-answer`` (Markdown): a manually graded nbgrader
   solution cell with the question's points;
-* the notebook: ``posegraph_lesson = {exercise, max_points (automatic), manual_points}``.
+* the notebook: ``posegraph_lesson = {exercise, max_points (automatic), manual_points}`` and the
+  kernelspec of the course's kernel (:data:`KERNELSPEC`, so a notebook does not open as modified).
 
 Then each ``solutions/*.ipynb`` becomes ``exercises/<same name>``:
 
@@ -51,6 +52,10 @@ END = "### END SOLUTION"
 STUB = "### STUB:"
 CODE_MARK = "  # YOUR CODE HERE"
 ANSWER_STUB = "YOUR ANSWER HERE"
+#: The kernel ``make`` registers (``ipykernel install --name python3 --display-name ...``). Every committed
+#: notebook stores it: JupyterLab rewrites a differing stored kernelspec on opening, which marks the notebook
+#: modified. ``tools/execute_notebooks.py`` writes it too.
+KERNELSPEC = {"display_name": "Python 3 (posegraph-lesson)", "language": "python", "name": "python3"}
 
 
 def _role(cell: nbformat.NotebookNode) -> str:
@@ -150,6 +155,7 @@ def sync_metadata(nb: nbformat.NotebookNode, name: str = "notebook") -> bool:
         raise ValueError(f"{name}: cells missing for the catalogue's tasks and questions: {sorted(wanted - ids)}")
     nb.metadata["posegraph_lesson"] = {"exercise": ex.name, "max_points": ex.auto_points,
                                        "manual_points": ex.manual_points}
+    nb.metadata["kernelspec"] = dict(KERNELSPEC)
     return nb != before
 
 
