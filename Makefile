@@ -1,13 +1,17 @@
 # posegraph-lesson: `make lab` opens the course, `make test` runs the whole suite.
-# Both create .venv with the package and its dependencies when it is missing or older than pyproject.toml.
+# Both create .venv when it is missing and install what they need when that is missing or older than pyproject.toml:
+# `make lab` the course and JupyterLab (the `lab` extra), `make test` and `make instructor` also the grader,
+# nbgrader and the test and book tools. One stamp per set of extras, so either order works.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-# Optional extras to install besides the test tools: `make test EXTRAS=dev,book,peers` adds GTSAM and g2o.
+# The extras of the instructor's and developer's targets: `make test EXTRAS=dev,book,peers` adds GTSAM and g2o.
 # book: the static book's tools (`make book`, tests/test_book.py).
 EXTRAS ?= dev,book
+LAB_EXTRAS := lab
 comma := ,
 STAMP := $(VENV)/.installed-$(subst $(comma),-,$(EXTRAS))
+LAB_STAMP := $(VENV)/.installed-$(subst $(comma),-,$(LAB_EXTRAS))
 # Real maps: read from the shared folder next to the checkout when it exists (no network in tests/CI).
 SHARED_DATA := $(abspath ../shared/datasets)
 ifneq ($(wildcard $(SHARED_DATA)/README.md),)
@@ -20,25 +24,30 @@ export PYDEVD_DISABLE_FILE_VALIDATION := 1
 
 NBVAL := --nbval-current-env --nbval-sanitize-with tests/nbval_sanitize.cfg --nbval-cell-timeout=600 -p no:cacheprovider
 
-.PHONY: lab test pytest nbval nbval-other-cpu notebooks exercises bench lint clean venv book
+.PHONY: lab test instructor pytest nbval nbval-other-cpu notebooks exercises bench lint clean venv book screenshots
 
 venv: $(STAMP)
+instructor: $(STAMP)
 
-$(STAMP): pyproject.toml
+# .venv/.installed-<extras, dash-separated>: the package with those extras, the fast solvers and the kernel.
+$(VENV)/.installed-%: pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "posegraph-lesson needs Python 3.11 or newer"'
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[$(EXTRAS)]'
+	$(BIN)/python -m pip install --quiet -e '.[$(subst -,$(comma),$*)]'
 	$(BIN)/python -m pip install --quiet --only-binary=cvxopt,pymetis -e '.[fast]' \
 	  || echo "note: no cvxopt/pymetis wheel fits this machine; the solvers use qdldl instead (slower on large maps)"
 	$(BIN)/python -m ipykernel install --sys-prefix --name python3 --display-name "Python 3 (posegraph-lesson)" >/dev/null
-	touch $(STAMP)
+	touch $@
 
 # JupyterLab refuses to run as root (containers, CI machines) unless told to.
 ROOT_FLAG := $(shell [ "$$(id -u 2>/dev/null)" = 0 ] && echo --allow-root)
 
-lab: $(STAMP)
-	$(BIN)/jupyter lab --notebook-dir=. --LabApp.default_url='/lab/tree/notebooks/00_setup_and_notation.ipynb' $(ROOT_FLAG)
+# The student's JupyterLab. LAB_CONFIG comes before the venv's own configuration: where `make test` has installed
+# nbgrader into the same .venv, its menus, sidebar and server extensions stay out of the student's lab.
+LAB_CONFIG := $(CURDIR)/tools/lab_config
+lab: $(LAB_STAMP)
+	JUPYTER_CONFIG_PATH=$(LAB_CONFIG) $(BIN)/jupyter lab --notebook-dir=. --LabApp.default_url='/lab/tree/notebooks/00_setup_and_notation.ipynb' $(ROOT_FLAG)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope tests

@@ -96,7 +96,8 @@ def test_environment_yml_equals_pyproject(pyproject):
     conda, pip, channels = environment_yml()
     project = pyproject["project"]
     extras = project["optional-dependencies"]
-    wanted = parse_requirements(project["dependencies"] + extras["fast"] + extra_requirements(extras, "dev"))
+    # The student's environment (Binder, conda): what `make lab` installs.
+    wanted = parse_requirements(project["dependencies"] + extras["fast"] + extra_requirements(extras, "lab"))
     # python and pip are the conda environment's own; python's bound is pyproject's requires-python.
     rest = [c for c in conda if normalize(c.split(">")[0].split("=")[0]) not in ("python", "pip")]
     assert parse_requirements(rest) == wanted
