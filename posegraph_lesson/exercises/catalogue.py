@@ -6,7 +6,9 @@ its tasks, in module order. The points of the tasks and of the hand-graded quest
 the generator writes them into the notebooks' metadata.
 
 A notebook's check cell calls :func:`check` (``check("ex02_between_error", "wrap", wrap)``): it runs
-the student's function on cases from a fixed seed and prints what it checked and the points
+the student's function on cases from a fixed seed, under the grader's call tracer (a function that
+reaches the package's implementation of its task scores 0, with the grader's feedback line), and
+prints what it checked and the points
 (:func:`run_check` returns the :class:`~posegraph_lesson.exercises.judging.TaskResult` instead). It
 does **not** raise on a failed check, so an untouched exercise runs top to bottom; set
 ``POSEGRAPH_LESSON_STRICT=1`` (or run under nbgrader's autograder, which sets ``NBGRADER_EXECUTION``)
@@ -26,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from .judging import Exercise, Task, TaskResult, evaluate, run_cases
+from .judging import Exercise, Task, TaskResult, evaluate, reference_codes, run_traced, tripwire_line
 
 _MODULE_NAME = re.compile(r"^ex\d\d_[a-z0-9_]+$")
 
@@ -97,7 +99,9 @@ def run_check(exercise: str, name: str, fn: Callable[..., Any], *, seed: int | N
     task = get_task(exercise, name)
     rng = np.random.default_rng(default_seed(exercise, name) if seed is None else seed)
     cases = task.make_cases(rng)
-    return evaluate(task, cases, run_cases(fn, cases, task.n_out))
+    outputs, tripped = run_traced(fn, cases, task.n_out, reference_codes(task))
+    tripwire = tripwire_line(task, tripped)
+    return TaskResult(task, [tripwire]) if tripwire else evaluate(task, cases, outputs)
 
 
 def check(exercise: str, name: str, fn: Callable[..., Any], *, seed: int | None = None) -> None:

@@ -170,12 +170,22 @@ def _judge_lm(cases: list[Case], outputs: list[Output]) -> list[Line]:
     return lines
 
 
+def _stub_lambda(lam: float, rho: float) -> float:
+    """The notebook's placeholder: lambda unchanged."""
+    return lam
+
+
+def _stub_lm(graph: PoseGraph, poses: np.ndarray, *options: object) -> np.ndarray:
+    """The notebook's placeholder: the initial guess twice."""
+    return np.array([poses, poses])
+
+
 _LOOPS = ("posegraph_lesson.solvers.levenberg_marquardt", "posegraph_lesson.solvers.gauss_newton")
 
 EXERCISE = Exercise("ex06_lm", (
     Task("lm_step", 1, 1, _cases_lm_step, _judge_lm_step,
          references=("posegraph_lesson.solvers.damped_step",)),
     Task("gain_ratio", 1, 1, _cases_gain, _judge_gain),
-    Task("update_lambda", 1, 1, _cases_lambda, _judge_lambda),
-    Task("levenberg_marquardt", 2, 1, _cases_lm, _judge_lm, references=_LOOPS),
+    Task("update_lambda", 1, 1, _cases_lambda, _judge_lambda, stub=_stub_lambda),
+    Task("levenberg_marquardt", 2, 1, _cases_lm, _judge_lm, references=_LOOPS, stub=_stub_lm),
 ), manual=(Manual("problem5", 1),))

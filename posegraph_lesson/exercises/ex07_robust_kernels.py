@@ -168,6 +168,11 @@ def _judge_step(cases: list[Case], outputs: list[Output]) -> list[Line]:
     return lines
 
 
+def _stub_step(graph: PoseGraph, poses: np.ndarray, c: float) -> np.ndarray:
+    """The notebook's placeholder: the poses unchanged."""
+    return np.array(poses, dtype=float)
+
+
 _KERNEL_REFS = ("posegraph_lesson.robust.make_kernel", "posegraph_lesson.robust.robustify")
 
 EXERCISE = Exercise("ex07_robust_kernels", (
@@ -175,5 +180,5 @@ EXERCISE = Exercise("ex07_robust_kernels", (
     Task("cauchy_weight", 1, 1, _cases_weight, _judge_weight("cauchy"), references=_KERNEL_REFS),
     Task("irls_step", 2, 1, _cases_step, _judge_step,
          references=(*_KERNEL_REFS, "posegraph_lesson.solvers.gauss_newton",
-                     "posegraph_lesson.solvers.levenberg_marquardt")),
+                     "posegraph_lesson.solvers.levenberg_marquardt"), stub=_stub_step),
 ))

@@ -39,7 +39,6 @@ deterrent, not a proof of authorship.
 
 from __future__ import annotations
 
-import importlib
 import io
 import json
 import os
@@ -56,7 +55,18 @@ import numpy as np
 
 from . import sandbox
 from .catalogue import EXERCISES, max_points
-from .judging import RUNNER_SRC, Case, Line, Output, Task, TaskResult, evaluate
+from .judging import (
+    RUNNER_SRC,
+    UNTRACED,
+    Case,
+    Line,
+    Output,
+    Task,
+    TaskResult,
+    evaluate,
+    reference_codes,
+    tripwire_line,
+)
 from .kernel import Kernel, Zygote
 from .report import GradeResult, feedback_dir, write_outputs
 from .submissions import find_submissions, identify, identify_by_functions, read_notebook, student_cells
@@ -65,65 +75,32 @@ MAX_RESTARTS = 2
 #: Largest output file of one grader cell that is loaded (bytes).
 MAX_OUTPUT_BYTES = 64 * 2**20
 
-# The grader's cell of one task: calls the student's function on pickled cases, saves the raw outputs.
+# The grader's cell of one task: calls the student's function on pickled cases under the tripwires (the same
+# _pgl_traced as the notebook's check cell), saves the raw outputs.
 _GRADER_CELL = RUNNER_SRC + r'''
 
 def _pgl_run(name, inp, outp, n_out, refs):
-    import json, pickle, sys, threading
+    import json, pickle
     import numpy as _np
     with open(inp, "rb") as f:
         blobs = pickle.load(f)
-    fired = set()
-    wanted = {(filename, qualname): ref for filename, qualname, ref in refs}
-
-    def _pgl_trace(frame, event, arg):  # any entry into a reference's code, however it was reached
-        if event == "call":
-            hit = wanted.get((frame.f_code.co_filename, frame.f_code.co_qualname))
-            if hit is not None:
-                fired.add(hit)
-
     fn = globals().get(name)
+    results, tripped = _pgl_traced(fn, (pickle.loads(b) for b in blobs), n_out, refs)
     arrays, errors = {}, {}
-    if wanted:
-        sys.setprofile(_pgl_trace)
-        threading.setprofile(_pgl_trace)
-    try:
-        for k, blob in enumerate(blobs):
-            parts, err = _pgl_call(fn, pickle.loads(blob), n_out)
-            if err is None:
-                for m, a in enumerate(parts):
-                    arrays[f"c{k}_{m}"] = a
-            else:
-                errors[str(k)] = err if fn is not None else f"is not defined: no function {name!r} in the notebook"
-    finally:
-        untraced = bool(wanted) and sys.getprofile() is not _pgl_trace
-        sys.setprofile(None)
-        threading.setprofile(None)
-    errors["tripped"] = sorted(fired) + ([_UNTRACED] if untraced else [])
+    for k, (parts, err) in enumerate(results):
+        if err is None:
+            for m, a in enumerate(parts):
+                arrays[f"c{k}_{m}"] = a
+        else:
+            errors[str(k)] = err if fn is not None else f"is not defined: no function {name!r} in the notebook"
+    errors["tripped"] = tripped
     _np.savez(outp, **arrays)
     with open(outp + ".json", "w") as f:
         json.dump(errors, f)
 
 
-_UNTRACED = "untraced"
 _pgl_run(%r, %r, %r, %d, %r)
 '''
-_UNTRACED = "untraced"  # the tripwire list's entry for a function that switched off the call tracing
-
-
-def reference_codes(task: Task) -> list[tuple[str, str, str]]:
-    """(file, qualified name, dotted name) of the code of each package function in ``task.references``.
-
-    The grader's cell traces calls into exactly these code objects: the function however it is reached
-    (an alias, a wrapper, a reloaded module, a rebuilt function share its file and name).
-    """
-    out = []
-    for dotted in task.references:
-        module, _, name = dotted.rpartition(".")
-        code = getattr(getattr(importlib.import_module(module), name, None), "__code__", None)
-        if code is not None:
-            out.append((code.co_filename, code.co_qualname, dotted))
-    return out
 
 
 # --------------------------------------------------------------------------------------------------
@@ -246,15 +223,16 @@ class _Session:
         if isinstance(loaded, str):
             return _fail(task, f"{task.function}() could be called on the grader's cases", loaded)
         outs, tripped = loaded
-        what = f"{task.function}() is your own code"
-        if _UNTRACED in tripped:
+        tripwire = tripwire_line(task, tripped)
+        if tripwire is None:
+            return evaluate(task, cases, outs)
+        if UNTRACED in tripped:
             self.result.note("", f"{task.function}() switched off the grader's call tracing: 0 points")
-            return _fail(task, what, "it switched off the grader's call tracing")
-        if tripped:
-            self.result.note("", f"{task.function}() calls the package's own {', '.join(tripped)}: 0 points")
-            return _fail(task, what, f"it calls {', '.join(tripped)}, the package's implementation of this task; "
-                         "write the function yourself")
-        return evaluate(task, cases, outs)
+        else:
+            ours = [t for t in tripped if t.startswith("posegraph_lesson.")]
+            named = ([f"the package's own {', '.join(ours)}"] if ours else []) + [t for t in tripped if t not in ours]
+            self.result.note("", f"{task.function}() calls {', '.join(named)}: 0 points")
+        return TaskResult(task, [tripwire])
 
     def grade_task(self, task: Task, cases: list[Case], k: int, n_left: int) -> TaskResult:
         """Run the grader cell of one task and judge its outputs here."""

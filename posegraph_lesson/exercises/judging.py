@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import importlib
+import inspect
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -31,8 +33,9 @@ Array = NDArray[np.float64]
 #: One case's output: the list of return values as float arrays, or the error message of the call.
 Output = list[Array] | str
 
-#: Source of the output normaliser, executed both here and in the grader's cells inside the student's
-#: kernel (one definition for both).
+#: Source of the code that calls the student's function, executed both here (the notebook's check cell) and in
+#: the grader's cells inside the student's kernel: one definition of the output normaliser, the call tracer with
+#: its tripwires on the references' code, and the report of an exception's line.
 RUNNER_SRC = r'''
 def _pgl_parts(out, n_out):
     """Return values of one call as a list of float ndarrays (sparse matrices densified)."""
@@ -48,6 +51,29 @@ def _pgl_parts(out, n_out):
     return parts
 
 
+def _pgl_where(exc):
+    """' (in f(), line N of its cell: <source>)': the deepest frame of the student's own code, or ''."""
+    import linecache, os, sys
+    pkg = sys.modules.get("posegraph_lesson")
+    skip = [sys.prefix, sys.base_prefix, sys.exec_prefix]
+    if pkg is not None and getattr(pkg, "__file__", None):
+        skip.append(os.path.dirname(pkg.__file__))
+    skip = tuple(os.path.realpath(p) + os.sep for p in skip)
+    tb, found = exc.__traceback__.tb_next, None  # the first entry is _pgl_call itself
+    while tb is not None:
+        name = tb.tb_frame.f_code.co_filename
+        if not name.startswith("<") and not os.path.realpath(name).startswith(skip):
+            found = tb
+        tb = tb.tb_next
+    if found is None:
+        return ""
+    code = found.tb_frame.f_code
+    src = linecache.getline(code.co_filename, found.tb_lineno).strip()
+    cell = "ipykernel_" in code.co_filename or code.co_filename.startswith("<ipython-input")
+    place = "of its cell" if cell else f"of {os.path.basename(code.co_filename)}"
+    return f" (in {code.co_name}(), line {found.tb_lineno} {place}: {src[:120]})"
+
+
 def _pgl_call(fn, args, n_out):
     """Call fn(*args); return (parts, None) or (None, error message)."""
     if not callable(fn):
@@ -59,10 +85,49 @@ def _pgl_call(fn, args, n_out):
     except BaseException as exc:  # noqa: BLE001 - the student's code may raise anything
         if isinstance(exc, KeyboardInterrupt):
             raise
-        return None, f"raised {type(exc).__name__}: {str(exc)[:200]}"
+        return None, f"raised {type(exc).__name__}: {str(exc)[:200]}{_pgl_where(exc)}"
+
+
+def _pgl_code_key(code):
+    """What identifies a function's code for the tripwires (the same for an alias, a reload, a rebuild)."""
+    return (code.co_filename, code.co_qualname)
+
+
+def _pgl_traced(fn, arg_list, n_out, refs):
+    """Call fn on each args tuple of arg_list with every Python call traced.
+
+    refs: (code key, dotted name) pairs of the references. Returns (results, tripped): one _pgl_call
+    result per case, and the dotted names whose code was entered, plus "untraced" when fn switched the
+    tracing off. Without refs nothing is traced.
+    """
+    import sys, threading
+    fired = set()
+    wanted = {tuple(key): dotted for key, dotted in refs}
+
+    def _pgl_trace(frame, event, arg):  # any entry into a reference's code, however it was reached
+        if event == "call":
+            hit = wanted.get(_pgl_code_key(frame.f_code))
+            if hit is not None:
+                fired.add(hit)
+
+    old, old_threads = sys.getprofile(), threading.getprofile()
+    results = []
+    if wanted:
+        sys.setprofile(_pgl_trace)
+        threading.setprofile(_pgl_trace)
+    try:
+        for args in arg_list:
+            results.append(_pgl_call(fn, args, n_out))
+    finally:
+        untraced = bool(wanted) and sys.getprofile() is not _pgl_trace
+        sys.setprofile(old)
+        threading.setprofile(old_threads)
+    return results, sorted(fired) + (["untraced"] if untraced else [])
 '''
 _runner_ns: dict[str, Any] = {}
 exec(compile(RUNNER_SRC, "<posegraph_lesson.exercises.judging.RUNNER_SRC>", "exec"), _runner_ns)
+#: The tripwire list's entry for a function that switched off the call tracing.
+UNTRACED = "untraced"
 
 
 @dataclass
@@ -113,6 +178,9 @@ class Task:
         Dotted names of the package functions that compute what the task asks for
         (``"posegraph_lesson.se2.wrap"``): the grader traces calls into their code while it calls
         the task's function, and a task whose function reached one earns nothing.
+    stub : callable, optional
+        What the notebook's placeholder returns for one case's arguments (default: zeros, the shape
+        of the answer): a function whose every output equals it is "not written yet".
     exercise : str
         Filled in by :class:`Exercise`.
     """
@@ -124,6 +192,7 @@ class Task:
     judge: Callable[[list[Case], list[Output]], list[Line]]
     function: str = ""
     references: tuple[str, ...] = ()
+    stub: Callable[..., Any] | None = None
     exercise: str = ""
 
     def __post_init__(self) -> None:
@@ -215,20 +284,89 @@ class TaskResult:
 # --------------------------------------------------------------------------------------------------
 
 
+def reference_codes(task: Task) -> list[tuple[tuple, str]]:
+    """(code key, dotted name) of each function in ``task.references``: what the call tracer's tripwires match.
+
+    A decorated function is unwrapped (``functools.wraps``) and a NumPy dispatcher replaced by its
+    implementation, so the key is that of the code that does the work.
+    """
+    out = []
+    for dotted in task.references:
+        module, _, name = dotted.rpartition(".")
+        fn = inspect.unwrap(getattr(importlib.import_module(module), name, None))
+        fn = getattr(fn, "_implementation", fn)
+        code = getattr(fn, "__code__", None)
+        if code is not None:
+            out.append((_runner_ns["_pgl_code_key"](code), dotted))
+    return out
+
+
+def tripwire_line(task: Task, tripped: Sequence[str]) -> Line | None:
+    """The verdict on a function whose call reached a reference (or switched the tracing off); None if neither."""
+    what = f"{task.function}() is your own code"
+    if UNTRACED in tripped:
+        return Line(what, False, "it switched off the call tracing that checks this")
+    if not tripped:
+        return None
+    ours = [t for t in tripped if t.startswith("posegraph_lesson.")]
+    others = [t for t in tripped if t not in ours]
+    why = []
+    if ours:
+        why.append(f"it calls {', '.join(ours)}, the package's implementation of this task")
+    if others:
+        why.append(f"it calls {', '.join(others)}, which this task rules out")
+    return Line(what, False, "; ".join(why) + "; write the function yourself")
+
+
+def run_traced(fn: Callable[..., Any], cases: Sequence[Case], n_out: int,
+               refs: Sequence[tuple[tuple, str]] = ()) -> tuple[list[Output], list[str]]:
+    """Call ``fn`` on every case (copies of the arguments) under the tripwires ``refs``; (outputs, tripped).
+
+    The same code as the grader's cell in the student's kernel (:data:`RUNNER_SRC`).
+    """
+    results, tripped = _runner_ns["_pgl_traced"](fn, (copy.deepcopy(c.args) for c in cases), n_out, list(refs))
+    return [err if parts is None else parts for parts, err in results], list(tripped)
+
+
 def run_cases(fn: Callable[..., Any], cases: Sequence[Case], n_out: int) -> list[Output]:
-    """Call ``fn`` on every case (on copies of the arguments) and normalise the outputs."""
-    outs: list[Output] = []
-    for case in cases:
-        parts, err = _runner_ns["_pgl_call"](fn, copy.deepcopy(case.args), n_out)
-        outs.append(err if parts is None else parts)
-    return outs
+    """Call ``fn`` on every case (on copies of the arguments) and normalise the outputs (no tracing)."""
+    return run_traced(fn, cases, n_out)[0]
+
+
+def is_stub(task: Task, cases: Sequence[Case], outputs: Sequence[Output]) -> bool:
+    """True when every case returned what the notebook's placeholder returns (:attr:`Task.stub`)."""
+    if not outputs or any(isinstance(o, str) for o in outputs):
+        return False
+    for case, out in zip(cases, outputs, strict=True):
+        if task.stub is None:
+            if not all(np.all(part == 0) for part in out):
+                return False
+            continue
+        try:
+            want = _runner_ns["_pgl_parts"](task.stub(*copy.deepcopy(case.args)), task.n_out)
+        except Exception:  # noqa: BLE001 - a placeholder that cannot run on this case: not the stub
+            return False
+        if not all(p.shape == w.shape and bool(np.all(p == w)) for p, w in zip(out, want, strict=True)):
+            return False
+    return True
+
+
+def not_written_line(task: Task) -> Line:
+    """The one verdict on an untouched placeholder."""
+    return Line(f"{task.function}() is written", False,
+                "not written yet: it still returns the placeholder; replace the lines marked # YOUR CODE HERE")
 
 
 def evaluate(task: Task, cases: Sequence[Case], outputs: Sequence[Output]) -> TaskResult:
-    """Judge the outputs of ``task``'s function on ``cases`` (a judge that trips counts as a failure)."""
+    """Judge the outputs of ``task``'s function on ``cases`` (a judge that trips counts as a failure).
+
+    An untouched placeholder gets the one line "not written yet" instead of the judge's verdicts.
+    """
     if len(outputs) != len(cases):
         return TaskResult(task, [Line("the function was evaluated on every case", False,
                                       f"got {len(outputs)} results for {len(cases)} cases")])
+    if is_stub(task, cases, outputs):
+        return TaskResult(task, [not_written_line(task)])
     try:
         lines = task.judge(list(cases), list(outputs))
     except Exception as exc:  # noqa: BLE001 - odd outputs must give a verdict, not a crash
