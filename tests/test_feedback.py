@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from posegraph_lesson import exercises, se2
-from posegraph_lesson.exercises import generator, judging
+from posegraph_lesson.exercises import catalogue, generator, judging
 
 ROOT = Path(__file__).resolve().parents[1]
 ALL_TASKS = [(ex, t.name) for ex, tasks in exercises.EXERCISES.items() for t in tasks]
@@ -168,3 +168,141 @@ def test_an_exception_inside_numpy_names_the_students_call(tmp_path):
         """, tmp_path, "relative_pose")
     r = exercises.run_check("ex02_between_error", "relative_pose", fn)
     assert "in relative_pose(), line 3 of cell.py: return np.linalg.solve(R, xj)" in why(r)
+
+
+# --- classic mistakes: each gets its own hint ------------------------------------------------------------------
+# (exercise, task, the student's wrong function, a phrase of the hint it must get). The wrong functions are written
+# here independently of the judges' own list of mistakes.
+R = "def R(t):\n    return np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])\n\n\n"
+WRAP = "def wrap(a):\n    return np.pi - np.mod(np.pi - np.asarray(a, float), 2 * np.pi)\n\n\n"
+MISTAKES = [
+    ("ex02_between_error", "wrap", "def wrap(a):\n    return (np.asarray(a, float) + np.pi) % (2 * np.pi) - np.pi\n",
+     "[-pi, pi)"),
+    ("ex02_between_error", "wrap",
+     "def wrap(a):\n    a = np.asarray(a, float)\n    return np.arctan2(np.sin(a), np.cos(a))\n",
+     "np.arctan2"),
+    ("ex02_between_error", "wrap", "def wrap(a):\n    a = np.asarray(a, float)\n"
+     "    return np.where(a > np.pi, a - 2 * np.pi, np.where(a <= -np.pi, a + 2 * np.pi, a))\n",
+     "at most one turn"),
+    ("ex02_between_error", "relative_pose", R + WRAP + "def relative_pose(xi, xj):\n"
+     "    t = R(xi[2]) @ (xj[:2] - xi[:2])\n    return np.array([*t, wrap(xj[2] - xi[2])])\n",
+     "you rotated by R(theta_i)"),
+    ("ex02_between_error", "relative_pose", WRAP + "def relative_pose(xi, xj):\n"
+     "    t = xj[:2] - xi[:2]\n    return np.array([*t, wrap(xj[2] - xi[2])])\n",
+     "not rotated into the frame"),
+    ("ex02_between_error", "relative_pose", R + WRAP + "def relative_pose(xi, xj):\n"
+     "    t = R(xi[2]).T @ (xi[:2] - xj[:2])\n    return np.array([*t, wrap(xj[2] - xi[2])])\n",
+     "sign of the translation"),
+    ("ex02_between_error", "relative_pose", R + WRAP + "def relative_pose(xi, xj):\n"
+     "    t = R(xj[2]).T @ (xj[:2] - xi[:2])\n    return np.array([*t, wrap(xj[2] - xi[2])])\n",
+     "heading of pose j"),
+    ("ex02_between_error", "between_error", R + WRAP + "def between_error(xi, xj, z):\n"
+     "    t = R(xi[2]).T @ (xj[:2] - xi[:2]) - z[:2]\n    return np.array([*t, wrap(xj[2] - xi[2] - z[2])])\n",
+     "not expressed in the measurement's frame"),
+    ("ex02_between_error", "between_error", R + WRAP + "def between_error(xi, xj, z):\n"
+     "    t = R(z[2]) @ (R(xi[2]).T @ (xj[:2] - xi[:2]) - z[:2])\n"
+     "    return np.array([*t, wrap(xj[2] - xi[2] - z[2])])\n",
+     "you rotated by R(dtheta)"),
+    ("ex02_between_error", "between_error", R + WRAP + "def between_error(xi, xj, z):\n"
+     "    t = R(z[2]).T @ (z[:2] - R(xi[2]).T @ (xj[:2] - xi[:2]))\n"
+     "    return np.array([*t, wrap(z[2] - xj[2] + xi[2])])\n",
+     "the sign is flipped"),
+]
+
+RES = ("from posegraph_lesson import linearize\n\n\n")
+MISTAKES += [
+    ("ex01_map_objective", "weighted_squared_error", RES + "def weighted_squared_error(graph, poses):\n"
+     "    e = linearize.residuals(graph, poses)\n    return 0.5 * float(np.einsum('ki,kij,kj->', e, graph.info, e))\n",
+     "half of F"),
+    ("ex01_map_objective", "weighted_squared_error", RES + "def weighted_squared_error(graph, poses):\n"
+     "    e = linearize.residuals(graph, poses)\n    return float(np.sum(e * e))\n",
+     "ignores the information matrices"),
+    ("ex01_map_objective", "weighted_squared_error", RES + "def weighted_squared_error(graph, poses):\n"
+     "    e = linearize.residuals(graph, poses)\n"
+     "    return float(sum(e[k] @ np.linalg.inv(graph.info[k]) @ e[k] for k in range(len(e))))\n",
+     "you weighted with Sigma_ij"),
+]
+NLL = (RES + "def F(graph, poses):\n    e = linearize.residuals(graph, poses)\n"
+       "    return float(np.einsum('ki,kij,kj->', e, graph.info, e))\n\n\n"
+       "def C(graph, two_pi=True, sign=1.0):\n"
+       "    return sum((1.5 * np.log(2 * np.pi) if two_pi else 0.0)"
+       " + 0.5 * sign * np.log(np.linalg.det(np.linalg.inv(W))) for W in graph.info)\n\n\n")
+MISTAKES += [
+    ("ex01_map_objective", "negative_log_likelihood", NLL + "def negative_log_likelihood(graph, poses):\n"
+     "    return F(graph, poses) / 2\n", "F/2: the Gaussian's normalising constant is missing"),
+    ("ex01_map_objective", "negative_log_likelihood", NLL + "def negative_log_likelihood(graph, poses):\n"
+     "    return F(graph, poses) / 2 + C(graph, two_pi=False)\n", "no (3/2) log(2 pi)"),
+    ("ex01_map_objective", "negative_log_likelihood", NLL + "def negative_log_likelihood(graph, poses):\n"
+     "    return F(graph, poses) / 2 + C(graph, sign=-1.0)\n", "log det Omega where"),
+    ("ex01_map_objective", "nll_constant", NLL + "def nll_constant(graph):\n    return C(graph, two_pi=False)\n",
+     "no (3/2) log(2 pi)"),
+    ("ex01_map_objective", "nll_constant", NLL + "def nll_constant(graph):\n    return C(graph, sign=-1.0)\n",
+     "log det Omega where"),
+    ("ex01_map_objective", "nll_constant", NLL + "def nll_constant(graph):\n"
+     "    return 1.5 * np.log(2 * np.pi) + 0.5 * np.log(np.linalg.det(np.linalg.inv(graph.info[0])))\n",
+     "one edge's"),
+]
+JAC = ("from posegraph_lesson import se2 as _s\n\n\n"
+       "def _AB(xi, xj, z):\n    return _s.between_jacobians(xi, xj, z)\n\n\n")
+MISTAKES += [  # (the tripwire is not on se2.between_jacobians here: these tests only probe the hints)
+    ("ex03_jacobians", "jacobian_A", JAC + "def jacobian_A(xi, xj, z):\n    return _AB(xi, xj, z)[1]\n",
+     "the derivative with respect to the other pose"),
+    ("ex03_jacobians", "jacobian_B", JAC + "def jacobian_B(xi, xj, z):\n    return -_AB(xi, xj, z)[1]\n",
+     "opposite sign everywhere"),
+    ("ex03_jacobians", "jacobian_A", JAC + R + "def jacobian_A(xi, xj, z):\n"
+     "    M = np.eye(3)\n    M[:2, :2] = R(z[2])\n    return M @ _AB(xi, xj, z)[0]\n", "without R(dtheta)^T"),
+    ("ex03_jacobians", "edge_jacobian", JAC + "def edge_jacobian(xi, xj, z, i, j, n):\n"
+     "    A, B = _AB(xi, xj, z)\n    J = np.zeros((3, 3 * n))\n    J[:, 3 * i:3 * i + 3] = B\n"
+     "    J[:, 3 * j:3 * j + 3] = A\n    return J\n", "A and B are swapped"),
+    ("ex03_jacobians", "edge_jacobian", JAC + "def edge_jacobian(xi, xj, z, i, j, n):\n"
+     "    A, B = _AB(xi, xj, z)\n    J = np.zeros((3, 3 * n))\n    J[:, i:i + 3] = A\n"
+     "    J[:, j:j + 3] = B\n    return J\n", "the blocks start at column i and j"),
+]
+NE = ("from posegraph_lesson import linearize as _l\n\n\n"
+      "def _Hg(graph, poses, fixed, omega=True):\n    g2 = graph.copy()\n    if not omega:\n"
+      "        g2.info = np.broadcast_to(np.eye(3), graph.info.shape).copy()\n"
+      "    H, g, _ = _l.normal_equations(g2, poses, fixed=sorted(set(fixed)))\n    return H.toarray(), g\n\n\n")
+MISTAKES += [
+    ("ex04_normal_equations", "assemble", NE + "def assemble(graph, poses, fixed):\n"
+     "    return _Hg(graph, poses, fixed, omega=False)\n", "H and g ignore the information matrices"),
+    ("ex04_normal_equations", "assemble", NE + "def assemble(graph, poses, fixed):\n"
+     "    H, g = _Hg(graph, poses, fixed)\n    return H, -g\n", "g has the wrong sign"),
+    ("ex04_normal_equations", "quadratic_model", "def quadratic_model(F, g, H, dx):\n"
+     "    return F + g @ dx + 0.5 * dx @ H @ dx\n", "model of F/2"),
+    ("ex04_normal_equations", "quadratic_model", "def quadratic_model(F, g, H, dx):\n"
+     "    return F + g @ dx + dx @ H @ dx\n", "lacks its factor 2"),
+    ("ex04_normal_equations", "quadratic_model", "def quadratic_model(F, g, H, dx):\n"
+     "    return F - 2 * g @ dx + dx @ H @ dx\n", "the linear term has the wrong sign"),
+    ("ex04_normal_equations", "anchored_step", NE + "def anchored_step(graph, poses):\n"
+     "    H, g = _Hg(graph, poses, [0])\n    return np.linalg.solve(H, g)\n", "goes uphill"),
+]
+GT = ("def _c(a, b):\n    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])\n"
+      "    x = a[..., 0] + c * b[..., 0] - s * b[..., 1]\n    y = a[..., 1] + s * b[..., 0] + c * b[..., 1]\n"
+      "    return np.stack([x, y, np.pi - np.mod(np.pi - a[..., 2] - b[..., 2], 2 * np.pi)], axis=-1)\n\n\n")
+MISTAKES += [
+    ("ex05_gauge", "global_transform", GT + "def global_transform(poses, T):\n"
+     "    return _c(poses, np.broadcast_to(T, poses.shape))\n", "composed on the other side"),
+    ("ex05_gauge", "global_transform", GT + "def global_transform(poses, T):\n"
+     "    out = _c(np.broadcast_to(T, poses.shape), poses)\n    out[:, :2] = poses[:, :2] + T[:2]\n    return out\n",
+     "shifted but not rotated"),
+    ("ex05_gauge", "global_transform", GT + "def global_transform(poses, T):\n"
+     "    out = _c(np.broadcast_to(T, poses.shape), poses)\n    out[:, 2] = poses[:, 2]\n    return out\n",
+     "the headings are unchanged"),
+    ("ex06_lm", "lm_step", "def lm_step(H, g, lam):\n    return np.linalg.solve(H + lam * np.eye(len(g)), g)\n",
+     "goes uphill"),
+    ("ex06_lm", "lm_step", "def lm_step(H, g, lam):\n    return np.linalg.solve(H, -g)\n", "lambda is not used"),
+    ("ex06_lm", "lm_step", "def lm_step(H, g, lam):\n    return np.linalg.solve(H + lam * np.diag(np.diag(H)), -g)\n",
+     "lambda diag(H)"),
+]
+
+
+@pytest.mark.parametrize(("exercise", "name", "source", "hint"), MISTAKES,
+                         ids=[f"{m[1]}-{m[3][:24]}" for m in MISTAKES])
+def test_a_classic_mistake_gets_its_own_hint(exercise, name, source, hint, tmp_path):
+    task = exercises.get_task(exercise, name)
+    fn = student(source, tmp_path, task.function)
+    cases = task.make_cases(np.random.default_rng(catalogue.default_seed(exercise, name)))
+    r = judging.evaluate(task, cases, judging.run_cases(fn, cases, task.n_out))  # hints only: no tripwire
+    assert not r.passed and hint in why(r), r.report()
+    others = [m[3] for m in MISTAKES if m[:2] == (exercise, name) and m[3] != hint]
+    assert not any(o in why(r) for o in others), r.report()

@@ -11,6 +11,7 @@ import numpy as np
 from .. import linearize
 from ..graph import PoseGraph
 from ..synthetic import random_graph
+from .hints import Mistake, recognise
 from .judging import (
     Array,
     Case,
@@ -33,6 +34,47 @@ def _nll_scipy(graph: PoseGraph, poses: Array) -> float:
     e = linearize.residuals(graph, poses)
     return -float(sum(multivariate_normal(mean=np.zeros(3), cov=np.linalg.inv(graph.info[k])).logpdf(e[k])
                       for k in range(graph.n_edges)))
+
+
+def _weighted(graph: PoseGraph, poses: Array, info: str = "omega") -> float:
+    """sum e^T W e with W the information ("omega"), the covariance ("sigma") or the identity ("none")."""
+    e = linearize.residuals(graph, poses)
+    W = {"omega": graph.info, "sigma": np.linalg.inv(graph.info), "none": np.eye(3)[None]}[info]
+    return float(np.einsum("ki,kij,kj->", e, np.broadcast_to(W, graph.info.shape), e))
+
+
+def _constant(graph: PoseGraph, two_pi: bool = True, logdet_sign: float = 1.0, edges: int | None = None) -> float:
+    """The Gaussian's constant, sum_ij (3/2 log 2 pi + 1/2 log det Sigma_ij), done right or in a classic wrong way:
+    without the 2 pi term, with log det Omega in place of log det Sigma, or for ``edges`` edges only."""
+    logdet = -np.linalg.slogdet(graph.info)[1]  # log det Sigma = -log det Omega
+    per = (1.5 * np.log(2 * np.pi) if two_pi else 0.0) + 0.5 * logdet_sign * logdet
+    return float(np.sum(per[: edges if edges is not None else graph.n_edges]))
+
+
+_WEIGHTED_MISTAKES = (
+    Mistake("your value is half of F: this course's F has no factor 1/2", lambda g, x: 0.5 * _weighted(g, x)),
+    Mistake("your value ignores the information matrices Omega_ij", lambda g, x: _weighted(g, x, "none")),
+    Mistake("you weighted with Sigma_ij = Omega_ij^-1; F weights each residual with the information Omega_ij",
+            lambda g, x: _weighted(g, x, "sigma")),
+)
+_NLL_MISTAKES = (
+    Mistake("your value is F/2: the Gaussian's normalising constant is missing", lambda g, x: 0.5 * _weighted(g, x)),
+    Mistake("your value is F: the negative log-density has a factor 1/2 and a normalising constant",
+            lambda g, x: _weighted(g, x)),
+    Mistake("the sign of the normalising constant is wrong", lambda g, x: 0.5 * _weighted(g, x) - _constant(g)),
+    Mistake("the normalising constant has no (3/2) log(2 pi) per edge (a 3-dimensional Gaussian: (2 pi)^3)",
+            lambda g, x: 0.5 * _weighted(g, x) + _constant(g, two_pi=False)),
+    Mistake("the constant has log det Omega where the density has log det Sigma = -log det Omega",
+            lambda g, x: 0.5 * _weighted(g, x) + _constant(g, logdet_sign=-1.0)),
+)
+_CONSTANT_MISTAKES = (
+    Mistake("your constant has no (3/2) log(2 pi) per edge (a 3-dimensional Gaussian: (2 pi)^3)",
+            lambda g: _constant(g, two_pi=False)),
+    Mistake("your constant has log det Omega where the density has log det Sigma = -log det Omega",
+            lambda g: _constant(g, logdet_sign=-1.0)),
+    Mistake("your constant is one edge's: the NLL sums a constant over every edge", lambda g: _constant(g, edges=1)),
+    Mistake("the sign of your constant is flipped", lambda g: -_constant(g)),
+)
 
 
 def _graph_cases(rng: np.random.Generator, n_graphs: int = 3) -> list[Case]:
@@ -59,18 +101,8 @@ def _judge_weighted(cases: list[Case], outputs: list[Output]) -> list[Line]:
     got = [float(o[0]) for o in outputs]
     ref = [linearize.cost(c.args[0], c.args[1]) for c in cases]
     ok = [close(a, b, 1e-8, 1e-9) for a, b in zip(got, ref, strict=True)]
-    why = ""
-    if not all(ok):
-        k = ok.index(False)
-        graph, poses = cases[k].args
-        e = linearize.residuals(graph, poses)
-        plain = float(np.sum(e * e))
-        if close(got[k], 0.5 * ref[k], 1e-6):
-            why = "your value is half of F: this course's F has no factor 1/2"
-        elif close(got[k], plain, 1e-6):
-            why = "your value ignores the information matrices Omega_ij"
-        else:
-            why = "your value is not sum_ij e_ij^T Omega_ij e_ij"
+    why = "" if all(ok) else (recognise(_WEIGHTED_MISTAKES, cases, outputs)
+                              or "your value is not sum_ij e_ij^T Omega_ij e_ij")
     lines.append(Line("equals sum_ij e_ij^T Omega_ij e_ij on 3 random graphs with full information matrices",
                       all(ok), why))
     truth = [g for c, g in zip(cases, got, strict=True) if c.kind == "truth"]
@@ -87,17 +119,8 @@ def _judge_nll(cases: list[Case], outputs: list[Output]) -> list[Line]:
     ref = [_nll_scipy(*c.args) for c in cases]
     F = [linearize.cost(*c.args) for c in cases]
     ok = [close(a, b, 1e-8, 1e-8) for a, b in zip(got, ref, strict=True)]
-    why = ""
-    if not all(ok):
-        k = ok.index(False)
-        if close(got[k], 0.5 * F[k], 1e-6):
-            why = "your value is F/2: the Gaussian's normalising constant is missing"
-        elif close(got[k], F[k], 1e-6):
-            why = "your value is F: the negative log-density has a factor 1/2 and a normalising constant"
-        elif close(got[k] - 0.5 * F[k], -(ref[k] - 0.5 * F[k]), 1e-6):
-            why = "the sign of the normalising constant is wrong"
-        else:
-            why = "your value differs from -sum_ij log N(e_ij; 0, Sigma_ij)"
+    why = "" if all(ok) else (recognise(_NLL_MISTAKES, cases, outputs)
+                              or "your value differs from -sum_ij log N(e_ij; 0, Sigma_ij)")
     lines.append(Line("equals -sum_ij log N(e_ij; 0, Sigma_ij) from scipy.stats.multivariate_normal", all(ok), why))
     # Problem 1: the NLL minus F/2 does not depend on the poses.
     diffs = []
@@ -123,9 +146,10 @@ def _judge_constant(cases: list[Case], outputs: list[Output]) -> list[Line]:
     for c, o in zip(cases, outputs, strict=True):
         graph = c.args[0]
         pairs.append((o[0], np.array(_nll_scipy(graph, graph.poses) - 0.5 * linearize.cost(graph, graph.poses))))
-    lines.append(compare_line("NLL(X) = constant + F(X)/2 with your constant (checked against scipy.stats)", pairs,
-                               "your constant does not make up the difference between the NLL and F/2", 1e-8, 1e-8))
-    return lines
+    line = compare_line("NLL(X) = constant + F(X)/2 with your constant (checked against scipy.stats)", pairs,
+                        "your constant does not make up the difference between the NLL and F/2", 1e-8, 1e-8)
+    hint = "" if line.ok else recognise(_CONSTANT_MISTAKES, cases, outputs)
+    return [*lines, Line(line.what, line.ok, hint or line.why)]
 
 
 EXERCISE = Exercise("ex01_map_objective", (

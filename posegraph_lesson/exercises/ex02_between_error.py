@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import se2
+from .hints import Mistake, recognise, with_angle
 from .judging import (
     Case,
     Exercise,
@@ -33,6 +34,23 @@ def _cases_wrap(rng: np.random.Generator) -> list[Case]:
     ]
 
 
+def _rot(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+_WRAP_MISTAKES = (
+    Mistake("your results lie in [-pi, pi): pi goes to -pi; this course's interval is (-pi, pi], closed at +pi",
+            lambda a: np.mod(np.asarray(a, float) + np.pi, 2 * np.pi) - np.pi),
+    Mistake("np.arctan2(sin, cos) returns -pi for some inputs (a sine that rounds to -0.0): map -pi to +pi",
+            lambda a: np.arctan2(np.sin(np.asarray(a, float)), np.cos(np.asarray(a, float)))),
+    Mistake("you remove at most one turn: an angle like 20 rad needs several (np.mod does it in one go)",
+            lambda a: np.where(np.asarray(a, float) > np.pi, np.asarray(a, float) - 2 * np.pi,
+                               np.where(np.asarray(a, float) <= -np.pi, np.asarray(a, float) + 2 * np.pi,
+                                        np.asarray(a, float)))),
+)
+
+
 def _judge_wrap(cases: list[Case], outputs: list[Output]) -> list[Line]:
     shapes = [[np.shape(c.args[0])] for c in cases]
     lines = [shape_line(outputs, shapes, "returns an array of the input's shape (a 0-d array for a number)")]
@@ -49,6 +67,10 @@ def _judge_wrap(cases: list[Case], outputs: list[Output]) -> list[Line]:
     seam = [g for c, g in zip(cases, got, strict=True) if c.kind == "seam"]
     ok = bool(seam) and bool(np.isclose(seam[0][0], np.pi) and np.isclose(seam[0][1], np.pi))
     lines.append(Line("pi and -pi both wrap to +pi", ok, "the interval is closed at +pi and open at -pi"))
+    hint = "" if all(line.ok for line in lines) else recognise(_WRAP_MISTAKES, cases, outputs)
+    if hint:  # the first failing line says what the mistake is, the others what they checked
+        k = next(k for k, line in enumerate(lines) if not line.ok)
+        lines[k] = Line(lines[k].what, False, hint)
     return lines
 
 
@@ -64,6 +86,27 @@ def _cases_relative(rng: np.random.Generator) -> list[Case]:
     return cases
 
 
+def _relative_with(rotate: str, sign: float = 1.0, frame: int = 0):
+    """A relative pose whose translation is rotated by R(theta) ("R"), R(theta)^T ("RT") or not at all,
+    theta the heading of pose i (frame 0) or of pose j (frame 1)."""
+    def answer(xi: np.ndarray, xj: np.ndarray) -> np.ndarray:
+        d, theta = sign * (xj[:2] - xi[:2]), (xi, xj)[frame][2]
+        t = {"R": _rot(theta) @ d, "RT": _rot(theta).T @ d, "none": d}[rotate]
+        return np.array([t[0], t[1], se2.wrap(xj[2] - xi[2])])
+    return answer
+
+
+_RELATIVE_MISTAKES = (
+    Mistake("you rotated by R(theta_i); expressing t_j - t_i in the frame of pose i takes its transpose, "
+            "R(theta_i)^T", _relative_with("R")),
+    Mistake("the translation is not rotated into the frame of pose i: multiply by R(theta_i)^T",
+            _relative_with("none")),
+    Mistake("the sign of the translation is flipped: it is t_j - t_i (from pose i to pose j)",
+            _relative_with("RT", -1.0)),
+    Mistake("you used the heading of pose j; the frame of pose i is R(theta_i)^T", _relative_with("RT", frame=1)),
+)
+
+
 def _judge_relative(cases: list[Case], outputs: list[Output]) -> list[Line]:
     lines = [shape_line(outputs, [[(3,)]] * len(cases), "returns a 3-vector [dx, dy, dtheta]")]
     if not lines[0].ok:
@@ -77,8 +120,9 @@ def _judge_relative(cases: list[Case], outputs: list[Output]) -> list[Line]:
     refs = [se2.relative_pose(*c.args) for c in cases]
     ok_t = [close(o[0][:2], r[:2]) for o, r in zip(outputs, refs, strict=True)]
     ok_a = [angle_close(o[0][2], r[2]) for o, r in zip(outputs, refs, strict=True)]
-    lines.append(Line("the translation is t_j - t_i expressed in the frame of pose i", all(ok_t),
-                      "" if all(ok_t) else f"the translation part is wrong ({count_failed(ok_t)} cases)"))
+    why_t = "" if all(ok_t) else (recognise(_RELATIVE_MISTAKES, cases, outputs, compare=with_angle)
+                                  or f"the translation part is wrong ({count_failed(ok_t)} cases)")
+    lines.append(Line("the translation is t_j - t_i expressed in the frame of pose i", all(ok_t), why_t))
     lines.append(Line("the heading part is theta_j - theta_i", all(ok_a),
                       "" if all(ok_a) else f"the heading part is wrong ({count_failed(ok_a)} cases)"))
     return lines
@@ -108,6 +152,24 @@ def _cases_between(rng: np.random.Generator) -> list[Case]:
     return cases
 
 
+def _between_with(rotate: str, sign: float = 1.0):
+    """The between-error with the measurement's rotation R(dtheta)^T ("RT"), R(dtheta) ("R") or none."""
+    def answer(xi: np.ndarray, xj: np.ndarray, z: np.ndarray) -> np.ndarray:
+        d = sign * (se2.relative_pose(xi, xj)[:2] - z[:2])
+        t = {"R": _rot(z[2]) @ d, "RT": _rot(z[2]).T @ d, "none": d}[rotate]
+        return np.array([t[0], t[1], se2.wrap(sign * (xj[2] - xi[2] - z[2]))])
+    return answer
+
+
+_BETWEEN_MISTAKES = (
+    Mistake("your translation error is not expressed in the measurement's frame (look at R(dtheta)^T)",
+            _between_with("none")),
+    Mistake("you rotated by R(dtheta); the lesson's e_ij rotates by its transpose, R(dtheta)^T", _between_with("R")),
+    Mistake("the sign is flipped: e_ij is the prediction minus the measurement (z_hat_ij - z), not z - z_hat_ij",
+            _between_with("RT", -1.0)),
+)
+
+
 def _judge_between(cases: list[Case], outputs: list[Output]) -> list[Line]:
     lines = [shape_line(outputs, [[(3,)]] * len(cases), "returns a 3-vector for one edge")]
     if not lines[0].ok:
@@ -127,18 +189,13 @@ def _judge_between(cases: list[Case], outputs: list[Output]) -> list[Line]:
                       "some angle errors lie outside (-pi, pi]"))
     refs = [se2.between_error(*c.args) for c in cases]
     ok_t = [close(o[0][:2], r[:2]) for o, r in zip(outputs, refs, strict=True)]
-    why = ""
-    if not all(ok_t):
-        zhat = [se2.relative_pose(c.args[0], c.args[1]) for c in cases]
-        naive = [close(o[0][:2], zh[:2] - c.args[2][:2]) for o, zh, c in zip(outputs, zhat, cases, strict=True)]
-        if all(naive):
-            why = "your translation error is not expressed in the measurement's frame (look at R(dtheta)^T)"
-        else:
-            why = f"the translation part differs from the lesson's e_ij ({count_failed(ok_t)} edges)"
+    hint = recognise(_BETWEEN_MISTAKES, cases, outputs, compare=with_angle) if not all(ok_t) else ""
+    why = hint or ("" if all(ok_t) else
+                   f"the translation part differs from the lesson's e_ij ({count_failed(ok_t)} edges)")
     lines.append(Line("the translation part matches the lesson's e_ij at random edges", all(ok_t), why))
     ok_a = [angle_close(o[0][2], r[2]) for o, r in zip(outputs, refs, strict=True)]
     lines.append(Line("the angle part matches the lesson's e_ij, also next to the +-pi seam", all(ok_a),
-                      "" if all(ok_a) else f"the angle part is wrong ({count_failed(ok_a)} edges)"))
+                      "" if all(ok_a) else hint or f"the angle part is wrong ({count_failed(ok_a)} edges)"))
     return lines
 
 

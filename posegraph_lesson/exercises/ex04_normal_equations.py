@@ -11,6 +11,7 @@ import numpy as np
 from .. import linearize, se2
 from ..graph import PoseGraph
 from ..synthetic import random_graph, random_information
+from .hints import Mistake, recognise
 from .judging import (
     Array,
     Case,
@@ -57,12 +58,38 @@ def _gn_step(H: Array, g: Array) -> Array:
     return np.linalg.lstsq(H, -g, rcond=None)[0]
 
 
+def _unweighted(graph: PoseGraph) -> PoseGraph:
+    out = graph.copy()
+    out.info = np.broadcast_to(np.eye(3), graph.info.shape).copy()
+    return out
+
+
+def _assembled(graph: PoseGraph, x: Array, fixed: list, mistake: str) -> tuple[Array, Array]:
+    """(H, g) assembled with a classic mistake: no Omega anywhere ("no_omega"), g of the wrong sign ("sign")."""
+    fixed = sorted(set(int(f) for f in fixed))
+    if mistake == "no_omega":
+        return dense_normal_equations(_unweighted(graph), x, fixed)
+    H, g = dense_normal_equations(graph, x, fixed)
+    return H, -g
+
+
+_ASSEMBLE_MISTAKES = (
+    Mistake("H and g ignore the information matrices: H = sum J^T Omega J and g = sum J^T Omega e",
+            lambda g, x, f: _assembled(g, x, f, "no_omega")),
+    Mistake("g has the wrong sign: g = sum_ij J_ij^T Omega_ij e_ij (half the gradient of F), and the step then "
+            "solves H dx = -g", lambda g, x, f: _assembled(g, x, f, "sign")),
+)
+
+
 def _judge_assemble(cases: list[Case], outputs: list[Output]) -> list[Line]:
     shapes = [[(_free_size(c), _free_size(c)), (_free_size(c),)] for c in cases]
     lines = [shape_line(outputs, shapes, "returns H (n x n) and g (n,), n = 3 x (number of free poses), "
                          "anchored poses left out")]
     if not lines[0].ok:
         return lines
+    hint = recognise(_ASSEMBLE_MISTAKES, cases, outputs, n_out=2)
+    if hint:  # one classic mistake explains every case: say so once, not in every line it breaks
+        return [*lines, Line("H = sum_ij J_ij^T Omega_ij J_ij and g = sum_ij J_ij^T Omega_ij e_ij", False, hint)]
     by = {c.kind: (c, o) for c, o in zip(cases, outputs, strict=True)}
     refs = [dense_normal_equations(c.args[0], c.args[1], c.args[2]) for c in cases]
     sym = [close(o[0], o[0].T, 1e-10, 1e-9) for o in outputs]
@@ -85,9 +112,7 @@ def _judge_assemble(cases: list[Case], outputs: list[Output]) -> list[Line]:
     if not all(okg):
         k = okg.index(False)
         graph, x, fixed = cases[k].args
-        unweighted = graph.copy()
-        unweighted.info = np.broadcast_to(np.eye(3), graph.info.shape).copy()
-        plain = dense_normal_equations(unweighted, x, fixed)[1]
+        plain = dense_normal_equations(_unweighted(graph), x, fixed)[1]
         whyg = ("g ignores the information matrices Omega_ij" if close(outputs[k][1], plain, 1e-7, 1e-8)
                 else f"g differs from sum_ij J_ij^T Omega_ij e_ij ({count_failed(okg)} cases)")
     lines.append(Line("g = sum_ij J_ij^T Omega_ij e_ij", all(okg), whyg))
@@ -148,6 +173,15 @@ def _cases_model(rng: np.random.Generator) -> list[Case]:
     return cases
 
 
+_MODEL_MISTAKES = (
+    Mistake("that is the model of F/2; this course's F = sum e^T Omega e has no factor 1/2",
+            lambda F, g, H, dx: F + g @ dx + 0.5 * dx @ H @ dx),
+    Mistake("the linear term lacks its factor 2: F(x + dx) ~ F + 2 g^T dx + dx^T H dx with this course's g",
+            lambda F, g, H, dx: F + g @ dx + dx @ H @ dx),
+    Mistake("the linear term has the wrong sign: it is + 2 g^T dx", lambda F, g, H, dx: F - 2 * g @ dx + dx @ H @ dx),
+)
+
+
 def _judge_model(cases: list[Case], outputs: list[Output]) -> list[Line]:
     lines = [shape_line(outputs, [[()]] * len(cases), "returns one number")]
     if not lines[0].ok:
@@ -155,13 +189,8 @@ def _judge_model(cases: list[Case], outputs: list[Output]) -> list[Line]:
     got = [float(o[0]) for o in outputs]
     refs = [F + 2 * g @ dx + dx @ H @ dx for F, g, H, dx in (c.args for c in cases)]
     ok = [close(a, b, 1e-9, 1e-9) for a, b in zip(got, refs, strict=True)]
-    why = ""
-    if not all(ok):
-        half = [F + g @ dx + 0.5 * dx @ H @ dx for F, g, H, dx in (c.args for c in cases)]
-        if all(close(a, b, 1e-9, 1e-9) for a, b in zip(got, half, strict=True)):
-            why = "that is the model of F/2; this course's F = sum e^T Omega e has no factor 1/2"
-        else:
-            why = f"your model differs from F(x + dx) expanded to second order ({count_failed(ok)} cases)"
+    why = "" if all(ok) else (recognise(_MODEL_MISTAKES, cases, outputs) or
+                              f"your model differs from F(x + dx) expanded to second order ({count_failed(ok)} cases)")
     lines.append(Line("equals sum_ij ||e_ij + J_ij dx||^2_Omega written with F, g and H", all(ok), why))
     groups = {c.meta["group"] for c in cases}
     mins = []
@@ -190,6 +219,18 @@ def _cases_anchored(rng: np.random.Generator) -> list[Case]:
     return cases
 
 
+def _step_mistake(graph: PoseGraph, x: Array, sign: float = 1.0) -> Array:
+    """The anchored step with the sign of the right-hand side flipped."""
+    H, g = dense_normal_equations(graph, x, [0])
+    return np.linalg.solve(H, -sign * g)
+
+
+_STEP_MISTAKES = (
+    Mistake("your step goes uphill: it solves H dx = +g; the Gauss-Newton step solves H dx = -g",
+            lambda g, x: _step_mistake(g, x, sign=-1.0)),
+)
+
+
 def _judge_anchored(cases: list[Case], outputs: list[Output]) -> list[Line]:
     lines = [shape_line(outputs, [[(3,)]] * len(cases), "returns dx_1, a 3-vector")]
     if not lines[0].ok:
@@ -209,8 +250,9 @@ def _judge_anchored(cases: list[Case], outputs: list[Output]) -> list[Line]:
                       "" if all(fwd) else "e + J_1 dx_1 is not zero: J_1 is the Jacobian with respect to pose 1"))
     lines.append(Line("... and for an edge 1 -> 0 (pose 1 is then the edge's first pose)", all(bwd),
                       "" if all(bwd) else "for an edge 1 -> 0, pose 1 enters through the other Jacobian"))
-    lines.append(Line("solves (J_1^T Omega J_1) dx_1 = -J_1^T Omega e, with pose 0 anchored", all(ref),
-                      "" if all(ref) else f"not the Gauss-Newton step ({count_failed(ref)} graphs)"))
+    why = "" if all(ref) else (recognise(_STEP_MISTAKES, cases, outputs)
+                               or f"not the Gauss-Newton step ({count_failed(ref)} graphs)")
+    lines.append(Line("solves (J_1^T Omega J_1) dx_1 = -J_1^T Omega e, with pose 0 anchored", all(ref), why))
     return lines
 
 

@@ -11,6 +11,7 @@ import numpy as np
 
 from .. import linearize, se2
 from ..synthetic import random_graph
+from .hints import Mistake, recognise
 from .judging import (
     Array,
     Case,
@@ -39,6 +40,31 @@ def _cases_transform(rng: np.random.Generator) -> list[Case]:
     return cases
 
 
+def _moved(order: str):
+    """T (+) x_k done wrong: composed on the other side ("right"), shifted without rotating ("shift"), or
+    rotated and shifted with the headings left alone ("headings")."""
+    def answer(poses: np.ndarray, T: np.ndarray) -> np.ndarray:
+        Ts = np.broadcast_to(T, poses.shape)
+        if order == "right":
+            return se2.compose(poses, Ts)
+        out = se2.compose(Ts, poses)
+        if order == "shift":
+            out[:, :2] = poses[:, :2] + T[:2]
+        else:
+            out[:, 2] = poses[:, 2]
+        return out
+    return answer
+
+
+_TRANSFORM_MISTAKES = (
+    Mistake("you composed on the other side, x_k (+) T: a global motion acts from the left, T (+) x_k",
+            _moved("right")),
+    Mistake("the positions are shifted but not rotated: T (+) x_k rotates each position by R(theta_T), then shifts",
+            _moved("shift")),
+    Mistake("the headings are unchanged: T (+) x_k adds theta_T to every heading", _moved("headings")),
+)
+
+
 def _judge_transform(cases: list[Case], outputs: list[Output]) -> list[Line]:
     lines = [shape_line(outputs, [[c.args[0].shape] for c in cases], "returns poses of the input's shape (N, 3)")]
     if not lines[0].ok:
@@ -49,8 +75,10 @@ def _judge_transform(cases: list[Case], outputs: list[Output]) -> list[Line]:
     for c, o in zip(cases, outputs, strict=True):
         ref = se2.compose(np.broadcast_to(c.args[1], c.args[0].shape), c.args[0])
         ok.append(close(o[0][:, :2], ref[:, :2], 1e-9, 1e-9) and angle_close(o[0][:, 2], ref[:, 2]))
+    why = "" if all(ok) else (recognise(_TRANSFORM_MISTAKES, cases, outputs, compare=_same_poses)
+                              or f"some poses are not T (+) x_k ({count_failed(ok)} cases)")
     lines.append(Line("every pose is mapped to T (+) x_k (positions rotated, then shifted; headings offset)", all(ok),
-                      "" if all(ok) else f"some poses are not T (+) x_k ({count_failed(ok)} cases)"))
+                      why))
     wrapped = [bool(np.all((o[0][:, 2] > -np.pi) & (o[0][:, 2] <= np.pi))) for o in outputs]
     lines.append(Line("headings stay wrapped to (-pi, pi]", all(wrapped), "wrap the new headings"))
     inv = []
@@ -60,6 +88,11 @@ def _judge_transform(cases: list[Case], outputs: list[Output]) -> list[Line]:
     lines.append(Line("the cost F is unchanged by the transform (Problem 3, Proposition 2)", all(inv),
                       "" if all(inv) else "F changed: a global rigid motion must leave every relative pose alone"))
     return lines
+
+
+def _same_poses(got: list[Array], want: list[Array]) -> bool:
+    g, w = got[0], want[0]
+    return g.shape == w.shape and close(g[:, :2], w[:, :2], 1e-9, 1e-9) and angle_close(g[:, 2], w[:, 2])
 
 
 def _cases_basis(rng: np.random.Generator) -> list[Case]:
@@ -132,10 +165,16 @@ def _judge_nulldim(cases: list[Case], outputs: list[Output]) -> list[Line]:
     if not lines[0].ok:
         return lines
     for c, o in zip(cases, outputs, strict=True):
-        ok = float(o[0]) == c.meta["dim"]
-        lines.append(Line(f"null-space dimension with {_NULL_WHAT[c.kind]}", ok,
-                          "" if ok else
-                          f"you found {float(o[0]):g}; use a tolerance relative to the largest eigenvalue"))
+        found, want = float(o[0]), c.meta["dim"]
+        why = ""
+        if found < want:
+            why = (f"you found {found:g}: the eigenvalues of H along a null direction come out as round-off "
+                   "(about 1e-12 times the largest), not exactly 0, so compare them with a tolerance relative "
+                   "to the largest eigenvalue")
+        elif found > want:
+            why = (f"you found {found:g}: more directions than H really has; a tolerance that is too loose (or "
+                   "absolute) counts small but genuine eigenvalues as zero")
+        lines.append(Line(f"null-space dimension with {_NULL_WHAT[c.kind]}", found == want, why))
     return lines
 
 

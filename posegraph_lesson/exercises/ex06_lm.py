@@ -11,6 +11,7 @@ import numpy as np
 from .. import linearize, se2, solvers
 from ..graph import PoseGraph
 from ..synthetic import random_graph
+from .hints import Mistake, recognise
 from .judging import (
     Case,
     Exercise,
@@ -36,6 +37,16 @@ def _cases_lm_step(rng: np.random.Generator) -> list[Case]:
     return cases
 
 
+_STEP_MISTAKES = (
+    Mistake("your step goes uphill: it solves (H + lambda I) dx = +g; the damped step solves it for -g",
+            lambda H, g, lam: np.linalg.solve(H + lam * np.eye(len(g)), g)),
+    Mistake("lambda is not used: that is the Gauss-Newton step; the damped step solves (H + lambda I) dx = -g",
+            lambda H, g, lam: np.linalg.solve(H, -g)),
+    Mistake("you damped with lambda diag(H) (Marquardt's scaling); this exercise's step uses lambda I",
+            lambda H, g, lam: np.linalg.solve(H + lam * np.diag(np.diag(H)), -g)),
+)
+
+
 def _judge_lm_step(cases: list[Case], outputs: list[Output]) -> list[Line]:
     lines = [shape_line(outputs, [[c.args[1].shape] for c in cases], "returns a step dx of the size of g")]
     if not lines[0].ok:
@@ -44,8 +55,9 @@ def _judge_lm_step(cases: list[Case], outputs: list[Output]) -> list[Line]:
     for c, o in zip(cases, outputs, strict=True):
         H, g, lam = c.args
         ok.append(close(o[0], np.linalg.solve(H + lam * np.eye(len(g)), -g), 1e-7, 1e-12))
-    lines.append(Line("solves (H + lambda I) dx = -g (also for a singular H)", all(ok),
-                      "" if all(ok) else f"dx does not solve the damped normal equations ({count_failed(ok)} cases)"))
+    why = "" if all(ok) else (recognise(_STEP_MISTAKES, cases, outputs) or
+                              f"dx does not solve the damped normal equations ({count_failed(ok)} cases)")
+    lines.append(Line("solves (H + lambda I) dx = -g (also for a singular H)", all(ok), why))
     small = [close(o[0], np.linalg.solve(c.args[0], -c.args[1]), 1e-6, 1e-12)
              for c, o in zip(cases, outputs, strict=True) if c.meta["lam"] < 1e-6]
     lines.append(Line("a tiny lambda gives the Gauss-Newton step", all(small), "lambda -> 0 must recover H dx = -g"))

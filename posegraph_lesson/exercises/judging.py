@@ -333,6 +333,11 @@ def run_cases(fn: Callable[..., Any], cases: Sequence[Case], n_out: int) -> list
     return run_traced(fn, cases, n_out)[0]
 
 
+def parts(out: Any, n_out: int) -> list[Array]:
+    """One call's return values as float arrays, as the check cell and the grader normalise them."""
+    return _runner_ns["_pgl_parts"](out, n_out)
+
+
 def is_stub(task: Task, cases: Sequence[Case], outputs: Sequence[Output]) -> bool:
     """True when every case returned what the notebook's placeholder returns (:attr:`Task.stub`)."""
     if not outputs or any(isinstance(o, str) for o in outputs):
@@ -343,7 +348,7 @@ def is_stub(task: Task, cases: Sequence[Case], outputs: Sequence[Output]) -> boo
                 return False
             continue
         try:
-            want = _runner_ns["_pgl_parts"](task.stub(*copy.deepcopy(case.args)), task.n_out)
+            want = parts(task.stub(*copy.deepcopy(case.args)), task.n_out)
         except Exception:  # noqa: BLE001 - a placeholder that cannot run on this case: not the stub
             return False
         if not all(p.shape == w.shape and bool(np.all(p == w)) for p, w in zip(out, want, strict=True)):
