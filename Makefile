@@ -82,6 +82,12 @@ exercises: $(STAMP)
 book: $(STAMP)
 	$(BIN)/python book/build.py --out _build/book
 
+# The README's picture of what a student sees first (docs/first_notebook.png), taken by the browser test's landing
+# case: retake it when notebook 00, the lab's configuration or JupyterLab changes.
+screenshots: $(STAMP)
+	POSEGRAPH_LESSON_SCREENSHOT=$(CURDIR)/docs/first_notebook.png $(BIN)/python -m pytest -q -p no:cacheprovider \
+	  -m browser tests/test_browser.py -k make-lab-landing
+
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py
 	$(BIN)/python benchmarks/grade_bench.py

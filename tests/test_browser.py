@@ -2,10 +2,11 @@
 
 One JupyterLab server per test module serves a temporary copy of ``notebooks/`` (JupyterLab autosaves:
 never the repository itself), started like ``make lab`` (same ``--LabApp.default_url``, read from the
-Makefile). Cases:
+Makefile, and the student's configuration ``tools/lab_config`` on ``JUPYTER_CONFIG_PATH``). Cases:
 
 - ``make-lab-landing``: the server's root URL, where a student's browser lands, must open the notebook
-  the Makefile names; then it is run like the others.
+  the Makefile names, with no part of nbgrader on the screen (its lab extension not loaded, its server
+  extensions silent), even where the instructor's tools are installed; then it is run like the others.
 - every notebook in ``notebooks/`` with widgets (a code cell mentions ``interactive(``, ``interact(``
   or ``widgets.``), found when the test runs;
 - ``harness-self-check``: a tiny notebook written here (a FloatSlider driving a print and a plot), which
@@ -18,7 +19,8 @@ and assert the output it drives changes, and save a screenshot under the test's 
 
 The server and kernels inherit the environment: ``PYTHONPATH=/some/copy`` runs the notebooks against
 another copy of ``posegraph_lesson`` (used to check that a broken widget callback fails this test).
-``POSEGRAPH_LESSON_SCREENSHOT=docs/first_notebook.png`` also writes the landing page, compressed, there.
+``POSEGRAPH_LESSON_SCREENSHOT=docs/first_notebook.png`` also writes the landing page, compressed, there
+(``make screenshots`` does that: the README's picture of what a student sees first).
 
 Needs Debian's ``chromium`` (/usr/bin/chromium) and ``pip install playwright`` (never ``playwright
 install``: the system browser is used); skipped with the reason otherwise.
@@ -39,6 +41,8 @@ pytestmark = pytest.mark.browser
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = ROOT / "notebooks"
+#: The student's JupyterLab configuration, which ``make lab`` puts on JUPYTER_CONFIG_PATH (tests/test_student_setup.py).
+LAB_CONFIG = ROOT / "tools" / "lab_config"
 SELF_CHECK = "harness_self_check.ipynb"
 
 try:
@@ -78,7 +82,8 @@ def lab(tmp_path_factory):
     if NOTEBOOKS.is_dir():
         shutil.copytree(NOTEBOOKS, root / "notebooks", ignore=shutil.ignore_patterns(".ipynb_checkpoints"))
     nbformat.write(bh.widget_notebook(), root / SELF_CHECK)
-    server = bh.start_lab(root, base / "jupyter", DEFAULT_URL)
+    env = dict(os.environ, JUPYTER_CONFIG_PATH=str(LAB_CONFIG))
+    server = bh.start_lab(root, base / "jupyter", DEFAULT_URL, env=env)
     try:
         yield server
     finally:
@@ -100,15 +105,14 @@ def browser(lab, tmp_path_factory):
             context.close()
 
 
-def _save_docs_screenshot(page, target: Path) -> None:
-    """Write the visible page to ``target`` as a small palette PNG (README screenshot)."""
-    from PIL import Image
-
-    raw = target.with_suffix(".raw.png")
-    page.screenshot(path=str(raw))
-    with Image.open(raw) as image:
-        image.convert("RGB").quantize(colors=64, method=Image.Quantize.MEDIANCUT).save(target, optimize=True)
-    raw.unlink()
+def _no_nbgrader_on_screen(page, lab) -> None:
+    """The student's first screen: no nbgrader plugin loaded, no Validate button, no nbgrader warning."""
+    plugins = page.evaluate("() => window.jupyterapp.listPlugins ? window.jupyterapp.listPlugins() : []")
+    assert plugins, "JupyterLab lists no plugins"
+    assert not [p for p in plugins if "nbgrader" in p.lower()], plugins
+    assert page.get_by_role("button", name="Validate").count() == 0
+    assert "nbgrader" not in " ".join(page.locator(".lm-MenuBar").all_inner_texts()).lower()
+    assert "nbgrader_config.py" not in lab.log_tail(400)
 
 
 @pytest.mark.parametrize("notebook", CASES)
@@ -135,9 +139,10 @@ def test_notebook_in_browser(lab, browser, notebook, tmp_path):
             assert state["path"] == FIRST, f"make lab lands on {state['path']!r}, not {FIRST!r}"
             assert page.url.split("?")[0].endswith(DEFAULT_URL), page.url
             page.wait_for_timeout(1500)  # let the committed outputs render
+            _no_nbgrader_on_screen(page, lab)
             page.screenshot(path=str(tmp_path / f"{name}-opened.png"))
             if os.environ.get("POSEGRAPH_LESSON_SCREENSHOT"):
-                _save_docs_screenshot(page, Path(os.environ["POSEGRAPH_LESSON_SCREENSHOT"]))
+                bh.save_palette_screenshot(page, Path(os.environ["POSEGRAPH_LESSON_SCREENSHOT"]))
 
         how = bh.run_all_cells(page)
         cells = bh.wait_all_executed(page, timeout=RUN_TIMEOUT)
