@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from posegraph_lesson import exercises, se2
-from posegraph_lesson.exercises import catalogue, generator, judging
+from posegraph_lesson.exercises import catalogue, judging
+from posegraph_lesson.grading import generator
 
 ROOT = Path(__file__).resolve().parents[1]
 ALL_TASKS = [(ex, t.name) for ex, tasks in exercises.EXERCISES.items() for t in tasks]
@@ -66,30 +67,28 @@ def why(result: judging.TaskResult) -> str:
 
 @pytest.mark.parametrize("source", [
     "def wrap(a):\n    return se2.wrap(a)\n",
-    "from posegraph_lesson.core import se2 as other\n\ndef wrap(a):\n    return other.wrap(a)\n"
-    if __import__("importlib").util.find_spec("posegraph_lesson.core") else
-    "from posegraph_lesson import se2 as other\n\ndef wrap(a):\n    return other.wrap(a)\n",
+    "from posegraph_lesson.core import se2 as other\n\ndef wrap(a):\n    return other.wrap(a)\n",
     "import posegraph_lesson\n\ndef wrap(a):\n    f = getattr(posegraph_lesson.se2, 'wr' + 'ap')\n    return f(a)\n",
 ])
 def test_check_cell_flags_a_wrapper_of_the_reference(source, tmp_path):
     fn = student(source, tmp_path, "wrap")
     r = exercises.run_check("ex02_between_error", "wrap", fn)
     assert not r.passed and len(r.lines) == 1
-    assert r.lines[0].why == judging.tripwire_line(r.task, ["posegraph_lesson.se2.wrap"]).why
-    assert "posegraph_lesson.se2.wrap, the package's implementation of this task" in r.report()
+    assert r.lines[0].why == judging.tripwire_line(r.task, ["posegraph_lesson.core.se2.wrap"]).why
+    assert "posegraph_lesson.core.se2.wrap, the package's implementation of this task" in r.report()
 
 
 def test_check_cell_flags_a_reference_reached_indirectly(tmp_path):
     fn = student("""
         from posegraph_lesson import linearize
-        from posegraph_lesson.graph import PoseGraph
+        from posegraph_lesson.core.graph import PoseGraph
 
         def between_error(xi, xj, z):
             g = PoseGraph(np.stack([xi, xj]), [0], [1], [z], np.eye(3)[None])
             return linearize.residuals(g, g.poses)[0]
         """, tmp_path, "between_error")
     r = exercises.run_check("ex02_between_error", "between_error", fn)
-    assert not r.passed and "posegraph_lesson.linearize.residuals" in why(r)
+    assert not r.passed and "posegraph_lesson.optimize.linearize.residuals" in why(r)
 
 
 def test_check_cell_notices_tracing_switched_off(tmp_path):

@@ -13,7 +13,7 @@ from pathlib import Path
 import nbformat
 import pytest
 
-from posegraph_lesson.exercises import generator
+from posegraph_lesson.grading import generator
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted(p for folder in ("notebooks", "solutions", "exercises") for p in (ROOT / folder).glob("*.ipynb"))

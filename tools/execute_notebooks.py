@@ -20,7 +20,7 @@ import nbformat
 from jupyter_client.manager import KernelManager
 from nbclient import NotebookClient
 
-from posegraph_lesson.exercises.generator import KERNELSPEC
+from posegraph_lesson.grading.generator import KERNELSPEC
 
 
 def clean(nb: nbformat.NotebookNode) -> None:

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import linearize, se2, solvers
-from ..graph import PoseGraph
-from ..synthetic import random_graph
+from ..core import se2
+from ..core.graph import PoseGraph
+from ..core.synthetic import random_graph
+from ..optimize import linearize, solvers
 from .hints import Mistake, recognise
 from .judging import (
     Case,
@@ -192,11 +193,11 @@ def _stub_lm(graph: PoseGraph, poses: np.ndarray, *options: object) -> np.ndarra
     return np.array([poses, poses])
 
 
-_LOOPS = ("posegraph_lesson.solvers.levenberg_marquardt", "posegraph_lesson.solvers.gauss_newton")
+_LOOPS = ("posegraph_lesson.optimize.solvers.levenberg_marquardt", "posegraph_lesson.optimize.solvers.gauss_newton")
 
 EXERCISE = Exercise("ex06_lm", (
     Task("lm_step", 1, 1, _cases_lm_step, _judge_lm_step,
-         references=("posegraph_lesson.solvers.damped_step",)),
+         references=("posegraph_lesson.optimize.solvers.damped_step",)),
     Task("gain_ratio", 1, 1, _cases_gain, _judge_gain),
     Task("update_lambda", 1, 1, _cases_lambda, _judge_lambda, stub=_stub_lambda),
     Task("levenberg_marquardt", 2, 1, _cases_lm, _judge_lm, references=_LOOPS, stub=_stub_lm),
