@@ -74,7 +74,7 @@ def test_check_cell_flags_a_wrapper_of_the_reference(source, tmp_path):
     fn = student(source, tmp_path, "wrap")
     r = exercises.run_check("ex02_between_error", "wrap", fn)
     assert not r.passed and len(r.lines) == 1
-    assert r.lines[0].why == judging.tripwire_line(r.task, ["posegraph_lesson.core.se2.wrap"]).why
+    assert r.lines[0].why == judging.tripwire_line(r.task, ["posegraph_lesson.core.se2.wrap"], False).why
     assert "posegraph_lesson.core.se2.wrap, the package's implementation of this task" in r.report()
 
 

@@ -99,8 +99,8 @@ def run_check(exercise: str, name: str, fn: Callable[..., Any], *, seed: int | N
     task = get_task(exercise, name)
     rng = np.random.default_rng(default_seed(exercise, name) if seed is None else seed)
     cases = task.make_cases(rng)
-    outputs, tripped = run_traced(fn, cases, task.n_out, reference_codes(task))
-    tripwire = tripwire_line(task, tripped)
+    outputs, tripped, untraced = run_traced(fn, cases, task.n_out, reference_codes(task))
+    tripwire = tripwire_line(task, tripped, untraced)
     return TaskResult(task, [tripwire]) if tripwire else evaluate(task, cases, outputs)
 
 

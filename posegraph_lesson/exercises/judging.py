@@ -19,6 +19,8 @@ import copy
 import dataclasses
 import importlib
 import inspect
+import sys
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -29,6 +31,7 @@ from numpy.typing import NDArray
 from ..core import se2
 from ..core.graph import PoseGraph
 from ..optimize import linearize
+from .plaintext import quote
 
 Array = NDArray[np.float64]
 #: One case's output: the list of return values as float arrays, or the error message of the call.
@@ -36,7 +39,7 @@ Output = list[Array] | str
 
 #: Source of the code that calls the student's function, executed both here (the notebook's check cell) and in
 #: the grader's cells inside the student's kernel: one definition of the output normaliser, the call tracer with
-#: its tripwires on the references' code, and the report of an exception's line.
+#: its tripwires on the references' code (recognised by their fingerprint), and the report of an exception's line.
 RUNNER_SRC = r'''
 def _pgl_parts(out, n_out):
     """Return values of one call as a list of float ndarrays (sparse matrices densified)."""
@@ -89,46 +92,66 @@ def _pgl_call(fn, args, n_out):
         return None, f"raised {type(exc).__name__}: {str(exc)[:200]}{_pgl_where(exc)}"
 
 
-def _pgl_code_key(code):
-    """What identifies a function's code for the tripwires (the same for an alias, a reload, a rebuild)."""
-    return (code.co_filename, code.co_qualname)
+def _pgl_fingerprint(code):
+    """The bytecode, names and constants of a code object and of those among its constants (not its file,
+    name or line numbers): the same for an alias, a reloaded module or a code object rebuilt elsewhere."""
+    import hashlib
+    h = hashlib.sha256()
+
+    def feed(c):
+        h.update(c.co_code)
+        h.update(repr((c.co_names, c.co_varnames, c.co_freevars, c.co_argcount, c.co_kwonlyargcount)).encode())
+        for k in c.co_consts:
+            if hasattr(k, "co_code"):
+                feed(k)
+            elif isinstance(k, frozenset):
+                h.update(repr(sorted(map(repr, k))).encode())
+            else:
+                h.update(repr(k).encode())
+        h.update(b"|")
+
+    feed(code)
+    return h.hexdigest()
 
 
-def _pgl_traced(fn, arg_list, n_out, refs):
-    """Call fn on each args tuple of arg_list with every Python call traced.
+def _pgl_traced(fn, cases, n_out, refs, P, consume, restore=(None, None)):
+    """Call fn(*args) for each args of the iterable cases and hand each (parts, error) to consume, all under
+    a call tracer with tripwires on the references' code.
 
-    refs: (code key, dotted name) pairs of the references. Returns (results, tripped): one _pgl_call
-    result per case, and the dotted names whose code was entered, plus "untraced" when fn switched the
-    tracing off. Without refs nothing is traced.
+    refs: (dotted name, bytecode, fingerprint) of each reference; P: the profiling primitives (setprofile,
+    getprofile, tsetprofile, settrace), taken before any student code could replace them. Returns (the
+    dotted names whose code was entered, whether the tracing was switched off or tampered with); the
+    profilers in place afterwards are restore (sys's, threading's).
     """
-    import sys, threading
-    fired = set()
-    wanted = {tuple(key): dotted for key, dotted in refs}
+    by_code = {}
+    for dotted, co_code, fp in refs:
+        by_code.setdefault(co_code, []).append((fp, dotted))
+    switches = (P["setprofile"], P["tsetprofile"], P["settrace"])
+    fired, tampered = set(), []
 
-    def _pgl_trace(frame, event, arg):  # any entry into a reference's code, however it was reached
+    def _pgl_trace(frame, event, arg):  # any entry into a reference's code, however it was built or reached
         if event == "call":
-            hit = wanted.get(_pgl_code_key(frame.f_code))
-            if hit is not None:
-                fired.add(hit)
+            cands = by_code.get(frame.f_code.co_code)
+            if cands is not None:
+                fp = _pgl_fingerprint(frame.f_code)
+                fired.update(d for want, d in cands if want == fp)
+        elif event == "c_call" and arg in switches:
+            tampered.append(1)
 
-    old, old_threads = sys.getprofile(), threading.getprofile()
-    results = []
-    if wanted:
-        sys.setprofile(_pgl_trace)
-        threading.setprofile(_pgl_trace)
+    P["setprofile"](_pgl_trace)
+    P["tsetprofile"](_pgl_trace)
     try:
-        for args in arg_list:
-            results.append(_pgl_call(fn, args, n_out))
+        for args in cases:
+            consume(*_pgl_call(fn, args, n_out))
     finally:
-        untraced = bool(wanted) and sys.getprofile() is not _pgl_trace
-        sys.setprofile(old)
-        threading.setprofile(old_threads)
-    return results, sorted(fired) + (["untraced"] if untraced else [])
+        untraced = P["getprofile"]() is not _pgl_trace or bool(tampered)
+        P["setprofile"](restore[0])
+        P["tsetprofile"](restore[1])
+    return sorted(fired), untraced
 '''
 _runner_ns: dict[str, Any] = {}
 exec(compile(RUNNER_SRC, "<posegraph_lesson.exercises.judging.RUNNER_SRC>", "exec"), _runner_ns)
-#: The tripwire list's entry for a function that switched off the call tracing.
-UNTRACED = "untraced"
+fingerprint = _runner_ns["_pgl_fingerprint"]
 
 
 @dataclass
@@ -273,9 +296,9 @@ class TaskResult:
         t = self.task
         out = [f"{t.exercise} / {t.name}: {t.function}() ({t.points} point{'s' if t.points != 1 else ''})"]
         for line in self.lines:
-            out.append(f"  [{'ok' if line.ok else 'FAIL'}] {line.what}")
-            if not line.ok and line.why:
-                out.append(f"         -> {line.why}")
+            out.append(f"  [{'ok' if line.ok else 'FAIL'}] {quote(line.what)}")
+            if not line.ok and line.why:  # may hold the student's error message: kept on this one line
+                out.append(f"         -> {quote(line.why, 600)}")
         out.append(f"  points: {self.points} / {t.points}" + ("" if self.passed else " (every check must pass)"))
         return "\n".join(out)
 
@@ -285,27 +308,28 @@ class TaskResult:
 # --------------------------------------------------------------------------------------------------
 
 
-def reference_codes(task: Task) -> list[tuple[tuple, str]]:
-    """(code key, dotted name) of each function in ``task.references``: what the call tracer's tripwires match.
+def reference_codes(task: Task) -> list[tuple[str, bytes, str]]:
+    """(dotted name, bytecode, fingerprint) of each function in ``task.references``: the tracer's tripwires.
 
-    A decorated function is unwrapped (``functools.wraps``) and a NumPy dispatcher replaced by its
-    implementation, so the key is that of the code that does the work.
+    It fires on any call into code with that fingerprint: the function however it is reached (an alias, a
+    wrapper, a reloaded module, a code object rebuilt with another name or file). A decorated function is
+    unwrapped (``functools.wraps``) and a NumPy dispatcher replaced by its implementation, so the
+    fingerprint is that of the code that does the work.
     """
     out = []
     for dotted in task.references:
         module, _, name = dotted.rpartition(".")
         fn = inspect.unwrap(getattr(importlib.import_module(module), name, None))
-        fn = getattr(fn, "_implementation", fn)
-        code = getattr(fn, "__code__", None)
+        code = getattr(getattr(fn, "_implementation", fn), "__code__", None)
         if code is not None:
-            out.append((_runner_ns["_pgl_code_key"](code), dotted))
+            out.append((dotted, code.co_code, fingerprint(code)))
     return out
 
 
-def tripwire_line(task: Task, tripped: Sequence[str]) -> Line | None:
+def tripwire_line(task: Task, tripped: Sequence[str], untraced: bool) -> Line | None:
     """The verdict on a function whose call reached a reference (or switched the tracing off); None if neither."""
     what = f"{task.function}() is your own code"
-    if UNTRACED in tripped:
+    if untraced:
         return Line(what, False, "it switched off the call tracing that checks this")
     if not tripped:
         return None
@@ -319,14 +343,26 @@ def tripwire_line(task: Task, tripped: Sequence[str]) -> Line | None:
     return Line(what, False, "; ".join(why) + "; write the function yourself")
 
 
-def run_traced(fn: Callable[..., Any], cases: Sequence[Case], n_out: int,
-               refs: Sequence[tuple[tuple, str]] = ()) -> tuple[list[Output], list[str]]:
-    """Call ``fn`` on every case (copies of the arguments) under the tripwires ``refs``; (outputs, tripped).
+def profiling_primitives() -> dict[str, Any]:
+    """The functions the tracer switches itself on and off with (the grader takes them before the student's code)."""
+    return {"setprofile": sys.setprofile, "getprofile": sys.getprofile, "tsetprofile": threading.setprofile,
+            "settrace": sys.settrace}
 
-    The same code as the grader's cell in the student's kernel (:data:`RUNNER_SRC`).
+
+def run_traced(fn: Callable[..., Any], cases: Sequence[Case], n_out: int,
+               refs: Sequence[tuple[str, bytes, str]] = ()) -> tuple[list[Output], list[str], bool]:
+    """Call ``fn`` on every case (copies of the arguments) under the tripwires ``refs``.
+
+    The same tracer as the grader's cell in the student's kernel (:data:`RUNNER_SRC`). Returns the
+    outputs, the references reached and whether the tracing was switched off; the profilers found are
+    put back afterwards.
     """
-    results, tripped = _runner_ns["_pgl_traced"](fn, (copy.deepcopy(c.args) for c in cases), n_out, list(refs))
-    return [err if parts is None else parts for parts, err in results], list(tripped)
+    outputs: list[Output] = []
+    fired, untraced = _runner_ns["_pgl_traced"](
+        fn, (copy.deepcopy(c.args) for c in cases), n_out, list(refs), profiling_primitives(),
+        lambda parts, err: outputs.append(err if parts is None else parts),
+        (sys.getprofile(), threading.getprofile()))
+    return outputs, list(fired), bool(untraced)
 
 
 def run_cases(fn: Callable[..., Any], cases: Sequence[Case], n_out: int) -> list[Output]:
