@@ -659,3 +659,14 @@ def test_an_nbformat3_notebook_is_upgraded_and_graded(tmp_path):
     assert graded["broken_v3.ipynb"].status == "invalid" and "cannot be upgraded" in graded["broken_v3.ipynb"].feedback
     future = graded["future.ipynb"]
     assert future.status == "invalid" and "unsupported notebook format 5" in future.feedback
+
+
+def test_grade_help_shows_every_default_and_helps_every_flag(capsys):
+    from posegraph_lesson import cli
+
+    with pytest.raises(SystemExit):
+        cli.main(["grade", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for flag, default in (("--out", "grades.csv"), ("--timeout", "300.0"), ("--memory", "2048.0"), ("--jobs", "1")):
+        assert f"{flag} {flag.strip('-').upper()} " in text and f"(default: {default})" in text
+    assert "<out stem>_feedback/<submission>.txt" in text and "--require-sandbox refuse" in text
