@@ -1,4 +1,4 @@
-"""Benchmark: grade 20 copies of the solutions folder (120 notebooks) with the instructor's grader.
+"""Benchmark: grade 20 copies of the solutions folder (one notebook per exercise) with the instructor's grader.
 
 Target: under 2 minutes on a 2-core machine. Prints the wall time of the whole
 run, the median time per submission and the ratio to the target; every copy must score full marks.

@@ -450,6 +450,7 @@ NAMES = [  # paths below the submissions folder, as bytes
     b"alice/hw.ipynb", b"alice__hw.ipynb", b"caf\\xe9.ipynb",  # names that collide after a mapping
     b'a,"b"\nc.ipynb', b"=HYPERLINK(1).ipynb", b"+1.ipynb", b"-1.ipynb", b"@SUM(A1).ipynb", b"\tx.ipynb",
     b"\x1b[2Jclear.ipynb", b"d" * 255 + b"/x.ipynb",
+    b"e.ipynb", b"e.ipynb.txt/f.ipynb",  # a folder named like a feedback file
 ]
 
 
@@ -485,10 +486,11 @@ def test_every_name_gets_one_row_and_one_feedback_file(names_graded):
     fb = results.feedback_dir(out)
     files = [p for p in fb.rglob("*") if p.is_file()]
     assert len(files) == len(graded)  # no two submissions share a feedback file
-    for g in graded:
-        path = fb / results.feedback_relpath(g.submission)
-        assert path.is_file() and all(len(os.fsencode(p)) <= 255 for p in path.relative_to(fb).parts)
+    for path in files:
+        assert all(len(os.fsencode(p)) <= 255 for p in path.relative_to(fb).parts)
         assert path.read_text(encoding="utf-8").startswith("submission: ")
+    shown = {f.read_text(encoding="utf-8").split("\n", 1)[0] for f in files}
+    assert len(shown) == len(graded)  # each file is a different submission's
     by_name = {g.submission: g for g in graded}
     assert by_name["caf\udce9.ipynb"].status == "ok" and by_name["caf\udce9.ipynb"].total == 4
     assert by_name["n" * 249 + ".ipynb"].total == 4

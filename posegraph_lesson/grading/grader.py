@@ -250,8 +250,9 @@ def grade_folder(folder: str | Path, out_csv: str | Path, *, timeout: float = 30
     root, out = Path(folder), Path(out_csv)
     options = GradeOptions(timeout, memory_mib, seed, fork)
     _check_arguments(root, out, options, jobs, require_sandbox)
+    status = sandbox.sandbox_status()  # probed once, before any thread starts
     if progress:
-        print(f"sandbox: {sandbox.sandbox_status()}", flush=True)
+        print(f"sandbox: {status}", flush=True)
     work = Path(tempfile.mkdtemp(prefix="pgl_grading_"))  # mode 0700: the grader's private work area
     zygote = Zygote() if fork and hasattr(os, "fork") else None
     try:

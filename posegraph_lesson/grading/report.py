@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 from ..exercises.catalogue import CATALOGUE
 from ..exercises.judging import TaskResult
-from ..exercises.plaintext import quote, visible
+from ..exercises.plaintext import readable, visible
 
 STATUS_PRIORITY = ("refused", "invalid", "kernel died", "timeout", "error", "ok")
 
@@ -85,7 +85,7 @@ class GradeResult:
     def feedback(self) -> str:
         manual = CATALOGUE[self.exercise].manual if self.exercise else ()
         lines = [
-            f"submission: {quote(self.submission, 10_000)}",
+            f"submission: {readable(self.submission)}",  # as in the CSV: a backslash shown as \\
             f"exercise:   {self.exercise or '(unknown)'}",
             f"status:     {self.status}",
             f"points:     {self.total} / {self.max}" + (" (automatic; the questions below are graded by hand)"

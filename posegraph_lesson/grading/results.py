@@ -48,12 +48,15 @@ def _fits(text: str, limit: int) -> str:
     return raw.decode("utf-8", errors="ignore")
 
 
-def safe_component(name: str, suffix: str = "") -> str:
-    """A file-name component for ``name + suffix`` that any file system accepts and no other name maps to."""
+def safe_component(name: str, suffix: str = "", force_tag: bool = False, key: str | None = None) -> str:
+    """A file-name component for ``name + suffix`` that any file system accepts and no other name maps to.
+
+    The hash, when one is added, is that of ``key`` (default: ``name``).
+    """
     shown = readable(name)
-    if shown == name and len(os.fsencode(name + suffix)) <= NAME_MAX and name not in ("", ".", ".."):
+    if not force_tag and shown == name and len(os.fsencode(name + suffix)) <= NAME_MAX and name not in ("", ".", ".."):
         return name + suffix
-    tag = "~" + hashlib.sha256(os.fsencode(name)).hexdigest()[:10]
+    tag = "~" + hashlib.sha256(os.fsencode(name if key is None else key)).hexdigest()[:10]
     return _fits(shown, NAME_MAX - len(tag) - len(suffix.encode("utf-8"))) + tag + suffix
 
 
@@ -64,9 +67,14 @@ def feedback_dir(out_csv: str | os.PathLike) -> Path:
 
 
 def feedback_relpath(submission: str) -> Path:
-    """The feedback file of ``submission`` (a ``/``-separated relative path), relative to the feedback folder."""
+    """The feedback file of ``submission`` (a ``/``-separated relative path), relative to the feedback folder.
+
+    A folder's name (a refused link to a folder, ending in ``/``) always gets the hash, so that it never
+    meets the feedback of a notebook.
+    """
     parts = [p for p in submission.split("/") if p] or ["submission"]
-    return Path(*[safe_component(p) for p in parts[:-1]], safe_component(parts[-1], ".txt"))
+    last = safe_component(parts[-1], ".txt", force_tag=submission.endswith("/"))
+    return Path(*[safe_component(p) for p in parts[:-1]], last)
 
 
 def columns(exercises: Iterable[str] | None = None) -> list[str]:
@@ -92,7 +100,11 @@ def _durable_write(path: Path, data: bytes) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
-    os.replace(tmp, path)
+    try:
+        os.replace(tmp, path)
+    except OSError:
+        os.unlink(tmp)
+        raise
 
 
 class ResultsWriter:
@@ -138,9 +150,17 @@ class ResultsWriter:
         feedback file; the feedback file's path."""
         cells = self.row(graded)
         path = self.feedback / feedback_relpath(graded.submission)
+        data = graded.feedback.encode("utf-8", errors="backslashreplace")
         with self._lock:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            _durable_write(path, graded.feedback.encode("utf-8", errors="backslashreplace"))
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                _durable_write(path, data)
+            except (IsADirectoryError, NotADirectoryError, FileExistsError):
+                # A folder of the submissions is named like another submission's feedback file: this one goes
+                # to the top of the feedback folder, under its full name and hash.
+                flat = graded.submission.replace("/", "__")
+                path = self.feedback / safe_component(flat, ".txt", force_tag=True, key=graded.submission)
+                _durable_write(path, data)
             self._rows.append(cells)
             self._csv.writerow(cells)
             self._sync()

@@ -27,12 +27,14 @@ UDP and other non-TCP networking stays open; and CPU time is bounded per process
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 import json
 import os
 import platform
 import resource
+import select
 import signal
 import site
 import stat
@@ -221,7 +223,7 @@ def _write(path: str, text: str) -> None:
         os.close(fd)
 
 
-def isolate_network() -> bool:
+def isolate_network(libc: ctypes.CDLL | None = None) -> bool:
     """Move this process into a network namespace of its own (in a user namespace of its own when needed).
 
     Then ``/proc/self/net/unix`` lists only its own sockets and abstract Unix sockets of other processes
@@ -230,7 +232,7 @@ def isolate_network() -> bool:
     """
     if platform.system() != "Linux":
         return False
-    libc = _libc()
+    libc = libc or _libc()
     uid, gid = os.geteuid(), os.getegid()
     if libc.unshare(_CLONE_NEWUSER | _CLONE_NEWNET) == 0:
         try:  # keep our own ids inside (else we would appear as 65534)
@@ -244,16 +246,24 @@ def isolate_network() -> bool:
 
 
 def _probe_isolation() -> bool:
+    libc = _libc()  # loaded here: the child of a threaded process must not load libraries
     r, w = os.pipe()
     pid = os.fork()
     if pid == 0:
-        os.close(r)
-        os.write(w, b"1" if isolate_network() else b"0")
-        os._exit(0)
+        try:
+            os.write(w, b"1" if isolate_network(libc) else b"0")
+        finally:
+            os._exit(0)
     os.close(w)
-    with os.fdopen(r, "rb") as f:
-        ok = f.read(1) == b"1"
-    os.waitpid(pid, 0)
+    try:
+        ready, _, _ = select.select([r], [], [], 10.0)
+        ok = bool(ready) and os.read(r, 1) == b"1"
+    finally:
+        os.close(r)
+        if not ok:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
     return ok
 
 
