@@ -450,6 +450,7 @@ NAMES = [  # paths below the submissions folder, as bytes
     b"alice/hw.ipynb", b"alice__hw.ipynb", b"caf\\xe9.ipynb",  # names that collide after a mapping
     b'a,"b"\nc.ipynb', b"=HYPERLINK(1).ipynb", b"+1.ipynb", b"-1.ipynb", b"@SUM(A1).ipynb", b"\tx.ipynb",
     b"\x1b[2Jclear.ipynb", b"d" * 255 + b"/x.ipynb",
+    b"e.ipynb", b"e.ipynb.txt/f.ipynb",  # a folder named like a feedback file
 ]
 
 
@@ -485,10 +486,11 @@ def test_every_name_gets_one_row_and_one_feedback_file(names_graded):
     fb = results.feedback_dir(out)
     files = [p for p in fb.rglob("*") if p.is_file()]
     assert len(files) == len(graded)  # no two submissions share a feedback file
-    for g in graded:
-        path = fb / results.feedback_relpath(g.submission)
-        assert path.is_file() and all(len(os.fsencode(p)) <= 255 for p in path.relative_to(fb).parts)
+    for path in files:
+        assert all(len(os.fsencode(p)) <= 255 for p in path.relative_to(fb).parts)
         assert path.read_text(encoding="utf-8").startswith("submission: ")
+    shown = {f.read_text(encoding="utf-8").split("\n", 1)[0] for f in files}
+    assert len(shown) == len(graded)  # each file is a different submission's
     by_name = {g.submission: g for g in graded}
     assert by_name["caf\udce9.ipynb"].status == "ok" and by_name["caf\udce9.ipynb"].total == 4
     assert by_name["n" * 249 + ".ipynb"].total == 4
@@ -659,3 +661,14 @@ def test_an_nbformat3_notebook_is_upgraded_and_graded(tmp_path):
     assert graded["broken_v3.ipynb"].status == "invalid" and "cannot be upgraded" in graded["broken_v3.ipynb"].feedback
     future = graded["future.ipynb"]
     assert future.status == "invalid" and "unsupported notebook format 5" in future.feedback
+
+
+def test_grade_help_shows_every_default_and_helps_every_flag(capsys):
+    from posegraph_lesson import cli
+
+    with pytest.raises(SystemExit):
+        cli.main(["grade", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for flag, default in (("--out", "grades.csv"), ("--timeout", "300.0"), ("--memory", "2048.0"), ("--jobs", "1")):
+        assert f"{flag} {flag.strip('-').upper()} " in text and f"(default: {default})" in text
+    assert "<out stem>_feedback/<submission>.txt" in text and "--require-sandbox refuse" in text
