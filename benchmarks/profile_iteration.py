@@ -56,3 +56,80 @@ def profile(graph: PoseGraph, repeats: int = 3, linear_solver: str = "auto") -> 
         "linearize": t_lin, "assemble": t_asm, "factor": t_fac, "solve": t_sol, "cost": t_cost,
         "iteration": t_asm + t_fac + t_sol + t_cost,
     }
+
+
+#: What :func:`lm_split` times, as (label, class, method): the factorization and the triangular solves
+#: proper, the solve's residual check, and each evaluation the solver asks of its Objective.
+_SPLIT = (
+    ("factorization (numeric; the first also orders and analyses)", "solver", "_new_factorization"),
+    ("factorization (numeric)", "solver", "_refactor"),
+    ("triangular solves", "solver", "_solve"),
+    ("residual check of the solve", "solver", "_residual_ok"),
+    ("assembly of H, g, F (linearization included)", "objective", "assemble"),
+    ("residuals at a trial point", "objective", "residuals"),
+    ("F at a trial point", "objective", "cost"),
+    ("final gradient norm", "objective", "gradient_norm"),
+    ("step applied to the poses", "objective", "retract"),
+)
+
+
+def lm_split(graph: PoseGraph, repeats: int = 3) -> tuple[dict[str, float], float, int]:
+    """CPU seconds of each piece of one Levenberg-Marquardt run (median of ``repeats``), the run's total, its solves.
+
+    CPU time (``time.process_time``), not wall time: on a shared machine it counts what this process computed, not
+    the time it waited for a core. The remainder (total minus the pieces) is the solver loop itself and its setup.
+    """
+    from posegraph_lesson import objective, solvers
+
+    targets = {"solver": type(linalg.make_solver()), "objective": objective.Objective}
+    runs: list[dict[str, float]] = []
+    saved = {(c, m): getattr(targets[c], m) for _, c, m in _SPLIT}
+    try:
+        for _ in range(repeats + 1):  # the first run warms up (imports, caches)
+            spent = {label: 0.0 for label, _, _ in _SPLIT}
+            for label, c, m in _SPLIT:
+                setattr(targets[c], m, _timed(saved[(c, m)], spent, label))
+            t0 = time.process_time()
+            res = solvers.levenberg_marquardt(graph)
+            spent["total"] = time.process_time() - t0
+            runs.append(spent)
+    finally:
+        for (c, m), f in saved.items():
+            setattr(targets[c], m, f)
+    med = {k: float(np.median([r[k] for r in runs[1:]])) for k in runs[0]}
+    return med, med.pop("total"), res.solves
+
+
+def _timed(f, spent: dict[str, float], label: str):
+    def wrapper(*args, **kwargs):
+        t0 = time.process_time()
+        try:
+            return f(*args, **kwargs)
+        finally:
+            spent[label] += time.process_time() - t0
+    return wrapper
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print :func:`lm_split` of each map as a Markdown table (``python benchmarks/profile_iteration.py city10000``)."""
+    import os
+    import sys
+
+    from posegraph_lesson import datasets
+
+    names = (sys.argv[1:] if argv is None else argv) or ["city10000"]
+    print(f"load average: {', '.join(f'{x:.2f}' for x in os.getloadavg())}; solver: {linalg.resolve_name()}\n")
+    for name in names:
+        spent, total, solves = lm_split(datasets.load(name))
+        inner = sum(v for k, v in spent.items() if k.startswith(("factorization", "triangular")))
+        print(f"### {name}: LM, {solves} solves, {total:.3f} s CPU in all (median of 3 runs)\n")
+        print("| piece | CPU [s] | per solve [ms] | share of the run |\n|---|---:|---:|---:|")
+        for label, v in [*spent.items(), ("the solver loop and its setup (the rest)", total - sum(spent.values()))]:
+            print(f"| {label} | {v:.3f} | {1e3 * v / solves:.1f} | {v / total:.2f} |")
+        print(f"\nOutside the factorization and the triangular solves: {total - inner:.3f} s, "
+              f"{(total - inner) / total:.2f} of the run (of an average iteration).\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
