@@ -102,7 +102,7 @@ class IncrementalSmoother:
     relinearize_threshold: float | tuple[float, float] = (0.1, 0.1)
     relinearize_skip: int = 10
     wildfire: float = 1e-3
-    rebuild_fraction: float = 0.5
+    rebuild_fraction: float = 0.1
     error: str = "lesson"
     history: list[StepRecord] = field(default_factory=list)
 
