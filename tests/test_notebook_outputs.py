@@ -1,7 +1,8 @@
 """The committed outputs that strict nbval compares carry only what is the same on every CPU.
 
 BLAS kernels, SIMD math and summation order differ between processors in the last bits. A compared output
-(a code cell without ``# NBVAL_IGNORE_OUTPUT`` / ``# NBVAL_SKIP``) therefore must not print:
+(a code cell without the cell tag ``nbval-ignore-output`` / ``nbval-skip``, or the older ``# NBVAL_IGNORE_OUTPUT`` /
+``# NBVAL_SKIP`` comment) therefore must not print:
 
 1. **more than nine significant digits** of a number (``1310652.539704``): a cost is shown to six, and
    anything past the tenth digit is the rounding of a sum;
@@ -30,6 +31,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted([*ROOT.glob("notebooks/*.ipynb"), *ROOT.glob("solutions/*.ipynb")])
 EXEMPT_MARKERS = ("NBVAL_IGNORE_OUTPUT", "NBVAL_SKIP")
+EXEMPT_TAGS = {"nbval-ignore-output", "nbval-skip"}
 TEXT_TYPES = ("text/plain", "text/markdown", "text/latex", "text/html")
 
 MAX_SIGNIFICANT = 9
@@ -49,6 +51,8 @@ def compared_texts(nb: nbformat.NotebookNode):
     """(cell index, text) of every compared text output of ``nb``."""
     for index, cell in enumerate(nb.cells):
         if cell.cell_type != "code" or any(m in cell.source for m in EXEMPT_MARKERS):
+            continue
+        if EXEMPT_TAGS & set(cell.metadata.get("tags", [])):
             continue
         for out in cell.get("outputs", []):
             if out.output_type == "stream":

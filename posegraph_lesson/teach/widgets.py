@@ -24,7 +24,7 @@ from ipywidgets import FloatSlider, IntSlider, fixed, interactive
 from matplotlib.axes import Axes
 from numpy.typing import NDArray
 
-from ..core import metrics, synthetic
+from ..core import metrics, se2, synthetic
 from ..core.graph import PoseGraph
 from ..optimize import solvers
 from ..optimize.linearize import NormalEquations, apply_increment, cost
@@ -248,7 +248,8 @@ def gn_step_demo(iteration: int = 0, *, ax: Axes | None = None) -> dict[str, flo
     -------
     dict
         ``iteration``, ``cost`` (F after that many iterations), ``rms`` (position error to the
-        truth, metres), ``step_norm`` (``|dx|`` of the last step taken, 0 for iteration 0).
+        truth, metres), ``heading_rms`` (heading error to the truth, radians, wrapped), ``step_norm``
+        (``|dx|`` of the last step taken, 0 for iteration 0).
     """
     graph, truth = _gn_problem()
     k = int(iteration)
@@ -259,13 +260,15 @@ def gn_step_demo(iteration: int = 0, *, ax: Axes | None = None) -> dict[str, flo
         "iteration": float(k),
         "cost": float(res.cost),
         "rms": metrics.position_rms(res.poses, truth),
+        "heading_rms": float(np.sqrt(np.mean(se2.wrap(res.poses[:, 2] - truth[:, 2]) ** 2))),
         "step_norm": float(res.history[-1].step_norm) if res.history else 0.0,
     }
     ax = ax if ax is not None else plt.subplots(figsize=(6.4, 5.0))[1]
     plotting.plot_trajectory(truth, ax, label="truth", color=plotting.COLORS["truth"], lw=2.5, alpha=0.5)
     plotting.plot_graph(graph, res.poses, ax, label=f"after {k} GN iterations", color=plotting.COLORS["optimized"])
     ax.set_title(f"Gauss-Newton iteration {k}: F = {out['cost']:.4g}, RMS error {out['rms']:.3f} m")
-    print(f"iteration {k}: F = {out['cost']:.6g}, RMS position error {out['rms']:.4f} m")
+    print(f"iteration {k}: F = {out['cost']:.6g}, RMS position error {out['rms']:.4f} m, "
+          f"RMS heading error {out['heading_rms']:.4f} rad")
     return out
 
 
