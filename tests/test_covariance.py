@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from posegraph_lesson import covariance as cv
-from posegraph_lesson import linalg, linearize, se2, solvers, symbolic, synthetic
+from posegraph_lesson import linalg, linearize, se2, solvers, synthetic
 from posegraph_lesson.core.graph import PoseGraph
 from posegraph_lesson.optimize.problem import Problem
 
@@ -198,7 +198,7 @@ def test_retract_jacobian_is_first_order_map_of_both_retractions(theta):
     for k in range(3):
         d = np.zeros(3)
         d[k] = h
-        plus_e, minus_e = se2.compose(x, symbolic.expmap(d)), se2.compose(x, symbolic.expmap(-d))
+        plus_e, minus_e = se2.compose(x, se2.exp(d)), se2.compose(x, se2.exp(-d))
         plus_c, minus_c = se2.compose(x, d), se2.compose(x, -d)
         for J, p, m in ((J_exp, plus_e, minus_e), (J_chart, plus_c, minus_c)):
             diff = p - m
@@ -209,7 +209,7 @@ def test_retract_jacobian_is_first_order_map_of_both_retractions(theta):
     np.testing.assert_allclose(J_chart, M, atol=1e-9)
     # the two retractions differ at second order only
     v = np.array([1e-3, 2e-3, 3e-3])
-    gap = np.abs(se2.compose(x, symbolic.expmap(v)) - se2.compose(x, v)).max()
+    gap = np.abs(se2.compose(x, se2.exp(v)) - se2.compose(x, v)).max()
     assert 1e-7 < gap < 1e-5
 
 
@@ -328,3 +328,20 @@ def test_result_carries_its_options_to_the_covariance(manhattan):
     assert (H != H2).nnz == 0
     with pytest.raises(ValueError, match="come from"):
         cv.marginal_covariances(result, error="lesson")
+
+
+def test_covariances_of_a_robust_result_use_its_final_weights():
+    """The kernel travels on the result's Problem: H at the optimum has each edge's Omega scaled by rho'(s)."""
+    from posegraph_lesson.core import synthetic as syn
+    from posegraph_lesson.core.outliers import add_outliers
+
+    graph, _ = syn.manhattan_world(80, seed=3)
+    bad, _ = add_outliers(graph, 3, seed=4)
+    res = solvers.levenberg_marquardt(bad, kernel="cauchy", kernel_scale=1.0)
+    assert res.problem.kernel == "cauchy" and np.min(res.weights) < 0.5  # some edge really down-weighted
+    spelled = PoseGraph(poses=bad.poses, i=bad.i, j=bad.j, z=bad.z, info=bad.info * res.weights[:, None, None])
+    expected = cv.marginal_covariances(spelled, res.poses)
+    got = cv.marginal_covariances(res)
+    np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-12)
+    plain = cv.marginal_covariances(bad, res.poses)
+    assert np.max(np.abs(plain - got)) > 1e-6  # without the weights the answer differs

@@ -12,6 +12,7 @@ from ..core import se2
 from ..core.graph import PoseGraph
 from ..core.synthetic import random_graph
 from ..optimize import linearize, solvers
+from .hints import Mistake, recognise
 from .judging import (
     Case,
     Exercise,
@@ -37,6 +38,16 @@ def _cases_lm_step(rng: np.random.Generator) -> list[Case]:
     return cases
 
 
+_STEP_MISTAKES = (
+    Mistake("your step goes uphill: it solves (H + lambda I) dx = +g; the damped step solves it for -g",
+            lambda H, g, lam: np.linalg.solve(H + lam * np.eye(len(g)), g)),
+    Mistake("lambda is not used: that is the Gauss-Newton step; the damped step solves (H + lambda I) dx = -g",
+            lambda H, g, lam: np.linalg.solve(H, -g)),
+    Mistake("you damped with lambda diag(H) (Marquardt's scaling); this exercise's step uses lambda I",
+            lambda H, g, lam: np.linalg.solve(H + lam * np.diag(np.diag(H)), -g)),
+)
+
+
 def _judge_lm_step(cases: list[Case], outputs: list[Output]) -> list[Line]:
     lines = [shape_line(outputs, [[c.args[1].shape] for c in cases], "returns a step dx of the size of g")]
     if not lines[0].ok:
@@ -45,8 +56,9 @@ def _judge_lm_step(cases: list[Case], outputs: list[Output]) -> list[Line]:
     for c, o in zip(cases, outputs, strict=True):
         H, g, lam = c.args
         ok.append(close(o[0], np.linalg.solve(H + lam * np.eye(len(g)), -g), 1e-7, 1e-12))
-    lines.append(Line("solves (H + lambda I) dx = -g (also for a singular H)", all(ok),
-                      "" if all(ok) else f"dx does not solve the damped normal equations ({count_failed(ok)} cases)"))
+    why = "" if all(ok) else (recognise(_STEP_MISTAKES, cases, outputs) or
+                              f"dx does not solve the damped normal equations ({count_failed(ok)} cases)")
+    lines.append(Line("solves (H + lambda I) dx = -g (also for a singular H)", all(ok), why))
     small = [close(o[0], np.linalg.solve(c.args[0], -c.args[1]), 1e-6, 1e-12)
              for c, o in zip(cases, outputs, strict=True) if c.meta["lam"] < 1e-6]
     lines.append(Line("a tiny lambda gives the Gauss-Newton step", all(small), "lambda -> 0 must recover H dx = -g"))
@@ -171,12 +183,22 @@ def _judge_lm(cases: list[Case], outputs: list[Output]) -> list[Line]:
     return lines
 
 
+def _stub_lambda(lam: float, rho: float) -> float:
+    """The notebook's placeholder: lambda unchanged."""
+    return lam
+
+
+def _stub_lm(graph: PoseGraph, poses: np.ndarray, *options: object) -> np.ndarray:
+    """The notebook's placeholder: the initial guess twice."""
+    return np.array([poses, poses])
+
+
 _LOOPS = ("posegraph_lesson.optimize.solvers.levenberg_marquardt", "posegraph_lesson.optimize.solvers.gauss_newton")
 
 EXERCISE = Exercise("ex06_lm", (
     Task("lm_step", 1, 1, _cases_lm_step, _judge_lm_step,
          references=("posegraph_lesson.optimize.solvers.damped_step",)),
     Task("gain_ratio", 1, 1, _cases_gain, _judge_gain),
-    Task("update_lambda", 1, 1, _cases_lambda, _judge_lambda),
-    Task("levenberg_marquardt", 2, 1, _cases_lm, _judge_lm, references=_LOOPS),
+    Task("update_lambda", 1, 1, _cases_lambda, _judge_lambda, stub=_stub_lambda),
+    Task("levenberg_marquardt", 2, 1, _cases_lm, _judge_lm, references=_LOOPS, stub=_stub_lm),
 ), manual=(Manual("problem5", 1),))
