@@ -14,6 +14,7 @@ import numpy as np
 from ..core import se2
 from ..core.graph import PoseGraph
 from ..optimize import initial
+from .hints import Mistake, recognise, with_angle
 from .judging import Array, Case, Exercise, Line, Output, Task, angle_close, close, count_failed, shape_line
 
 _TWO_PI = 2.0 * np.pi
@@ -73,14 +74,6 @@ def _scrambled(graph: PoseGraph, rng: np.random.Generator) -> PoseGraph:
     return g
 
 
-def _untouched(outputs: list[Output]) -> bool:
-    """Every case returned the stub's zeros (the function is not written yet)."""
-    return all(not isinstance(o, str) and all(not np.any(p) for p in o) for o in outputs)
-
-
-_NOT_WRITTEN = Line("the function is written", False, "not written yet: it still returns the placeholder zeros")
-
-
 # --------------------------------------------------------------------------------------------------
 # Task 1: the odometry chain
 # --------------------------------------------------------------------------------------------------
@@ -100,34 +93,34 @@ def _cases_chain(rng: np.random.Generator) -> list[Case]:
     return cases
 
 
-def _chain_variants(z: Array, start: Array) -> dict[str, Array]:
-    """The chain composed the classic wrong ways (for the hints)."""
-    out = {}
-    for name in ("additive", "left", "new_heading"):
+def _chain_with(slip: str):
+    """The chain composed one of the classic wrong ways."""
+    def chain(z: Array, start: Array) -> Array:
         x = [np.asarray(start, float)]
         for d in z:
             p = x[-1]
-            if name == "additive":
+            if slip == "additive":
                 x.append(p + d)
-            elif name == "left":
+            elif slip == "left":
                 x.append(se2.compose(d, p))
             else:
                 th = p[2] + d[2]
                 x.append(np.r_[p[:2] + se2.rot(th) @ d[:2], th])
-        out[name] = np.array(x)
-    return out
+        return np.array(x)
+    return chain
 
 
-_CHAIN_HINTS = {
-    "additive": "x_k+1 = x_k + z_k adds the measurement in the world frame; z_k is in pose k's frame: compose",
-    "left": "z_k (+) x_k composes in the wrong order: the measurement acts in pose k's frame, x_k (+) z_k",
-    "new_heading": "z_k's translation is rotated by the heading of pose k, before the turn dtheta_k is added",
-}
+_CHAIN_MISTAKES = (
+    Mistake("x_k+1 = x_k + z_k adds the measurement in the world frame; z_k is in pose k's frame: compose",
+            _chain_with("additive")),
+    Mistake("z_k (+) x_k composes in the wrong order: the measurement acts in pose k's frame, x_k (+) z_k",
+            _chain_with("left")),
+    Mistake("z_k's translation is rotated by the heading of pose k, before the turn dtheta_k is added",
+            _chain_with("new_heading")),
+)
 
 
 def _judge_chain(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    if _untouched(outputs):
-        return [_NOT_WRITTEN]
     lines = [shape_line(outputs, [[(len(c.args[0]) + 1, 3)] for c in cases], "returns (N, 3) poses for N - 1 steps")]
     if not lines[0].ok:
         return lines
@@ -139,12 +132,8 @@ def _judge_chain(cases: list[Case], outputs: list[Output]) -> list[Line]:
     for c, g in zip(cases, got, strict=True):
         e = se2.between_error(g[:-1], g[1:], c.args[0])
         fit.append(bool(np.all(np.abs(e) < 1e-8)))
-    why = ""
-    if not all(fit):
-        c, g = next((c, g) for c, g, f in zip(cases, got, fit, strict=True) if not f)
-        wrong = _chain_variants(*c.args)
-        why = next((_CHAIN_HINTS[k] for k, w in wrong.items() if close(g[:, :2], w[:, :2], 1e-7, 1e-9)),
-                   f"some steps do not reproduce their measurement ({count_failed(fit)} chains)")
+    why = "" if all(fit) else (recognise(_CHAIN_MISTAKES, cases, outputs, compare=with_angle)
+                               or f"some steps do not reproduce their measurement ({count_failed(fit)} chains)")
     lines.append(Line("every step reproduces its measurement: relative_pose(x_k, x_k+1) = z_k", all(fit), why))
     exact = [close(g[:, :2], c.meta["truth"][:, :2], 1e-8, 1e-9) and angle_close(g[:, 2], c.meta["truth"][:, 2], 1e-8)
              for c, g in zip(cases, got, strict=True) if c.kind == "exact"]
@@ -197,6 +186,12 @@ _HEADING_HINTS = {
     "unweighted": "every edge counted alike: weight each equation by w_ij = Omega_ij[2, 2]",
     "free_anchor": "pose 0 keeps its heading graph.poses[0, 2]: solve for the others only",
 }
+_HEADING_MISTAKES = tuple(Mistake(hint, lambda graph, slip=slip: _heading_variants(graph)[slip])
+                          for slip, hint in _HEADING_HINTS.items())
+
+
+def _same_headings(got: list[Array], want: list[Array]) -> bool:
+    return angle_close(got[0], want[0], 1e-7)
 
 
 def _cases_headings(rng: np.random.Generator) -> list[Case]:
@@ -215,8 +210,6 @@ def _cases_headings(rng: np.random.Generator) -> list[Case]:
 
 
 def _judge_headings(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    if _untouched(outputs):
-        return [_NOT_WRITTEN]
     lines = [shape_line(outputs, [[(c.args[0].n_poses,)] for c in cases], "returns N headings")]
     if not lines[0].ok:
         return lines
@@ -225,21 +218,18 @@ def _judge_headings(cases: list[Case], outputs: list[Output]) -> list[Line]:
     lines.append(Line("pose 0 keeps its heading (the anchor)", all(ok),
                       "" if all(ok) else _HEADING_HINTS["free_anchor"]))
 
-    def hint(k: int, fallback: str) -> str:
-        variants = _heading_variants(cases[k].args[0])
-        return next((_HEADING_HINTS[n] for n, v in variants.items() if angle_close(got[k], v, 1e-7)), fallback)
-
+    mistake = recognise(_HEADING_MISTAKES, cases, outputs, compare=_same_headings)
     exact = [angle_close(g, c.meta["truth"][:, 2], 1e-8) for c, g in zip(cases, got, strict=True) if c.kind == "exact"]
     k_bad = next((k for k, c in enumerate(cases) if c.kind == "exact" and not angle_close(got[k], c.meta["truth"][:, 2],
                                                                                            1e-8)), None)
     lines.append(Line("noise-free graphs winding once or twice around: the true headings (every 2 pi resolved)",
-                      all(exact), "" if k_bad is None else hint(k_bad, "the headings miss the truth on a noise-free "
-                                                                      "graph: is each closure's k_ij right?")))
+                      all(exact), "" if k_bad is None else mistake or "the headings miss the truth on a noise-free "
+                                                                     "graph: is each closure's k_ij right?"))
     ls = [(k, angle_close(g, _reference_headings(c.args[0]), 1e-7)) for k, (c, g) in enumerate(zip(cases, got,
                                                                                                   strict=True))
           if c.kind == "noisy"]
     k_bad = next((k for k, f in ls if not f), None)
-    why = "" if k_bad is None else hint(k_bad, f"not the least-squares headings ({count_failed([f for _, f in ls])})")
+    why = "" if k_bad is None else mistake or f"not the least-squares headings ({count_failed([f for _, f in ls])})"
     lines.append(Line("noisy graphs: the weighted least-squares headings", k_bad is None, why))
     moved = [angle_close(got[k] - c.meta["alpha"], got[k - 1], 1e-7) for k, c in enumerate(cases) if c.kind == "moved"]
     lines.append(Line("turning the anchor by alpha (whole turns included) turns every heading by alpha", all(moved),
@@ -279,11 +269,27 @@ def _positions_ls(graph: PoseGraph, headings: Array, frame: str = "i", weighted:
     return np.column_stack([t.reshape(n, 2), th])
 
 
-_POSITION_HINTS = {
-    "frame_j": "z_ij's translation is in pose i's frame: t_j - t_i should equal R(theta_i) t_z, not R(theta_j) t_z",
-    "unweighted": "every edge counted alike: weight each edge by its Omega_tt, rotated into the world frame",
-    "chain": "these are the positions composed along the chain: the loop closures must enter the least squares too",
-}
+def _chain_positions(graph: PoseGraph, headings: Array) -> Array:
+    """Positions composed along the odometry chain with the given headings (the slip that skips the closures)."""
+    x = np.column_stack([np.zeros((graph.n_poses, 2)), headings])
+    x[0, :2] = graph.poses[0, :2]
+    for p in range(1, graph.n_poses):
+        x[p, :2] = x[p - 1, :2] + se2.rot(headings[p - 1]) @ graph.z[p - 1, :2]
+    return x
+
+
+_POSITION_MISTAKES = (
+    Mistake("z_ij's translation is in pose i's frame: t_j - t_i should equal R(theta_i) t_z, not R(theta_j) t_z",
+            lambda graph, headings: _positions_ls(graph, headings, frame="j")),
+    Mistake("every edge counted alike: weight each edge by its Omega_tt, rotated into the world frame",
+            lambda graph, headings: _positions_ls(graph, headings, weighted=False)),
+    Mistake("these are the positions composed along the chain: the loop closures must enter the least squares too",
+            _chain_positions),
+)
+
+
+def _same_positions(got: list[Array], want: list[Array]) -> bool:
+    return close(got[0][:, :2], want[0][:, :2], 1e-6, 1e-8)
 
 
 def _cases_positions(rng: np.random.Generator) -> list[Case]:
@@ -303,8 +309,6 @@ def _cases_positions(rng: np.random.Generator) -> list[Case]:
 
 
 def _judge_positions(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    if _untouched(outputs):
-        return [_NOT_WRITTEN]
     lines = [shape_line(outputs, [[(c.args[0].n_poses, 3)] for c in cases], "returns (N, 3) poses")]
     if not lines[0].ok:
         return lines
@@ -315,26 +319,17 @@ def _judge_positions(cases: list[Case], outputs: list[Output]) -> list[Line]:
     lines.append(Line("pose 0 keeps its position (the anchor)", all(ok),
                       "" if all(ok) else "pose 0's position is graph.poses[0, :2]: solve for the others only"))
 
-    def hint(k: int, fallback: str) -> str:
-        graph, th = cases[k].args
-        chain = se2.compose(graph.poses[0], np.zeros(3))[None].repeat(graph.n_poses, 0)
-        for p in range(1, graph.n_poses):
-            chain[p, :2] = chain[p - 1, :2] + se2.rot(th[p - 1]) @ graph.z[p - 1, :2]
-        variants = {"frame_j": _positions_ls(graph, th, frame="j"),
-                    "unweighted": _positions_ls(graph, th, weighted=False), "chain": chain}
-        return next((_POSITION_HINTS[n] for n, v in variants.items() if close(got[k][:, :2], v[:, :2], 1e-6, 1e-8)),
-                    fallback)
-
+    mistake = recognise(_POSITION_MISTAKES, cases, outputs, compare=_same_positions)
     bad = [k for k, c in enumerate(cases) if c.kind == "exact" and not close(got[k][:, :2], c.meta["truth"][:, :2],
                                                                              1e-7, 1e-8)]
     n_exact = sum(c.kind == "exact" for c in cases)
-    why = "" if not bad else hint(bad[0], f"the positions miss the truth ({len(bad)} of {n_exact} graphs)")
+    why = "" if not bad else mistake or f"the positions miss the truth ({len(bad)} of {n_exact} graphs)"
     lines.append(Line("noise-free graphs with the true headings: the true positions", not bad, why))
     bad = [k for k, c in enumerate(cases) if c.kind == "noisy" and not close(
         got[k][:, :2], initial.estimate_positions(c.args[0], c.args[1], anchors=np.array([0]))[:, :2], 1e-6, 1e-8)]
     lines.append(Line("noisy graphs: the positions that minimise F for these headings", not bad,
-                      "" if not bad else hint(bad[0], "not the minimiser of F over the positions: each edge's "
-                                                      "residual is weighted by Omega_tt in its own frame")))
+                      "" if not bad else mistake or ("not the minimiser of F over the positions: each edge's "
+                                                     "residual is weighted by Omega_tt in its own frame")))
     moved = [close(got[k][:, :2] - c.meta["shift"], got[k - 1][:, :2], 1e-7, 1e-8) for k, c in enumerate(cases)
              if c.kind == "moved"]
     lines.append(Line("moving the anchor's position by d moves every position by d", all(moved),

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .hints import Mistake, recognise
 from .judging import Array, Case, Exercise, Line, Output, Task, close, count_failed, shape_line
 
 #: Stop reasons returned by ``run_until_stopped``.
@@ -129,13 +130,6 @@ def _cases_run(rng: np.random.Generator) -> list[Case]:
     return [_draw(rng, kind) for kind in _LOOP_KINDS]
 
 
-def _untouched(outputs: list[Output]) -> bool:
-    """Every case returned the stub's zeros (the function is not written yet)."""
-    return all(not isinstance(o, str) and all(not np.any(p) for p in o) for o in outputs)
-
-
-_NOT_WRITTEN = Line("the function is written", False, "not written yet: it still returns the placeholder")
-
 _LOOP_HINTS = {
     "absolute": "|F_k - F_k+1| is compared with cost_tol itself: the lesson's test is relative, divided by F_k",
     "signed": "a rise of F counts as a small decrease: the test takes the absolute value |F_k - F_k+1|",
@@ -146,25 +140,24 @@ _LOOP_HINTS = {
 }
 
 
-def _loop_hint(case: Case, got: list[Array]) -> str:
-    step, cost, x0, cap, step_tol, cost_tol = case.args
-    trace = step.__self__
-    for name in _LOOP_HINTS:
-        flag = {"extra": {"extra": 1}}.get(name, {name: True})
-        want = _run(trace, x0, cap, step_tol, cost_tol, **flag)
-        if close(got[0], want[0], 1e-9, 1e-12) and got[1] == want[1] and got[2] == want[2]:
-            return _LOOP_HINTS[name]
-    return ""
+def _loop_with(flag: dict):
+    """The reference loop with one classic slip (``flag``), called like the student's function."""
+    def run(step, cost, x0, cap, step_tol, cost_tol):  # step.__self__, the trace, also holds the cost
+        return _run(step.__self__, x0, cap, step_tol, cost_tol, **flag)
+    return run
+
+
+_LOOP_MISTAKES = tuple(Mistake(hint, _loop_with({"extra": 1} if name == "extra" else {name: True}))
+                       for name, hint in _LOOP_HINTS.items())
 
 
 def _judge_run(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    if _untouched(outputs):
-        return [_NOT_WRITTEN]
     lines = [shape_line(outputs, [[(len(c.args[2]),), (), ()] for c in cases],
                         "returns x (n,), the number of steps and the stop reason")]
     if not lines[0].ok:
         return lines
     refs = [_run(c.args[0].__self__, *c.args[2:]) for c in cases]
+    mistake = None
     what = {"step": "stops at the first step with ||dx|| < step_tol (reason STEP)",
             "cost": "stops at the first relative decrease below cost_tol (reason COST)",
             "huge": "the cost test is relative: F near ten million ...", "tiny": "... and F near one ten-millionth",
@@ -180,7 +173,9 @@ def _judge_run(cases: list[Case], outputs: list[Output]) -> list[Line]:
         if not all(ok):
             k = ks[ok.index(False)]
             got = outputs[k]
-            why = _loop_hint(cases[k], got) or (
+            if mistake is None:
+                mistake = recognise(_LOOP_MISTAKES, cases, outputs, n_out=3)
+            why = mistake or (
                 f"{count_failed(ok)} runs: stopped after {int(got[1])} steps by "
                 f"{_REASONS.get(int(got[2]), 'an unknown reason code')}, not as the rules say")
         lines.append(Line(text, all(ok), why))
@@ -203,23 +198,23 @@ def _cases_step(rng: np.random.Generator) -> list[Case]:
     return cases
 
 
+_STEP_MISTAKES = (
+    Mistake("the largest entry |dx_i| is not the step's length: use the 2-norm ||dx|| of all entries",
+            lambda dx, tol: bool(np.abs(dx).max() < tol)),
+    Mistake("||dx||^2 is compared, not ||dx||", lambda dx, tol: bool(np.sum(np.square(dx)) < tol)),
+    Mistake("the sum of |dx_i| is not the step's length: use the 2-norm", lambda dx, tol: bool(np.abs(dx).sum() < tol)),
+)
+
+
 def _judge_step(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    if all(not isinstance(o, str) and not o[0] for o in outputs):
-        return [Line("the function is written", False, "not written yet: it still returns False everywhere")]
     lines = [shape_line(outputs, [[()]] * len(cases), "returns True or False")]
     if not lines[0].ok:
         return lines
     got = [bool(o[0]) for o in outputs]
     want = [bool(np.linalg.norm(c.args[0]) < c.args[1]) for c in cases]
     ok = [a == b for a, b in zip(got, want, strict=True)]
-    why = ""
-    if not all(ok):
-        slips = {"the largest entry |dx_i| is not the step's length: use the 2-norm ||dx|| of all entries":
-                 lambda dx: np.abs(dx).max(), "||dx||^2 is compared, not ||dx||": lambda dx: np.sum(dx * dx),
-                 "the sum of |dx_i| is not the step's length: use the 2-norm": lambda dx: np.abs(dx).sum()}
-        why = next((text for text, f in slips.items() if all(g == bool(f(c.args[0]) < c.args[1])
-                                                             for g, c in zip(got, cases, strict=True))),
-                   f"wrong verdict on {count_failed(ok)} steps")
+    why = "" if all(ok) else (recognise(_STEP_MISTAKES, cases, outputs)
+                              or f"wrong verdict on {count_failed(ok)} steps")
     lines.append(Line("True exactly when the 2-norm of all entries of dx is below step_tol", all(ok), why))
     return lines
 
@@ -237,8 +232,6 @@ def _cases_decrease(rng: np.random.Generator) -> list[Case]:
 
 
 def _judge_decrease(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    if all(not isinstance(o, str) and not o[0] for o in outputs):
-        return [Line("the function is written", False, "not written yet: it still returns False everywhere")]
     lines = [shape_line(outputs, [[()]] * len(cases), "returns True or False")]
     if not lines[0].ok:
         return lines

@@ -15,6 +15,7 @@ import numpy as np
 from ..analysis import covariance
 from ..core import se2
 from ..core.synthetic import lesson_arc, random_graph
+from .hints import Mistake, recognise
 from .judging import Array, Case, Exercise, Line, Output, Task, close, count_failed, dense_normal_equations, random_spd
 from .judging import shape_line as _shape_line
 
@@ -32,13 +33,6 @@ def _anchored(H: Array, anchor: int) -> Array:
     out = np.zeros((n, 3, 3))
     out[np.arange(n) != anchor] = _blocks(np.linalg.inv(H[np.ix_(keep, keep)]))
     return out
-
-
-def _untouched(outputs: list[Output]) -> bool:
-    return all(not isinstance(o, str) and all(not np.any(p) for p in o) for o in outputs)
-
-
-_NOT_WRITTEN = Line("the function is written", False, "not written yet: it still returns the placeholder zeros")
 
 
 def _spd_lines(outs: list[Array], skip_zero: bool = False) -> list[Line]:
@@ -72,29 +66,22 @@ def _cases_blocks(rng: np.random.Generator) -> list[Case]:
     return cases
 
 
-_BLOCK_HINTS = {
-    "inverse of H's block": "that inverts H's own 3x3 blocks, H_kk^-1 (the covariance given every other pose): "
-                            "the marginal is the block of the inverse, (H^-1)_kk",
-    "reciprocal diagonal": "1 / H_ii on the diagonal is not the inverse: invert all of H, then read its blocks",
-}
+_BLOCK_MISTAKES = (
+    Mistake("that inverts H's own 3x3 blocks, H_kk^-1 (the covariance given every other pose): the marginal is "
+            "the block of the inverse, (H^-1)_kk", lambda H: np.linalg.inv(_blocks(H))),
+    Mistake("1 / H_ii on the diagonal is not the inverse: invert all of H, then read its blocks",
+            lambda H: np.stack([np.diag(1.0 / np.diag(b)) for b in _blocks(H)])),
+)
 
 
 def _judge_blocks(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    if _untouched(outputs):
-        return [_NOT_WRITTEN]
     lines = [_shape_line(outputs, [[(c.args[0].shape[0] // 3, 3, 3)] for c in cases], "returns (n, 3, 3) blocks")]
     if not lines[0].ok:
         return lines
     got = [o[0] for o in outputs]
     ok = [close(g, _blocks(np.linalg.inv(c.args[0])), 1e-7, 1e-12) for c, g in zip(cases, got, strict=True)]
-    why = ""
-    if not all(ok):
-        k = ok.index(False)
-        H = cases[k].args[0]
-        variants = {"inverse of H's block": np.linalg.inv(_blocks(H)),
-                    "reciprocal diagonal": np.stack([np.diag(1.0 / np.diag(b)) for b in _blocks(H)])}
-        why = next((_BLOCK_HINTS[n] for n, v in variants.items() if close(got[k], v, 1e-6, 1e-12)),
-                   f"not the diagonal blocks of H^-1 ({count_failed(ok)} systems)")
+    why = "" if all(ok) else (recognise(_BLOCK_MISTAKES, cases, outputs)
+                              or f"not the diagonal blocks of H^-1 ({count_failed(ok)} systems)")
     lines.append(Line("equals the diagonal 3x3 blocks of H^-1 (random SPD systems and pose graphs)", all(ok), why))
     return lines + _spd_lines(got)
 
@@ -117,29 +104,34 @@ def _cases_anchored(rng: np.random.Generator) -> list[Case]:
     return cases
 
 
-_ANCHOR_HINTS = {
-    "pinv": "the pseudo-inverse of the singular H picks the minimum-norm gauge, not the anchor: remove the "
-            "anchor's rows and columns, then invert",
-    "damped": "H + eps I is invertible but its inverse is dominated by the gauge directions: hold the anchor "
-              "fixed instead (remove its rows and columns)",
-    "pose0": "the anchor is always pose 0 here: use the `anchor` argument",
-    "blocks": "that inverts H's own 3x3 blocks (the covariance given every other pose): the marginal is the "
-              "block of the inverse of the anchored H",
-}
+def _own_blocks(H: Array, anchor: int) -> Array:
+    """The slip: H's own 3x3 blocks inverted (the anchor's zero)."""
+    out = np.linalg.inv(_blocks(H))
+    out[anchor] = 0.0
+    return out
 
 
-def _anchor_variants(H: Array, anchor: int) -> dict[str, Array]:
-    eps = 1e-6 * float(np.trace(H)) / H.shape[0]
-    n = H.shape[0] // 3
-    own = np.zeros((n, 3, 3))
-    own[np.arange(n) != anchor] = np.linalg.inv(_blocks(H))[np.arange(n) != anchor]
-    return {"pinv": _blocks(np.linalg.pinv(H)), "damped": _blocks(np.linalg.inv(H + eps * np.eye(len(H)))),
-            "pose0": _anchored(H, 0), "blocks": own}
+_ANCHOR_MISTAKES = (
+    Mistake("the pseudo-inverse of the singular H picks the minimum-norm gauge, not the anchor: remove the "
+            "anchor's rows and columns, then invert", lambda H, anchor: _blocks(np.linalg.pinv(H))),
+    Mistake("H + eps I is invertible but its inverse is dominated by the gauge directions: hold the anchor fixed "
+            "instead (remove its rows and columns)",
+            lambda H, anchor: _blocks(np.linalg.inv(H + 1e-6 * float(np.trace(H)) / len(H) * np.eye(len(H))))),
+    Mistake("the anchor is always pose 0 here: use the `anchor` argument", lambda H, anchor: _anchored(H, 0)),
+    Mistake("that inverts H's own 3x3 blocks (the covariance given every other pose): the marginal is the block "
+            "of the inverse of the anchored H", _own_blocks),
+)
+
+
+def _same_but_zeros(got: list[Array], want: list[Array]) -> bool:
+    """Equal on every block but one left at zero by either (a slip may or may not zero the anchor's block)."""
+    if got[0].shape != want[0].shape:
+        return False
+    shown = np.any(want[0] != 0.0, axis=(1, 2)) & np.any(got[0] != 0.0, axis=(1, 2))
+    return int(shown.sum()) >= len(shown) - 1 and close(got[0][shown], want[0][shown], 1e-5, 1e-10)
 
 
 def _judge_anchored(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    if _untouched(outputs):
-        return [_NOT_WRITTEN]
     lines = [_shape_line(outputs, [[(c.args[0].shape[0] // 3, 3, 3)] for c in cases],
                          "returns (N, 3, 3): one block per pose, the anchor's included")]
     if not lines[0].ok:
@@ -149,13 +141,8 @@ def _judge_anchored(cases: list[Case], outputs: list[Output]) -> list[Line]:
     lines.append(Line("the anchor's block is zero (it is held fixed)", all(zero),
                       "" if all(zero) else "the anchored pose has no uncertainty: its block must be zero"))
     ok = [close(g, _anchored(*c.args), 1e-6, 1e-12) for c, g in zip(cases, got, strict=True)]
-    why = ""
-    if not all(ok):
-        k = ok.index(False)
-        others = np.arange(len(got[k])) != cases[k].args[1]  # a slip may or may not zero the anchor's block
-        why = next((_ANCHOR_HINTS[n] for n, v in _anchor_variants(*cases[k].args).items()
-                    if close(got[k][others], v[others], 1e-5, 1e-10)),
-                   f"not the blocks of the anchored H^-1 ({count_failed(ok)} systems)")
+    why = "" if all(ok) else (recognise(_ANCHOR_MISTAKES, cases, outputs, compare=_same_but_zeros)
+                              or f"not the blocks of the anchored H^-1 ({count_failed(ok)} systems)")
     lines.append(Line("the other blocks are those of (H without the anchor's rows and columns)^-1, "
                       "for pose graphs (any anchor) and random SPD systems", all(ok), why))
     arc = [(c, g) for c, g in zip(cases, got, strict=True) if c.kind == "arc"]
@@ -191,32 +178,29 @@ def _cases_frame(rng: np.random.Generator) -> list[Case]:
     return cases
 
 
-_FRAME_HINTS = {
-    "transpose": "that is M C M^T: going from the world to the pose's frame rotates by R(theta)^T, so it is "
-                 "M^T C M with M = blockdiag(R(theta), 1)",
-    "xy_only": "the x-theta and y-theta covariances must turn too: rotate with the whole 3x3 M, not only the "
-               "2x2 block",
-}
+def _xy_only(C: Array, theta: float) -> Array:
+    """The slip: only the x-y block rotated."""
+    out = np.array(C, dtype=float)
+    out[:2, :2] = se2.rot(theta).T @ out[:2, :2] @ se2.rot(theta)
+    return out
+
+
+_FRAME_MISTAKES = (
+    Mistake("that is M C M^T: going from the world to the pose's frame rotates by R(theta)^T, so it is M^T C M "
+            "with M = blockdiag(R(theta), 1)",
+            lambda C, theta: se2.retract_jacobian(theta) @ C @ se2.retract_jacobian(theta).T),
+    Mistake("the x-theta and y-theta covariances must turn too: rotate with the whole 3x3 M, not only the 2x2 "
+            "block", _xy_only),
+)
 
 
 def _judge_frame(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    if _untouched(outputs):
-        return [_NOT_WRITTEN]
     lines = [_shape_line(outputs, [[(3, 3)]] * len(cases), "returns a 3x3 matrix")]
     if not lines[0].ok:
         return lines
     got = [o[0] for o in outputs]
     ok = [close(g, covariance.to_pose_frame(*c.args), 1e-9, 1e-13) for c, g in zip(cases, got, strict=True)]
-    why = ""
-    if not all(ok):
-        k = ok.index(False)
-        C, th = cases[k].args
-        M = se2.retract_jacobian(th)
-        xy = C.copy()
-        xy[:2, :2] = se2.rot(th).T @ C[:2, :2] @ se2.rot(th)
-        variants = {"transpose": M @ C @ M.T, "xy_only": xy}
-        why = next((_FRAME_HINTS[n] for n, v in variants.items() if close(got[k], v, 1e-9, 1e-13)),
-                   f"not M^T C M ({count_failed(ok)} cases)")
+    why = "" if all(ok) else (recognise(_FRAME_MISTAKES, cases, outputs) or f"not M^T C M ({count_failed(ok)} cases)")
     lines.append(Line("equals M^T C M, M = blockdiag(R(theta), 1)", all(ok), why))
     q = next(g for c, g in zip(cases, got, strict=True) if c.kind == "quarter")
     ok = close(np.diag(q), [0.01, 0.04, 0.002], 1e-9, 1e-13)

@@ -13,15 +13,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..core import se2
+from .hints import Mistake, recognise, with_angle
 from .judging import Array, Case, Exercise, Line, Output, Task, angle_close, close, count_failed, random_pose
 from .judging import shape_line as _shape_line
-
-
-def _untouched(outputs: list[Output]) -> bool:
-    return all(not isinstance(o, str) and all(not np.any(p) for p in o) for o in outputs)
-
-
-_NOT_WRITTEN = Line("the function is written", False, "not written yet: it still returns the placeholder zeros")
 
 
 def _pose_close(a: Array, b: Array, rtol: float = 1e-9, atol: float = 1e-10) -> bool:
@@ -66,11 +60,11 @@ _EXP_HINTS = {
     "rotate": "R(w) [v_x, v_y] moves straight along the final heading; the arc is V(w) [v_x, v_y]",
     "halfway": "R(w/2) [v_x, v_y] has the arc's direction but not its length (the chord is shorter): V(w)",
 }
+_EXP_MISTAKES = tuple(Mistake(hint, lambda v, slip=slip: _exp_variants(np.asarray(v, float))[slip])
+                      for slip, hint in _EXP_HINTS.items())
 
 
 def _judge_exp(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    if _untouched(outputs):
-        return [_NOT_WRITTEN]
     lines = [_shape_line(outputs, [[(3,)]] * len(cases), "returns a pose (3,), finite (no division by w = 0)")]
     if not lines[0].ok:
         return lines
@@ -91,11 +85,8 @@ def _judge_exp(cases: list[Case], outputs: list[Output]) -> list[Line]:
     for grp in groups:
         part = {c.kind: got[k] for k, c in enumerate(cases) if c.meta.get("group") == grp}
         sub.append(_pose_close(se2.compose(part["s"], part["t"]), part["sum"], 1e-8, 1e-9))
-    why = ""
-    if not all(sub):
-        k = next(k for k, c in enumerate(cases) if c.kind == "random")
-        why = next((_EXP_HINTS[n] for n, v in _exp_variants(cases[k].args[0]).items()
-                    if _pose_close(got[k], v, 1e-8, 1e-9)), f"the property fails ({count_failed(sub)} velocities)")
+    why = "" if all(sub) else (recognise(_EXP_MISTAKES, cases, outputs, compare=with_angle)
+                               or f"the property fails ({count_failed(sub)} velocities)")
     lines.append(Line("Exp(s v) o Exp(t v) = Exp((s + t) v) (a constant velocity for s, then for t)", all(sub), why))
     small = next(k for k, c in enumerate(cases) if c.kind == "small")
     v = cases[small].meta["v"]
@@ -140,10 +131,10 @@ def _cases_local(rng: np.random.Generator) -> list[Case]:
     return cases
 
 
-def _local_variants(xi: Array, xj: Array, z: Array) -> dict[str, tuple[Array, Array]]:
+def _transposed(xi: Array, xj: Array, z: Array) -> tuple[Array, Array]:
+    """The slip: the global Jacobians times M^T."""
     A, B = se2.between_jacobians(xi, xj, z)
-    Mi, Mj = se2.retract_jacobian(xi[2]), se2.retract_jacobian(xj[2])
-    return {"global": (A, B), "transpose": (A @ Mi.T, B @ Mj.T), "left": _left_fd(xi, xj, z)}
+    return A @ se2.retract_jacobian(xi[2]).T, B @ se2.retract_jacobian(xj[2]).T
 
 
 def _left_fd(xi: Array, xj: Array, z: Array, h: float = 1e-6) -> tuple[Array, Array]:
@@ -161,17 +152,15 @@ def _left_fd(xi: Array, xj: Array, z: Array, h: float = 1e-6) -> tuple[Array, Ar
     return out[0], out[1]
 
 
-_LOCAL_HINTS = {
-    "global": "these are the global Jacobians de/dx (exercise 3): a local step d moves x by M(theta) d, so "
-              "multiply by M = blockdiag(R(theta), 1) of that pose",
-    "transpose": "the chain rule multiplies by M(theta) = d(x o Exp(d))/dd on the right, not by M^T",
-    "left": "that perturbs on the left, Exp(d) o x (a step in the world frame); the update is x o Exp(d)",
-}
+_LOCAL_MISTAKES = (
+    Mistake("these are the global Jacobians de/dx (exercise 3): a local step d moves x by M(theta) d, so multiply "
+            "by M = blockdiag(R(theta), 1) of that pose", se2.between_jacobians),
+    Mistake("the chain rule multiplies by M(theta) = d(x o Exp(d))/dd on the right, not by M^T", _transposed),
+    Mistake("that perturbs on the left, Exp(d) o x (a step in the world frame); the update is x o Exp(d)", _left_fd),
+)
 
 
 def _judge_local(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    if _untouched(outputs):
-        return [_NOT_WRITTEN]
     lines = [_shape_line(outputs, [[(3, 3), (3, 3)]] * len(cases), "returns A and B, each 3x3")]
     if not lines[0].ok:
         return lines
@@ -179,12 +168,9 @@ def _judge_local(cases: list[Case], outputs: list[Output]) -> list[Line]:
     for m, name in ((0, "A = de/dd_i"), (1, "B = de/dd_j")):
         ok = [bool(np.all(np.abs(o[m] - f[m]) <= 1e-5 * (1.0 + np.abs(f[m])))) for o, f in zip(outputs, fd,
                                                                                                    strict=True)]
-        why = ""
-        if not all(ok):
-            k = ok.index(False)
-            why = next((_LOCAL_HINTS[n] for n, v in _local_variants(*cases[k].args).items()
-                        if close(outputs[k][m], v[m], 1e-5, 1e-7)),
-                       f"differs from finite differences on the manifold ({count_failed(ok)} edges)")
+        why = "" if all(ok) else (
+            recognise(_LOCAL_MISTAKES, cases, outputs, n_out=2, compare=lambda g, w, m=m: close(g[m], w[m], 1e-5, 1e-7))
+            or f"differs from finite differences on the manifold ({count_failed(ok)} edges)")
         lines.append(Line(f"{name} matches central differences of e(x_i o Exp(d_i), x_j o Exp(d_j)) at d = 0",
                           all(ok), why))
     ref = [se2.between_jacobians_local(*c.args) for c in cases]
