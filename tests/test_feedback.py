@@ -292,6 +292,14 @@ MISTAKES += [
     ("ex06_lm", "lm_step", "def lm_step(H, g, lam):\n    return np.linalg.solve(H, -g)\n", "lambda is not used"),
     ("ex06_lm", "lm_step", "def lm_step(H, g, lam):\n    return np.linalg.solve(H + lam * np.diag(np.diag(H)), -g)\n",
      "lambda diag(H)"),
+    ("ex07_robust_kernels", "huber_weight", "def huber_weight(s, c):\n    s = np.asarray(s, float)\n"
+     "    return np.where(s <= c, 1.0, c / np.maximum(s, c))\n", "you compared s with c"),
+    ("ex07_robust_kernels", "huber_weight", "def huber_weight(s, c):\n    s = np.asarray(s, float)\n"
+     "    return np.where(np.sqrt(s) <= c, 1.0, c / np.maximum(s, 1e-300))\n", "you used c / s"),
+    ("ex07_robust_kernels", "cauchy_weight", "def cauchy_weight(s, c):\n    return c / (c + np.asarray(s, float))\n",
+     "c where c^2 belongs"),
+    ("ex07_robust_kernels", "cauchy_weight", "def cauchy_weight(s, c):\n"
+     "    return c / np.sqrt(c ** 2 + np.asarray(s, float))\n", "square root of the Cauchy weight"),
 ]
 
 

@@ -15,6 +15,7 @@ from ..core import se2
 from ..core.graph import PoseGraph
 from ..core.synthetic import random_graph
 from ..optimize import linearize
+from .hints import Mistake, recognise
 from .judging import (
     Array,
     Case,
@@ -50,6 +51,38 @@ def _cases_weight(rng: np.random.Generator) -> list[Case]:
     cases.append(Case((s, 2.0), "scale_a"))
     cases.append(Case((4.0 * s, 4.0), "scale_b"))  # s -> k^2 s with c -> k c: the same weights
     return cases
+
+
+def _huber_on(s: Array, c: float, power: float) -> Array:
+    """Huber's weight with s itself (power 1) or sqrt(s) (power 1/2, right) compared with c."""
+    r = np.asarray(s, float) ** power
+    return np.where(r <= c, 1.0, c / np.where(r <= c, 1.0, r))
+
+
+_SQUARED = "s is the squared error e^T Omega e and c is in units of sqrt(s)"
+_WEIGHT_MISTAKES = {
+    "huber": (
+        Mistake(f"you compared s with c: {_SQUARED}, so compare sqrt(s) with c and use w = c / sqrt(s) outside",
+                lambda s, c: _huber_on(s, c, 1.0)),
+        Mistake(f"outside the scale you used c / s: {_SQUARED}; the weight is c / sqrt(s)",
+                lambda s, c: np.where(np.sqrt(np.asarray(s, float)) <= c, 1.0,
+                                      c / np.maximum(np.asarray(s, float), 1e-300))),
+    ),
+    "cauchy": (
+        Mistake(f"you used c where c^2 belongs: {_SQUARED}, so the weight is c^2 / (c^2 + s)",
+                lambda s, c: c / (c + np.asarray(s, float))),
+        Mistake("that is the square root of the Cauchy weight; w = c^2 / (c^2 + s) itself",
+                lambda s, c: c / np.sqrt(c * c + np.asarray(s, float))),
+    ),
+}
+
+
+def _with_hint(lines: list[Line], hint: str) -> list[Line]:
+    """The first failing line says what the mistake is, the others what they checked."""
+    if hint:
+        k = next(k for k, line in enumerate(lines) if not line.ok)
+        lines[k] = Line(lines[k].what, False, hint)
+    return lines
 
 
 def _judge_weight(name: str):
@@ -93,7 +126,9 @@ def _judge_weight(name: str):
         ok = bool(a and b) and close(a[0], b[0], 1e-12, 1e-15)
         lines.append(Line("c is in units of sqrt(s): w(k^2 s; k c) = w(s; c)", ok,
                           "" if ok else "scaling the error and c together must not change the weight"))
-        return lines
+        if all(line.ok for line in lines):
+            return lines
+        return _with_hint(lines, recognise(_WEIGHT_MISTAKES[name], cases, outputs))
 
     return judge
 
