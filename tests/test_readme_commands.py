@@ -77,6 +77,10 @@ def clone(tmp_path_factory) -> Path:
             (out / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src, out / name)
     (out / ".venv").symlink_to(Path(sys.prefix), target_is_directory=True)
+    data = os.environ.get("POSEGRAPH_LESSON_DATA")
+    if data and Path(data).is_dir():  # the real maps beside the clone, where the README's commands find them
+        (out.parent / "shared").mkdir()
+        (out.parent / "shared" / "datasets").symlink_to(Path(data).resolve(), target_is_directory=True)
     return out
 
 
@@ -113,6 +117,13 @@ def test_the_grading_benchmark_in_its_short_mode(clone):
     assert "`python benchmarks/grade_bench.py" in README
     out = run(clone, "python benchmarks/grade_bench.py --copies 1")
     assert re.search(r"full marks: (\d+) / \1\b", out.stdout), out.stdout
+
+
+def test_solving_a_real_map_as_written(clone):
+    if not (clone.parent / "shared" / "datasets" / "m3500a.g2o").is_file():
+        pytest.skip("the real maps are not beside the checkout (POSEGRAPH_LESSON_DATA)")
+    out = run(clone, block_with("python -m posegraph_lesson solve ../shared/datasets/"))
+    assert "error" not in out.stderr.lower(), out.stderr
 
 
 def _gradebook_points(course: Path, exercise: str) -> dict[str, float]:
