@@ -469,6 +469,9 @@ def names_graded(tmp_path_factory: pytest.TempPathFactory):
             f.write(solution if k < 2 else b"{}")  # two are graded in kernels, the others are invalid JSON
     os.symlink(SOLUTIONS / "ex02_between_error.ipynb", subs / "link_to_solution.ipynb")
     os.symlink(SOLUTIONS, subs / "linked_folder")
+    os.mkfifo(subs / "fifo.ipynb")  # would block a reader that does not look first
+    with open(subs / "huge.ipynb", "wb") as f:
+        f.truncate(33 * 2**20)  # sparse: over the size limit without using the disk
     out = base / "out" / "grades.csv"
     graded = grader.grade_folder(subs, out, timeout=60, jobs=2)
     with open(out, newline="", encoding="utf-8") as f:
@@ -481,8 +484,9 @@ def test_every_name_gets_one_row_and_one_feedback_file(names_graded):
 
     graded, rows, out = names_graded
     names = {os.fsdecode(n) for n in NAMES}
-    assert {g.submission for g in graded} == names | {"link_to_solution.ipynb", "linked_folder/"}
-    assert len(rows) == len(graded) == len(names) + 2
+    special = {"link_to_solution.ipynb", "linked_folder/", "fifo.ipynb", "huge.ipynb"}
+    assert {g.submission for g in graded} == names | special
+    assert len(rows) == len(graded) == len(names) + len(special)
     fb = results.feedback_dir(out)
     files = [p for p in fb.rglob("*") if p.is_file()]
     assert len(files) == len(graded)  # no two submissions share a feedback file
@@ -515,6 +519,8 @@ def test_symbolic_links_are_refused_with_the_reason(names_graded):
     assert by_name["linked_folder/"]["status"] == "refused"
     text = (results.feedback_dir(out) / "link_to_solution.ipynb.txt").read_text(encoding="utf-8")
     assert "not graded: it is a symbolic link" in text
+    assert by_name["fifo.ipynb"]["status"] == by_name["huge.ipynb"]["status"] == "refused"
+    assert "over the limit" in (results.feedback_dir(out) / "huge.ipynb.txt").read_text(encoding="utf-8")
 
 
 # A task function that plants a decompression bomb (and a lying header) where the grader's cell will

@@ -513,3 +513,19 @@ def test_a_rebuilt_or_hidden_reference_is_named(side_by_side):
     assert "wrap() switched off the grader's call tracing: 0 points" in text
     assert "relative_pose() calls the package's own posegraph_lesson.core.se2.relative_pose: 0 points" in text
     assert "between_error() calls the package's own posegraph_lesson.core.se2.between_error: 0 points" in text
+
+
+def test_a_kernel_s_socket_files_are_gone_once_the_grader_is_connected(tmp_path):
+    import time
+
+    from posegraph_lesson.grading.kernel import Kernel
+
+    kernel = Kernel(tmp_path, 2048, 60)
+    try:
+        assert (kernel.own / "connection.json").is_file()  # the key and the socket paths, until it is ready
+        assert kernel.wait_ready(time.monotonic() + 60).status == "ok"
+        assert [p.name for p in kernel.own.iterdir()] == ["kernel.log"]
+        assert kernel.run("x = 1", time.monotonic() + 30).status == "ok"  # the channel lives on
+        assert oct(kernel.own.stat().st_mode & 0o777) == "0o700" and len(kernel.own.name) == 32
+    finally:
+        kernel.kill()
