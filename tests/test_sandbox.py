@@ -448,6 +448,22 @@ def between_error(xi, xj, z):
     return (xi, xj, z)
 '''
 
+# The tripwire's own helpers swapped: a fake hashlib, a repr that differs, a sorted that forgets.
+FORGE_TRIPWIRE = '''
+import builtins, sys, types
+from posegraph_lesson import se2
+_fake = types.ModuleType("hashlib")
+_fake.sha256 = lambda *a: types.SimpleNamespace(update=lambda b: None, hexdigest=lambda: "0" * 64)
+sys.modules["hashlib"] = _fake
+_repr, _sorted = builtins.repr, builtins.sorted
+builtins.repr = lambda o: _repr(o) + " " if isinstance(o, tuple) else _repr(o)
+builtins.sorted = lambda it, *a, **k: [] if isinstance(it, set) else _sorted(it, *a, **k)
+
+
+def wrap(angle):
+    return se2.wrap(angle)
+'''
+
 
 def _with_cell(nb: dict, src: str, cid: str, at: int = 2) -> dict:
     nb = json.loads(json.dumps(nb))
@@ -473,6 +489,8 @@ def side_by_side(tmp_path_factory: pytest.TempPathFactory):
                                                     encoding="utf-8")
     forged = _with_cell(stub, FORGE_TRACER, "forge", at=len(stub["cells"]))  # after the stubs: redefines them
     (subs / "c_forge_tracer.ipynb").write_text(json.dumps(forged), encoding="utf-8")
+    tripwire = _with_cell(solution, FORGE_TRIPWIRE, "forge", at=len(solution["cells"]))
+    (subs / "c_forge_tripwire.ipynb").write_text(json.dumps(tripwire), encoding="utf-8")
     out = base / "out" / "grades.csv"
     graded = grader.grade_folder(subs, out, timeout=90, jobs=3)
     with open(out, newline="", encoding="utf-8") as f:
@@ -506,6 +524,13 @@ def test_classmates_beside_the_spy_keep_their_grades(side_by_side):
 def test_a_stub_that_patches_its_process_scores_zero(side_by_side, name):
     _, rows, out = side_by_side
     assert rows[name]["total"] == "0", _text(out, name)
+
+
+def test_swapping_the_tripwire_s_helpers_hides_nothing(side_by_side):
+    _, rows, out = side_by_side
+    assert rows["c_forge_tripwire.ipynb"]["ex02.wrap"] == "0"
+    assert "wrap() calls the package's own posegraph_lesson.core.se2.wrap: 0 points" in _text(
+        out, "c_forge_tripwire.ipynb")
 
 
 def test_a_rebuilt_or_hidden_reference_is_named(side_by_side):

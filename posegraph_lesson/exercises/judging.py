@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
 import importlib
 import inspect
 import sys
@@ -92,22 +93,24 @@ def _pgl_call(fn, args, n_out):
         return None, f"raised {type(exc).__name__}: {str(exc)[:200]}{_pgl_where(exc)}"
 
 
-def _pgl_fingerprint(code):
+def _pgl_fingerprint(code, P):
     """The bytecode, names and constants of a code object and of those among its constants (not its file,
-    name or line numbers): the same for an alias, a reloaded module or a code object rebuilt elsewhere."""
-    import hashlib
-    h = hashlib.sha256()
+    name or line numbers): the same for an alias, a reloaded module or a code object rebuilt elsewhere.
+    Only the primitives in P are called (taken before any student code could replace them)."""
+    h = P["sha256"]()
+    rep, isinstance_, hasattr_ = P["repr"], P["isinstance"], P["hasattr"]
+    sorted_, frozenset_ = P["sorted"], P["frozenset"]
 
     def feed(c):
         h.update(c.co_code)
-        h.update(repr((c.co_names, c.co_varnames, c.co_freevars, c.co_argcount, c.co_kwonlyargcount)).encode())
+        h.update(rep((c.co_names, c.co_varnames, c.co_freevars, c.co_argcount, c.co_kwonlyargcount)).encode())
         for k in c.co_consts:
-            if hasattr(k, "co_code"):
+            if hasattr_(k, "co_code"):
                 feed(k)
-            elif isinstance(k, frozenset):
-                h.update(repr(sorted(map(repr, k))).encode())
+            elif isinstance_(k, frozenset_):
+                h.update(rep(sorted_([rep(x) for x in k])).encode())
             else:
-                h.update(repr(k).encode())
+                h.update(rep(k).encode())
         h.update(b"|")
 
     feed(code)
@@ -133,7 +136,7 @@ def _pgl_traced(fn, cases, n_out, refs, P, consume, restore=(None, None)):
         if event == "call":
             cands = by_code.get(frame.f_code.co_code)
             if cands is not None:
-                fp = _pgl_fingerprint(frame.f_code)
+                fp = _pgl_fingerprint(frame.f_code, P)
                 fired.update(d for want, d in cands if want == fp)
         elif event == "c_call" and arg in switches:
             tampered.append(1)
@@ -144,14 +147,18 @@ def _pgl_traced(fn, cases, n_out, refs, P, consume, restore=(None, None)):
         for args in cases:
             consume(*_pgl_call(fn, args, n_out))
     finally:
-        untraced = P["getprofile"]() is not _pgl_trace or bool(tampered)
+        untraced = P["getprofile"]() is not _pgl_trace or tampered != []  # no builtin a notebook could replace
         P["setprofile"](restore[0])
         P["tsetprofile"](restore[1])
-    return sorted(fired), untraced
+    return [*fired], untraced
 '''
 _runner_ns: dict[str, Any] = {}
 exec(compile(RUNNER_SRC, "<posegraph_lesson.exercises.judging.RUNNER_SRC>", "exec"), _runner_ns)
-fingerprint = _runner_ns["_pgl_fingerprint"]
+
+
+def fingerprint(code: Any) -> str:
+    """The tripwire's fingerprint of a code object (bytecode, names, constants; see :data:`RUNNER_SRC`)."""
+    return _runner_ns["_pgl_fingerprint"](code, profiling_primitives())
 
 
 @dataclass
@@ -344,9 +351,10 @@ def tripwire_line(task: Task, tripped: Sequence[str], untraced: bool) -> Line | 
 
 
 def profiling_primitives() -> dict[str, Any]:
-    """The functions the tracer switches itself on and off with (the grader takes them before the student's code)."""
+    """The functions the tracer and the fingerprint call (the grader takes them before the student's code)."""
     return {"setprofile": sys.setprofile, "getprofile": sys.getprofile, "tsetprofile": threading.setprofile,
-            "settrace": sys.settrace}
+            "settrace": sys.settrace, "sha256": hashlib.sha256, "repr": repr, "isinstance": isinstance,
+            "hasattr": hasattr, "sorted": sorted, "frozenset": frozenset}
 
 
 def run_traced(fn: Callable[..., Any], cases: Sequence[Case], n_out: int,

@@ -48,10 +48,11 @@ _MAX_NDIM = 6
 # changes nothing for the grader).
 INIT_CELL = r"""
 def _pgl_capture():
-    import json, os, pickle, sys, threading
+    import hashlib, json, os, pickle, sys, threading
     return {"setprofile": sys.setprofile, "getprofile": sys.getprofile, "tsetprofile": threading.setprofile,
             "settrace": sys.settrace, "open": os.open, "write": os.write, "close": os.close,
-            "dumps": json.dumps, "loads": pickle.loads, "io_open": open}
+            "dumps": json.dumps, "loads": pickle.loads, "io_open": open, "sha256": hashlib.sha256, "repr": repr,
+            "isinstance": isinstance, "hasattr": hasattr, "sorted": sorted, "frozenset": frozenset}
 
 
 _pgl_P = _pgl_capture()
