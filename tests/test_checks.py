@@ -357,6 +357,7 @@ def test_points_and_columns():
     assert {ex: exercises.max_points(ex) for ex in exercises.EXERCISES} == {
         "ex01_map_objective": 4, "ex02_between_error": 4, "ex03_jacobians": 4,
         "ex04_normal_equations": 6, "ex05_gauge": 4, "ex06_lm": 5, "ex07_robust_kernels": 4,
-        "ex08_schur_complement": 3}
+        "ex08_schur_complement": 3, "ex09_initial_guesses": 5, "ex10_stopping_rules": 4,
+        "ex11_pose_covariances": 4, "ex12_manifold_jacobians": 3}
     cols = [t.column for tasks in exercises.EXERCISES.values() for t in tasks]
     assert len(cols) == len(set(cols)) and cols[0] == "ex01.weighted_squared_error"
