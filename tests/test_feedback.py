@@ -313,3 +313,26 @@ def test_a_classic_mistake_gets_its_own_hint(exercise, name, source, hint, tmp_p
     assert not r.passed and hint in why(r), r.report()
     others = [m[3] for m in MISTAKES if m[:2] == (exercise, name) and m[3] != hint]
     assert not any(o in why(r) for o in others), r.report()
+
+
+# --- the same lines from the grader ------------------------------------------------------------------------------
+
+
+def test_the_grader_prints_the_check_cells_lines(tmp_path):
+    """One notebook graded for real: the tripwire line is the check cell's, the exception names the student's line."""
+    from posegraph_lesson.grading import grader
+
+    nb = json.loads((ROOT / "solutions" / "ex02_between_error.ipynb").read_text(encoding="utf-8"))
+    sources = {"wrap": "def wrap(angle):\n    return se2.wrap(angle)\n",
+               "relative_pose": "def helper(x):\n    return x[5]\n\n\n"
+                                "def relative_pose(xi, xj):\n    return helper(xj - xi)\n"}
+    for cell in nb["cells"]:
+        for name, src in sources.items():
+            if cell.get("id") == f"ex02_between_error-{name}-solution":
+                cell["source"] = src
+    (tmp_path / "s.ipynb").write_text(json.dumps(nb), encoding="utf-8")
+    r = grader.grade_notebook(tmp_path / "s.ipynb", timeout=120)
+    text = r.feedback() if callable(r.feedback) else r.feedback
+    check = exercises.run_check("ex02_between_error", "wrap", student(sources["wrap"], tmp_path, "wrap"))
+    assert f"[FAIL] {check.lines[0].what}\n         -> {check.lines[0].why}" in text
+    assert "raised IndexError" in text and "(in helper(), line 2 of its cell: return x[5])" in text
