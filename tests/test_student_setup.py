@@ -136,3 +136,19 @@ def test_the_student_lab_config_takes_effect(monkeypatch):
     assert found.get("jupyterlab") is True
     assert not any(on for name, on in found.items() if name.startswith("nbgrader"))
     assert get_static_page_config(level="all")["disabledExtensions"].get("@jupyter/nbgrader") is True
+
+
+def test_the_readme_says_what_the_file_browser_and_the_sliders_show():
+    """The README's (and so the book's student guide's) words on the first screen match the notebooks."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    import browser_helpers as bh
+
+    readme = " ".join((ROOT / "README.md").read_text(encoding="utf-8").split())
+    numbers = sorted(p.name[:2] for p in (ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
+    course = [n for n in numbers if int(n) < 90]
+    appendices = [n for n in numbers if int(n) >= 90]
+    assert course == [f"{k:02d}" for k in range(len(course))]
+    assert (f"the course's notebooks 00 to {course[-1]} in reading order, then the instructor appendices "
+            f"{' and '.join(appendices)}") in readme
+    sliders = [p.name[:2] for p in sorted((ROOT / "notebooks").glob("*.ipynb")) if bh.has_widgets(p)]
+    assert f"Notebooks with sliders ({', '.join(sliders)})" in readme
