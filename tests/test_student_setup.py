@@ -23,7 +23,7 @@ from packaging.utils import canonicalize_name
 
 ROOT = Path(__file__).resolve().parents[1]
 DEV_TOOLS = {"pytest", "nbval", "nbgrader", "sphinx", "myst-nb", "playwright", "ruff", "hypothesis", "nbstripout",
-             "pytest-xdist"}
+             "pytest-xdist", "dask", "distributed"}
 STUDENT_NEEDS = {"jupyterlab", "ipykernel", "ipywidgets", "numpy", "scipy", "sympy", "matplotlib"}
 
 
@@ -90,9 +90,10 @@ def test_make_lab_installs_the_lab_extra_only(tmp_path):
     assert re.search(r"JUPYTER_CONFIG_PATH=\S*tools/lab_config \S*jupyter lab", plan), plan
 
 
-@pytest.mark.parametrize("target", ["test", "instructor"])
-def test_the_instructor_targets_install_the_tools(target, tmp_path):
-    assert _installed_extras(_plan(target, tmp_path)) == ["dev,book", "fast"]
+@pytest.mark.parametrize(("target", "extras"), [("test", ["dev,book", "fast", "cluster"]),
+                                               ("instructor", ["dev,book", "fast"])])
+def test_the_instructor_targets_install_the_tools(target, extras, tmp_path):
+    assert _installed_extras(_plan(target, tmp_path)) == extras
 
 
 def test_lab_then_test_and_back_use_their_own_stamps(tmp_path):
@@ -100,7 +101,7 @@ def test_lab_then_test_and_back_use_their_own_stamps(tmp_path):
     venv = tmp_path / "venv"
     venv.mkdir()
     (venv / ".installed-lab").touch()  # as if `make lab` had run (newer than pyproject.toml)
-    assert _installed_extras(_plan("test", tmp_path)) == ["dev,book", "fast"]
+    assert _installed_extras(_plan("instructor", tmp_path)) == ["dev,book", "fast"]
     (venv / ".installed-dev-book").touch()
     assert _installed_extras(_plan("lab", tmp_path)) == []
     (venv / ".installed-lab").unlink()
