@@ -106,7 +106,7 @@ def test_grading_a_folder_as_written(clone):
     subs.mkdir()
     shutil.copy(clone / "solutions" / "ex02_between_error.ipynb", subs / "alice.ipynb")
     shutil.copy(clone / "exercises" / "ex05_gauge.ipynb", subs / "bob.ipynb")
-    run(clone, block_with("python -m posegraph_lesson grade"))
+    run(clone, block_with("python -m posegraph_lesson grade submissions/"))
     with open(clone / "grades.csv", newline="", encoding="utf-8") as f:
         rows = {r["submission"]: r for r in csv.DictReader(f)}
     assert (rows["alice.ipynb"]["total"], rows["alice.ipynb"]["status"]) == ("4", "ok")
