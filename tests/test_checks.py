@@ -270,8 +270,9 @@ def test_schur_that_ignores_the_order_of_keep_fails(solved):
 
 
 def test_conditional_covariance_is_not_the_marginal():
-    def marginal_covariance(H, keep):
-        return np.linalg.inv(_blocks(H, keep)[0])
+    def marginal_covariance(H, keep):  # H_kk^-1 by a solve (an inverse function is ruled out by itself)
+        Hkk = _blocks(H, keep)[0]
+        return np.linalg.solve(Hkk, np.eye(len(Hkk)))
 
     _one(failed("ex08_schur_complement", "marginal_covariance", marginal_covariance), "not H_kk^-1")
 
