@@ -90,7 +90,7 @@ def test_a_wrong_closure_conflicts_with_the_right_ones(world):
     g, out = synthetic.add_outliers(world, 1, kind="random", seed=2)
     lc = np.flatnonzero(robust.loop_closure_mask(g))
     cs = ClosureSet.from_graph(g, lc)
-    p, q = cs.conflicts(16.27)
+    p, q, _ = cs.conflicts(16.27)
     bad = np.flatnonzero(out[lc])[0]
     assert np.count_nonzero((p == bad) | (q == bad)) > 5
 
@@ -148,6 +148,15 @@ def test_robust_solve_on_small_real_maps(name, kind, count, group_size, seed):
     graph = datasets.load(name)
     reference = levenberg_marquardt(graph, init="odometry").poses
     _check_robust_solve(graph, reference, kind, count, group_size, seed)
+
+
+@needs_data
+@pytest.mark.parametrize("count", [300, 1000])
+def test_robust_solve_when_wrong_closures_outnumber_the_right_ones(count):
+    """Ring has 26 true closures: the vote must not be won by hundreds of mutually unrelated wrong ones."""
+    graph = datasets.load("ring")
+    reference = levenberg_marquardt(graph, init="odometry").poses
+    _check_robust_solve(graph, reference, "random", count, 10, seed=31)
 
 
 @needs_data

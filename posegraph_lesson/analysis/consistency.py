@@ -127,8 +127,8 @@ class ClosureSet:
         return np.einsum("ki,ki->k", r, np.linalg.solve(cov, r[..., None])[..., 0])
 
     def conflicts(self, threshold: float, max_pairs: int = 2_500_000,
-                  chunk: int = 400_000) -> tuple[IntArray, IntArray]:
-        """Pairs ``p < q`` whose cycle test exceeds ``threshold``: two index arrays (K,).
+                  chunk: int = 400_000) -> tuple[IntArray, IntArray, Array]:
+        """Pairs ``p < q`` whose cycle test exceeds ``threshold``: two index arrays (K,) and their statistics (K,).
 
         Every pair is tested when there are at most ``max_pairs``; beyond that (a map with ten thousand
         closures has fifty million pairs) every closure is tested against its 32 neighbours in the order
@@ -146,15 +146,15 @@ class ClosureSet:
             u, v = rng.integers(0, c, m), rng.integers(0, c, m)
             ok = u != v
             p, q = _unique_pairs(np.r_[p1, np.minimum(u, v)[ok]], np.r_[q1, np.maximum(u, v)[ok]], c)
-        keep_p, keep_q = [], []
+        keep_p, keep_q, keep_v = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0)]
         for s0 in range(0, len(p), chunk):
             pp, qq = p[s0:s0 + chunk], q[s0:s0 + chunk]
-            bad = self.pair_chi2(pp, qq) > threshold
+            v = self.pair_chi2(pp, qq)
+            bad = v > threshold
             keep_p.append(pp[bad])
             keep_q.append(qq[bad])
-        if not keep_p:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        return np.concatenate(keep_p), np.concatenate(keep_q)
+            keep_v.append(v[bad])
+        return np.concatenate(keep_p), np.concatenate(keep_q), np.concatenate(keep_v)
 
     def neighbour_pairs(self, k: int = 32) -> tuple[IntArray, IntArray]:
         """Each closure with the next ``k`` in the order of ``a`` and of ``b`` (p < q, unique)."""
@@ -205,32 +205,48 @@ def evidence(unary: Array, scale: float, gate: float) -> Array:
     return np.maximum(tail - float(stats.chi2.logsf(gate / scale, 3)), 0.0)
 
 
-def heaviest_consistent_set(n: int, p: IntArray, q: IntArray, weight: Array) -> NDArray[np.bool_]:
+def heaviest_consistent_set(n: int, p: IntArray, q: IntArray, weight: Array, seeds: int = 10) -> NDArray[np.bool_]:
     """A set of the ``n`` closures with no conflicting pair ``(p[k], q[k])`` and a large total weight (n,).
 
     PCM keeps the maximum clique of the consistency graph, which is the maximum independent set of the
-    conflict graph; finding it is NP-hard, so this is the greedy approximation for weighted independent
-    sets (GWMIN, Sakai et al. 2003): closures without a conflict are in; then, repeatedly, the closure
-    with the largest ``weight / (conflicts left + 1)`` is kept and its conflicting partners are dropped.
-    Weighting by :func:`evidence` rather than counting lets a few closures that agree with the odometry
+    conflict graph; finding it is NP-hard, so this grows sets greedily (GWMIN, Sakai et al. 2003): the
+    closures without a conflict left are in; then the closure with the largest ``weight / (1 + weight of
+    its conflicts left)`` is kept and its conflicting partners are dropped, until none is left. A few
+    right closures that many wrong ones contradict lose that race from an empty start, so it is run
+    again from each of the ``seeds`` heaviest closures (kept first), and the heaviest set wins.
+    Weighting by :func:`evidence` rather than counting lets closures that agree with the odometry
     outvote a larger group that agrees with it less well.
     """
     import scipy.sparse as sp
 
-    adj = sp.coo_matrix((np.ones(2 * len(p)), (np.r_[p, q], np.r_[q, p])), shape=(n, n)).tocsr()
-    adj.sum_duplicates()
-    degree = np.diff(adj.indptr).astype(float)
-    keep = degree == 0
-    alive = ~keep
     w = np.asarray(weight, dtype=float)
+    adj = sp.coo_matrix((np.ones(2 * len(p)), (np.r_[p, q], np.r_[q, p])), shape=(n, n)).tocsr()
+    adj.data[:] = 1.0  # duplicates summed: a conflict counts once
+    starts = [None, *np.argsort(-w, kind="stable")[:seeds].tolist()]
+    best, best_w = np.zeros(n, dtype=bool), -1.0
+    for seed in starts:
+        keep = _grow(adj, w, seed)
+        if w[keep].sum() > best_w + 1e-12:
+            best, best_w = keep, float(w[keep].sum())
+    return best
+
+
+def _grow(adj, w: Array, seed: int | None) -> NDArray[np.bool_]:
+    n = adj.shape[0]
+    keep, alive = np.zeros(n, dtype=bool), np.ones(n, dtype=bool)
+    if seed is not None:
+        keep[seed], alive[seed] = True, False
+        alive[adj.indices[adj.indptr[seed]:adj.indptr[seed + 1]]] = False
     while alive.any():
+        a = alive.astype(float)
+        free = alive & (adj @ a == 0)
+        keep |= free
+        alive &= ~free
+        if not alive.any():
+            break
         cand = np.flatnonzero(alive)
-        best = cand[np.argmax(w[cand] / (degree[cand] + 1.0))]
-        keep[best] = True
-        alive[best] = False
-        drop = adj.indices[adj.indptr[best]:adj.indptr[best + 1]]
-        drop = drop[alive[drop]]
-        alive[drop] = False
-        for v in drop:  # their partners lose a conflict
-            degree[adj.indices[adj.indptr[v]:adj.indptr[v + 1]]] -= 1.0
+        pressure = (adj @ (w * a))[cand]
+        best = cand[np.argmax(w[cand] / (1.0 + pressure))]
+        keep[best], alive[best] = True, False
+        alive[adj.indices[adj.indptr[best]:adj.indptr[best + 1]]] = False
     return keep

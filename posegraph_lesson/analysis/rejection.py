@@ -62,21 +62,40 @@ def consistent_closures(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5) -> 
     closures = np.flatnonzero(loop_closure_mask(graph))
     cs = ClosureSet.from_graph(graph, closures)
     unary = cs.unary_chi2()
-    scale = noise_scale(unary)
-    gate = scale * float(stats.chi2.ppf(confidence, 3))
-    p, q = cs.conflicts(gate)
+    quantile = float(stats.chi2.ppf(confidence, 3))
+    # A first scale from the lowest few statistics (right even when most candidates are wrong), then the
+    # scale of the set that first vote kept: the pairs are tested once, down to a hundredth of the gate.
+    scale = noise_scale(unary, max(0.02, 3.0 / max(len(unary), 1)))
+    low = 0.01 * scale * quantile
+    p, q, v = cs.conflicts(low)
+    for refine in (True, False):
+        gate = scale * quantile
+        keep = _vote(unary, p, q, v, scale, gate)
+        if refine and keep.any():
+            scale = noise_scale(unary[keep])
+            if scale * quantile < low:  # a gate below what was kept: test the pairs again
+                low = 0.01 * scale * quantile
+                p, q, v = cs.conflicts(low)
+    kept = ~loop_closure_mask(graph)
+    kept[closures[keep]] = True
+    bad = v > gate
+    return {"closures": closures, "kept": kept, "unary": unary, "scale": scale, "gate": gate,
+            "conflicts": (p[bad], q[bad])}
+
+
+def _vote(unary: NDArray[np.float64], p: NDArray[np.int64], q: NDArray[np.int64], v: NDArray[np.float64],
+          scale: float, gate: float) -> NDArray[np.bool_]:
+    """The closures (mask (C,)) kept by the evidence-weighted vote over the pairs whose statistic ``v`` > gate."""
     # A closure that contradicts the odometry alone is out before the vote.
     ok = unary <= gate
-    both = ok[p] & ok[q]
+    use = (v > gate) & ok[p] & ok[q]
     sub = np.flatnonzero(ok)
-    where = np.full(len(closures), -1)
+    where = np.full(len(unary), -1)
     where[sub] = np.arange(len(sub))
-    weight = evidence(unary[sub], scale, gate)
-    keep_sub = heaviest_consistent_set(len(sub), where[p[both]], where[q[both]], weight)
-    kept = ~loop_closure_mask(graph)
-    kept[closures[sub[keep_sub]]] = True
-    return {"closures": closures, "kept": kept, "unary": unary, "scale": scale, "gate": gate,
-            "conflicts": (p, q)}
+    keep_sub = heaviest_consistent_set(len(sub), where[p[use]], where[q[use]], evidence(unary[sub], scale, gate))
+    keep = np.zeros(len(unary), dtype=bool)
+    keep[sub[keep_sub]] = True
+    return keep
 
 
 def robust_solve(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5,
