@@ -65,7 +65,7 @@ def consistent_closures(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5) -> 
     quantile = float(stats.chi2.ppf(confidence, 3))
     # A first scale from the lowest few statistics (right even when most candidates are wrong), then the
     # scale of the set that first vote kept: the pairs are tested once, down to a hundredth of the gate.
-    scale = noise_scale(unary, max(0.02, 3.0 / max(len(unary), 1)))
+    scale = noise_scale(unary, min(0.1, max(0.02, 3.0 / max(len(unary), 1))))
     low = 0.01 * scale * quantile
     p, q, v = cs.conflicts(low)
     for refine in (True, False):
