@@ -98,7 +98,8 @@ def test_environment_yml_equals_pyproject(pyproject):
     conda, pip, channels = environment_yml()
     project = pyproject["project"]
     extras = project["optional-dependencies"]
-    wanted = parse_requirements(project["dependencies"] + extras["fast"] + extra_requirements(extras, "dev"))
+    # The student's environment (Binder, conda): what `make lab` installs.
+    wanted = parse_requirements(project["dependencies"] + extras["fast"] + extra_requirements(extras, "lab"))
     # python and pip are the conda environment's own; python's bound is pyproject's requires-python.
     rest = [c for c in conda if normalize(c.split(">")[0].split("=")[0]) not in ("python", "pip")]
     assert parse_requirements(rest) == wanted
@@ -122,6 +123,17 @@ def test_pyproject_dependencies_are_lower_bounded(pyproject):
     assert {"hypothesis", *TOOLS} <= set(dev)
     assert {"jupyter-client", "nbformat"} <= set(parse_requirements(extras["grader"]))
     assert pyproject["project"]["requires-python"] == ">=3.11"
+
+
+def test_dask_is_in_the_cluster_extra_only(pyproject):
+    """The grader's Dask path is the instructor's: never in what students (or `make lab`) install."""
+    project = pyproject["project"]
+    extras = project["optional-dependencies"]
+    dask = {"dask", "distributed"}
+    assert dask <= set(parse_requirements(extra_requirements(extras, "cluster")))
+    for name in ("lab", "grader", "dev"):
+        assert not dask & set(parse_requirements(extra_requirements(extras, name))), name
+    assert not dask & set(parse_requirements(project["dependencies"]))
 
 
 def _runtime_closure(name: str, seen: set[str]) -> None:
@@ -150,7 +162,7 @@ def test_plain_install_pulls_no_test_or_grading_tools():
     seen: set[str] = set()
     _runtime_closure("posegraph_lesson", seen)
     assert {"numpy", "scipy", "matplotlib", "ipywidgets"} <= seen
-    assert not seen & {"pytest", "nbval", "nbclient", "jupyter-client", "nbgrader"}, sorted(seen)
+    assert not seen & {"pytest", "nbval", "nbclient", "jupyter-client", "nbgrader", "dask", "distributed"}, sorted(seen)
 
 
 def test_ci_runs_make_test():
@@ -349,8 +361,6 @@ LAYERS = {
 #: still the SymPy derivation's.
 LAYERING_EXCEPTIONS = {
     ("posegraph_lesson.core.io", "posegraph_lesson.optimize.initial"),
-    ("posegraph_lesson.optimize.linearize", "posegraph_lesson.teach.symbolic"),
-    ("posegraph_lesson.analysis.peers", "posegraph_lesson.teach.symbolic"),
 }
 
 

@@ -17,6 +17,11 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
+import importlib
+import inspect
+import sys
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -27,13 +32,15 @@ from numpy.typing import NDArray
 from ..core import se2
 from ..core.graph import PoseGraph
 from ..optimize import linearize
+from .plaintext import quote
 
 Array = NDArray[np.float64]
 #: One case's output: the list of return values as float arrays, or the error message of the call.
 Output = list[Array] | str
 
-#: Source of the output normaliser, executed both here and in the grader's cells inside the student's
-#: kernel (one definition for both).
+#: Source of the code that calls the student's function, executed both here (the notebook's check cell) and in
+#: the grader's cells inside the student's kernel: one definition of the output normaliser, the call tracer with
+#: its tripwires on the references' code (recognised by their fingerprint), and the report of an exception's line.
 RUNNER_SRC = r'''
 def _pgl_parts(out, n_out):
     """Return values of one call as a list of float ndarrays (sparse matrices densified)."""
@@ -49,6 +56,29 @@ def _pgl_parts(out, n_out):
     return parts
 
 
+def _pgl_where(exc):
+    """' (in f(), line N of its cell: <source>)': the deepest frame of the student's own code, or ''."""
+    import linecache, os, sys
+    pkg = sys.modules.get("posegraph_lesson")
+    skip = [sys.prefix, sys.base_prefix, sys.exec_prefix]
+    if pkg is not None and getattr(pkg, "__file__", None):
+        skip.append(os.path.dirname(pkg.__file__))
+    skip = tuple(os.path.realpath(p) + os.sep for p in skip)
+    tb, found = exc.__traceback__.tb_next, None  # the first entry is _pgl_call itself
+    while tb is not None:
+        name = tb.tb_frame.f_code.co_filename
+        if not name.startswith("<") and not os.path.realpath(name).startswith(skip):
+            found = tb
+        tb = tb.tb_next
+    if found is None:
+        return ""
+    code = found.tb_frame.f_code
+    src = linecache.getline(code.co_filename, found.tb_lineno).strip()
+    cell = "ipykernel_" in code.co_filename or code.co_filename.startswith("<ipython-input")
+    place = "of its cell" if cell else f"of {os.path.basename(code.co_filename)}"
+    return f" (in {code.co_name}(), line {found.tb_lineno} {place}: {src[:120]})"
+
+
 def _pgl_call(fn, args, n_out):
     """Call fn(*args); return (parts, None) or (None, error message)."""
     if not callable(fn):
@@ -60,10 +90,75 @@ def _pgl_call(fn, args, n_out):
     except BaseException as exc:  # noqa: BLE001 - the student's code may raise anything
         if isinstance(exc, KeyboardInterrupt):
             raise
-        return None, f"raised {type(exc).__name__}: {str(exc)[:200]}"
+        return None, f"raised {type(exc).__name__}: {str(exc)[:200]}{_pgl_where(exc)}"
+
+
+def _pgl_fingerprint(code, P):
+    """The bytecode, names and constants of a code object and of those among its constants (not its file,
+    name or line numbers): the same for an alias, a reloaded module or a code object rebuilt elsewhere.
+    Only the primitives in P are called (taken before any student code could replace them)."""
+    h = P["sha256"]()
+    rep, isinstance_, hasattr_ = P["repr"], P["isinstance"], P["hasattr"]
+    sorted_, frozenset_ = P["sorted"], P["frozenset"]
+
+    def feed(c):
+        h.update(c.co_code)
+        h.update(rep((c.co_names, c.co_varnames, c.co_freevars, c.co_argcount, c.co_kwonlyargcount)).encode())
+        for k in c.co_consts:
+            if hasattr_(k, "co_code"):
+                feed(k)
+            elif isinstance_(k, frozenset_):
+                h.update(rep(sorted_([rep(x) for x in k])).encode())
+            else:
+                h.update(rep(k).encode())
+        h.update(b"|")
+
+    feed(code)
+    return h.hexdigest()
+
+
+def _pgl_traced(fn, cases, n_out, refs, P, consume, restore=(None, None)):
+    """Call fn(*args) for each args of the iterable cases and hand each (parts, error) to consume, all under
+    a call tracer with tripwires on the references' code.
+
+    refs: (dotted name, bytecode, fingerprint) of each reference; P: the profiling primitives (setprofile,
+    getprofile, tsetprofile, settrace), taken before any student code could replace them. Returns (the
+    dotted names whose code was entered, whether the tracing was switched off or tampered with); the
+    profilers in place afterwards are restore (sys's, threading's).
+    """
+    by_code = {}
+    for dotted, co_code, fp in refs:
+        by_code.setdefault(co_code, []).append((fp, dotted))
+    switches = (P["setprofile"], P["tsetprofile"], P["settrace"])
+    fired, tampered = set(), []
+
+    def _pgl_trace(frame, event, arg):  # any entry into a reference's code, however it was built or reached
+        if event == "call":
+            cands = by_code.get(frame.f_code.co_code)
+            if cands is not None:
+                fp = _pgl_fingerprint(frame.f_code, P)
+                fired.update(d for want, d in cands if want == fp)
+        elif event == "c_call" and arg in switches:
+            tampered.append(1)
+
+    P["setprofile"](_pgl_trace)
+    P["tsetprofile"](_pgl_trace)
+    try:
+        for args in cases:
+            consume(*_pgl_call(fn, args, n_out))
+    finally:
+        untraced = P["getprofile"]() is not _pgl_trace or tampered != []  # no builtin a notebook could replace
+        P["setprofile"](restore[0])
+        P["tsetprofile"](restore[1])
+    return [*fired], untraced
 '''
 _runner_ns: dict[str, Any] = {}
 exec(compile(RUNNER_SRC, "<posegraph_lesson.exercises.judging.RUNNER_SRC>", "exec"), _runner_ns)
+
+
+def fingerprint(code: Any) -> str:
+    """The tripwire's fingerprint of a code object (bytecode, names, constants; see :data:`RUNNER_SRC`)."""
+    return _runner_ns["_pgl_fingerprint"](code, profiling_primitives())
 
 
 @dataclass
@@ -114,6 +209,9 @@ class Task:
         Dotted names of the package functions that compute what the task asks for
         (``"posegraph_lesson.core.se2.wrap"``): the grader traces calls into their code while it calls
         the task's function, and a task whose function reached one earns nothing.
+    stub : callable, optional
+        What the notebook's placeholder returns for one case's arguments (default: zeros, the shape
+        of the answer): a function whose every output equals it is "not written yet".
     exercise : str
         Filled in by :class:`Exercise`.
     """
@@ -125,6 +223,7 @@ class Task:
     judge: Callable[[list[Case], list[Output]], list[Line]]
     function: str = ""
     references: tuple[str, ...] = ()
+    stub: Callable[..., Any] | None = None
     exercise: str = ""
 
     def __post_init__(self) -> None:
@@ -204,9 +303,9 @@ class TaskResult:
         t = self.task
         out = [f"{t.exercise} / {t.name}: {t.function}() ({t.points} point{'s' if t.points != 1 else ''})"]
         for line in self.lines:
-            out.append(f"  [{'ok' if line.ok else 'FAIL'}] {line.what}")
-            if not line.ok and line.why:
-                out.append(f"         -> {line.why}")
+            out.append(f"  [{'ok' if line.ok else 'FAIL'}] {quote(line.what)}")
+            if not line.ok and line.why:  # may hold the student's error message: kept on this one line
+                out.append(f"         -> {quote(line.why, 600)}")
         out.append(f"  points: {self.points} / {t.points}" + ("" if self.passed else " (every check must pass)"))
         return "\n".join(out)
 
@@ -216,20 +315,108 @@ class TaskResult:
 # --------------------------------------------------------------------------------------------------
 
 
+def reference_codes(task: Task) -> list[tuple[str, bytes, str]]:
+    """(dotted name, bytecode, fingerprint) of each function in ``task.references``: the tracer's tripwires.
+
+    It fires on any call into code with that fingerprint: the function however it is reached (an alias, a
+    wrapper, a reloaded module, a code object rebuilt with another name or file). A decorated function is
+    unwrapped (``functools.wraps``) and a NumPy dispatcher replaced by its implementation, so the
+    fingerprint is that of the code that does the work.
+    """
+    out = []
+    for dotted in task.references:
+        module, _, name = dotted.rpartition(".")
+        fn = inspect.unwrap(getattr(importlib.import_module(module), name, None))
+        code = getattr(getattr(fn, "_implementation", fn), "__code__", None)
+        if code is not None:
+            out.append((dotted, code.co_code, fingerprint(code)))
+    return out
+
+
+def tripwire_line(task: Task, tripped: Sequence[str], untraced: bool) -> Line | None:
+    """The verdict on a function whose call reached a reference (or switched the tracing off); None if neither."""
+    what = f"{task.function}() is your own code"
+    if untraced:
+        return Line(what, False, "it switched off the call tracing that checks this")
+    if not tripped:
+        return None
+    ours = [t for t in tripped if t.startswith("posegraph_lesson.")]
+    others = [t for t in tripped if t not in ours]
+    why = []
+    if ours:
+        why.append(f"it calls {', '.join(ours)}, the package's implementation of this task")
+    if others:
+        why.append(f"it calls {', '.join(others)}, which this task rules out")
+    return Line(what, False, "; ".join(why) + "; write the function yourself")
+
+
+def profiling_primitives() -> dict[str, Any]:
+    """The functions the tracer and the fingerprint call (the grader takes them before the student's code)."""
+    return {"setprofile": sys.setprofile, "getprofile": sys.getprofile, "tsetprofile": threading.setprofile,
+            "settrace": sys.settrace, "sha256": hashlib.sha256, "repr": repr, "isinstance": isinstance,
+            "hasattr": hasattr, "sorted": sorted, "frozenset": frozenset}
+
+
+def run_traced(fn: Callable[..., Any], cases: Sequence[Case], n_out: int,
+               refs: Sequence[tuple[str, bytes, str]] = ()) -> tuple[list[Output], list[str], bool]:
+    """Call ``fn`` on every case (copies of the arguments) under the tripwires ``refs``.
+
+    The same tracer as the grader's cell in the student's kernel (:data:`RUNNER_SRC`). Returns the
+    outputs, the references reached and whether the tracing was switched off; the profilers found are
+    put back afterwards.
+    """
+    outputs: list[Output] = []
+    fired, untraced = _runner_ns["_pgl_traced"](
+        fn, (copy.deepcopy(c.args) for c in cases), n_out, list(refs), profiling_primitives(),
+        lambda parts, err: outputs.append(err if parts is None else parts),
+        (sys.getprofile(), threading.getprofile()))
+    return outputs, list(fired), bool(untraced)
+
+
 def run_cases(fn: Callable[..., Any], cases: Sequence[Case], n_out: int) -> list[Output]:
-    """Call ``fn`` on every case (on copies of the arguments) and normalise the outputs."""
-    outs: list[Output] = []
-    for case in cases:
-        parts, err = _runner_ns["_pgl_call"](fn, copy.deepcopy(case.args), n_out)
-        outs.append(err if parts is None else parts)
-    return outs
+    """Call ``fn`` on every case (on copies of the arguments) and normalise the outputs (no tracing)."""
+    return run_traced(fn, cases, n_out)[0]
+
+
+def parts(out: Any, n_out: int) -> list[Array]:
+    """One call's return values as float arrays, as the check cell and the grader normalise them."""
+    return _runner_ns["_pgl_parts"](out, n_out)
+
+
+def is_stub(task: Task, cases: Sequence[Case], outputs: Sequence[Output]) -> bool:
+    """True when every case returned what the notebook's placeholder returns (:attr:`Task.stub`)."""
+    if not outputs or any(isinstance(o, str) for o in outputs):
+        return False
+    for case, out in zip(cases, outputs, strict=True):
+        if task.stub is None:
+            if not all(np.all(part == 0) for part in out):
+                return False
+            continue
+        try:
+            want = parts(task.stub(*copy.deepcopy(case.args)), task.n_out)
+        except Exception:  # noqa: BLE001 - a placeholder that cannot run on this case: not the stub
+            return False
+        if not all(p.shape == w.shape and bool(np.all(p == w)) for p, w in zip(out, want, strict=True)):
+            return False
+    return True
+
+
+def not_written_line(task: Task) -> Line:
+    """The one verdict on an untouched placeholder."""
+    return Line(f"{task.function}() is written", False,
+                "not written yet: it still returns the placeholder; replace the lines marked # YOUR CODE HERE")
 
 
 def evaluate(task: Task, cases: Sequence[Case], outputs: Sequence[Output]) -> TaskResult:
-    """Judge the outputs of ``task``'s function on ``cases`` (a judge that trips counts as a failure)."""
+    """Judge the outputs of ``task``'s function on ``cases`` (a judge that trips counts as a failure).
+
+    An untouched placeholder gets the one line "not written yet" instead of the judge's verdicts.
+    """
     if len(outputs) != len(cases):
         return TaskResult(task, [Line("the function was evaluated on every case", False,
                                       f"got {len(outputs)} results for {len(cases)} cases")])
+    if is_stub(task, cases, outputs):
+        return TaskResult(task, [not_written_line(task)])
     try:
         lines = task.judge(list(cases), list(outputs))
     except Exception as exc:  # noqa: BLE001 - odd outputs must give a verdict, not a crash
