@@ -227,7 +227,8 @@ class FactorTree:
         cv = Linv @ f[:3]
         self.U[v] = F[3:, 3:] - RvA.T @ RvA
         self.u[v] = f[3:] - RvA.T @ cv
-        self.R[v] = np.hstack([L.T, RvA])
+        row = self.R[v] = np.empty((3, 3 + RvA.shape[1]))
+        row[:, :3], row[:, 3:] = L.T, RvA
         self.c[v] = cv
         self.K[v], self.k[v] = Linv.T @ RvA, Linv.T @ cv  # delta_v = k_v - K_v delta_A
         old = self.struct[v]
@@ -259,14 +260,14 @@ class FactorTree:
         """
         for v in np.asarray(order)[::-1].tolist():
             self.delta[v] = self._solve_row(v)
-        stack, solved = list(orphans), len(order)
+        stack, solved, delta = list(orphans), len(order), self.delta
         while stack:
             o = stack.pop()
             new = self._solve_row(o)
-            change = float(np.abs(new - self.delta[o]).max())
-            self.delta[o] = new
+            a, b, c = (new - delta[o]).tolist()
+            delta[o] = new
             solved += 1
-            if change > tol:
+            if max(abs(a), abs(b), abs(c)) > tol:
                 stack.extend(self.children[o])
         return solved
 

@@ -132,7 +132,7 @@ class Snapshot:
     R : csr_matrix, shape (3n, 3n)
     c : ndarray, shape (3n,)
     edge_ids, lo, hi : ndarray of int, shape (M',)
-        The measurements with two free ends, their earlier and later end's positions.
+        The measurements with two free ends, their earlier and later end's positions, sorted by ``lo``.
     hi_end : ndarray of int, shape (M',)
         Which end (0 or 1) is the later one.
     """
@@ -159,8 +159,9 @@ class Snapshot:
         X = self.R[3 * lo : 3 * p + 3][:, s]
         U = -(X.T @ X).toarray()
         u = -(X.T @ self.c[3 * lo : 3 * p + 3])
-        cross = (self.lo >= lo) & (self.lo <= p) & (self.hi > p)
-        where = np.full(len(self.pos), -1, np.int64)
+        a, b = np.searchsorted(self.lo, [lo, p + 1])  # the measurements whose earlier end is in the subtree ...
+        cross = a + np.flatnonzero(self.hi[a:b] > p)  # ... and whose later end is above it (in the separator)
+        where = tree._where
         where[sep] = np.arange(len(sep))
         for k, j in zip(self.edge_ids[cross].tolist(), self.hi_end[cross].tolist(), strict=True):
             at = 3 * where[tree.ends[k, j]] + np.arange(3)
@@ -201,8 +202,9 @@ def rebuild(tree: FactorTree, nodes: IntArray, edges: IntArray, last: IntArray) 
     tree._assign(edges)
     lo_hi = np.sort(pos[e[both]], axis=1)
     hi_end = (pos[e[both, 1]] > pos[e[both, 0]]).astype(np.int64)
-    tree.snapshot = Snapshot(pos, _first_descendants(tree.parent, order, pos), R, c, edges[both],
-                             lo_hi[:, 0], lo_hi[:, 1], hi_end)
+    by_lo = np.argsort(lo_hi[:, 0], kind="stable")
+    tree.snapshot = Snapshot(pos, _first_descendants(tree.parent, order, pos), R, c, edges[both][by_lo],
+                             lo_hi[by_lo, 0], lo_hi[by_lo, 1], hi_end[by_lo])
     tree.delta[order] = spla.spsolve_triangular(R, c, lower=False).reshape(-1, 3)
     return cholesky_method()
 
