@@ -450,6 +450,7 @@ NAMES = [  # paths below the submissions folder, as bytes
     b"alice/hw.ipynb", b"alice__hw.ipynb", b"caf\\xe9.ipynb",  # names that collide after a mapping
     b'a,"b"\nc.ipynb', b"=HYPERLINK(1).ipynb", b"+1.ipynb", b"-1.ipynb", b"@SUM(A1).ipynb", b"\tx.ipynb",
     b"\x1b[2Jclear.ipynb", b"d" * 255 + b"/x.ipynb",
+    b"e.ipynb", b"e.ipynb.txt/f.ipynb",  # a folder named like a feedback file
 ]
 
 
@@ -468,6 +469,9 @@ def names_graded(tmp_path_factory: pytest.TempPathFactory):
             f.write(solution if k < 2 else b"{}")  # two are graded in kernels, the others are invalid JSON
     os.symlink(SOLUTIONS / "ex02_between_error.ipynb", subs / "link_to_solution.ipynb")
     os.symlink(SOLUTIONS, subs / "linked_folder")
+    os.mkfifo(subs / "fifo.ipynb")  # would block a reader that does not look first
+    with open(subs / "huge.ipynb", "wb") as f:
+        f.truncate(33 * 2**20)  # sparse: over the size limit without using the disk
     out = base / "out" / "grades.csv"
     graded = grader.grade_folder(subs, out, timeout=60, jobs=2)
     with open(out, newline="", encoding="utf-8") as f:
@@ -480,15 +484,17 @@ def test_every_name_gets_one_row_and_one_feedback_file(names_graded):
 
     graded, rows, out = names_graded
     names = {os.fsdecode(n) for n in NAMES}
-    assert {g.submission for g in graded} == names | {"link_to_solution.ipynb", "linked_folder/"}
-    assert len(rows) == len(graded) == len(names) + 2
+    special = {"link_to_solution.ipynb", "linked_folder/", "fifo.ipynb", "huge.ipynb"}
+    assert {g.submission for g in graded} == names | special
+    assert len(rows) == len(graded) == len(names) + len(special)
     fb = results.feedback_dir(out)
     files = [p for p in fb.rglob("*") if p.is_file()]
     assert len(files) == len(graded)  # no two submissions share a feedback file
-    for g in graded:
-        path = fb / results.feedback_relpath(g.submission)
-        assert path.is_file() and all(len(os.fsencode(p)) <= 255 for p in path.relative_to(fb).parts)
+    for path in files:
+        assert all(len(os.fsencode(p)) <= 255 for p in path.relative_to(fb).parts)
         assert path.read_text(encoding="utf-8").startswith("submission: ")
+    shown = {f.read_text(encoding="utf-8").split("\n", 1)[0] for f in files}
+    assert len(shown) == len(graded)  # each file is a different submission's
     by_name = {g.submission: g for g in graded}
     assert by_name["caf\udce9.ipynb"].status == "ok" and by_name["caf\udce9.ipynb"].total == 4
     assert by_name["n" * 249 + ".ipynb"].total == 4
@@ -513,6 +519,8 @@ def test_symbolic_links_are_refused_with_the_reason(names_graded):
     assert by_name["linked_folder/"]["status"] == "refused"
     text = (results.feedback_dir(out) / "link_to_solution.ipynb.txt").read_text(encoding="utf-8")
     assert "not graded: it is a symbolic link" in text
+    assert by_name["fifo.ipynb"]["status"] == by_name["huge.ipynb"]["status"] == "refused"
+    assert "over the limit" in (results.feedback_dir(out) / "huge.ipynb.txt").read_text(encoding="utf-8")
 
 
 # A task function that plants a decompression bomb (and a lying header) where the grader's cell will
@@ -659,3 +667,14 @@ def test_an_nbformat3_notebook_is_upgraded_and_graded(tmp_path):
     assert graded["broken_v3.ipynb"].status == "invalid" and "cannot be upgraded" in graded["broken_v3.ipynb"].feedback
     future = graded["future.ipynb"]
     assert future.status == "invalid" and "unsupported notebook format 5" in future.feedback
+
+
+def test_grade_help_shows_every_default_and_helps_every_flag(capsys):
+    from posegraph_lesson import cli
+
+    with pytest.raises(SystemExit):
+        cli.main(["grade", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for flag, default in (("--out", "grades.csv"), ("--timeout", "300.0"), ("--memory", "2048.0"), ("--jobs", "1")):
+        assert f"{flag} {flag.strip('-').upper()} " in text and f"(default: {default})" in text
+    assert "<out stem>_feedback/<submission>.txt" in text and "--require-sandbox refuse" in text
