@@ -101,7 +101,7 @@ def path_length(parent: np.ndarray, v: int) -> int:
 @needs_data
 def test_recent_poses_last_and_what_an_arrival_touches():
     graph = inc.prefix_graph(datasets.load("m3500"), 400)
-    s = inc.IncrementalSmoother(graph, relinearize_threshold=np.inf)
+    s = inc.IncrementalSmoother(graph, relinearize_threshold=np.inf, rebuild_fraction=np.inf)
     loops = np.abs(graph.i - graph.j) > 1
     steps = inc.arrival_steps(graph)
     odometry_only = set(range(1, graph.n_poses)) - set(steps[loops].tolist())

@@ -93,7 +93,7 @@ class IncrementalSmoother:
         Partial back-substitution stops below a row whose ``delta`` changed by at most this.
     rebuild_fraction : float
         Refactor the whole tree by sparse Cholesky when the top to re-eliminate holds more than this
-        fraction of the poses (and at least 200).
+        fraction of the poses (and at least 200); ``np.inf``: never.
     error : {"lesson", "logmap"}
     """
 
