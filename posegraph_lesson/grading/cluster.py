@@ -32,6 +32,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import logging
+import os
 import secrets
 import shutil
 import signal
@@ -109,7 +110,7 @@ class GraderPlugin(WorkerPlugin):
             signal.signal(signal.SIGINT, signal.SIG_IGN)
         self.facts = worker_facts()
         self.work = Path(tempfile.mkdtemp(prefix="pgl_grading_"))  # mode 0700
-        self.zygote = Zygote() if self.fork and hasattr(__import__("os"), "fork") else None
+        self.zygote = Zygote() if self.fork and hasattr(os, "fork") else None
 
     def teardown(self, worker: Any) -> None:
         if self.zygote is not None:
