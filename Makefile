@@ -40,7 +40,8 @@ $(VENV)/.installed-%: pyproject.toml
 	$(BIN)/python -m ipykernel install --sys-prefix --name python3 --display-name "Python 3 (posegraph-lesson)" >/dev/null
 	touch $@
 
-# The grader's Dask path (the cluster extra) for its tests only: `make lab` never installs it.
+# The grader's Dask path (the cluster extra), for `make test` and `make pytest` only (tests/test_cluster.py): this
+# explicit rule (not the pattern above) adds it to the venv after $(STAMP); `make lab` never installs it.
 CLUSTER_STAMP := $(VENV)/.installed-cluster
 $(CLUSTER_STAMP): $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[cluster]'
