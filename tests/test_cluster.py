@@ -280,6 +280,49 @@ def test_ctrl_c_stops_cleanly_and_keeps_what_finished(tmp_path):
     assert len(list(feedback_dir(out).rglob("*.txt"))) == len(rows)
 
 
+def _wait_for(path: Path, deadline: float) -> None:
+    while not path.exists():
+        assert time.monotonic() < deadline, f"{path} never appeared"
+        time.sleep(0.2)
+
+
+def test_a_scheduler_and_worker_started_as_the_guide_says(tmp_path):
+    """``dask scheduler`` and ``dask worker`` as separate processes; the grader joins them by address."""
+    subs = tmp_path / "subs"
+    _copy(ROOT / "solutions" / "ex02_between_error.ipynb", subs / "a.ipynb")
+    (subs / "b.ipynb").write_text("{not json", encoding="utf-8")
+    info = tmp_path / "scheduler.json"
+    env = {**os.environ, "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "1",
+           "DASK_DISTRIBUTED__SCHEDULER__WORKER_SATURATION": "1.0"}
+    dask = [sys.executable, "-m", "dask"]
+    procs = [subprocess.Popen([*dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                               "--scheduler-file", str(info)], env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, start_new_session=True)]
+    tree: dict[int, str] = {}
+    try:
+        _wait_for(info, time.monotonic() + 120)
+        procs.append(subprocess.Popen([*dask, "worker", "--scheduler-file", str(info), "--nworkers", "1",
+                                       "--nthreads", "2", "--no-dashboard"], env=env, stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL, start_new_session=True))
+        address = json.loads(info.read_text())["address"]
+        out = tmp_path / "grades.csv"
+        proc = subprocess.run([sys.executable, "-m", "posegraph_lesson", "grade", str(subs), "--out", str(out),
+                               "--scheduler", address, "--timeout", str(TIMEOUT), "--require-sandbox"],
+                              capture_output=True, text=True, timeout=300)
+        tree = {pid: start for p in procs for pid, start in _descendants(p.pid).items()}
+    finally:
+        for p in procs:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        _kill_survivors(tree)
+    if proc.returncode == 2 and "--require-sandbox" in proc.stderr:
+        pytest.skip("no Landlock here: " + proc.stderr.strip())
+    assert proc.returncode == 0, proc.stderr
+    assert "1 Dask worker; sandbox: " in proc.stdout
+    rows = {r[0]: r for r in _rows(out)[1:]}
+    assert rows["a.ipynb"][-1] == "ok" and rows["b.ipynb"][-1] == "invalid"
+
+
 def test_scheduler_specs():
     assert cluster.parse_scheduler("local:3") == 3
     assert cluster.parse_scheduler("tcp://10.0.0.5:8786") == "tcp://10.0.0.5:8786"
