@@ -238,15 +238,20 @@ class _Run:
         # results fetched on the client's event loop as they finish, not one round trip at a time here
         self.stream = as_completed(loop=client.loop, with_results=True, raise_errors=False)
         self.token = secrets.token_hex(4)  # keys unique on a scheduler shared by several runs
-        self._slots, self._slots_at = 0, -1e9
+        self.submitted, self._threads, self._slots_at = 0, 1, -1e9
 
     def slots(self) -> int:
-        """Submissions to keep in flight (re-read once a second: workers come and go)."""
+        """Submissions to keep in flight (the threads re-read once a second: workers come and go).
+
+        One per thread until more than two per thread have been submitted: Dask queues a group's tasks on
+        the scheduler only from then on ("root-ish" tasks, ``worker-saturation``); before, it hands them
+        to the workers at once, and a task waiting on a worker that dies loses one of its two tries.
+        """
         now = time.monotonic()
         if now - self._slots_at > 1.0:
-            self._slots = IN_FLIGHT * max(1, sum(self.client.nthreads().values()))
+            self._threads = max(1, sum(self.client.nthreads().values()))
             self._slots_at = now
-        return self._slots
+        return self._threads * (IN_FLIGHT if self.submitted > 2 * self._threads else 1)
 
     def top_up(self) -> None:
         while self.todo and len(self.running) < self.slots():
@@ -256,6 +261,7 @@ class _Run:
             fut = self.client.submit(grade_on_worker, self.grade, sub.name, data, self.options, fingerprint(),
                                      self.require_sandbox, key=f"grade-{self.token}-{k:06d}", pure=False)
             self.running[fut.key] = (k, sub.name, data)
+            self.submitted += 1
             self.stream.add(fut)
 
     def __iter__(self) -> Iterator[tuple[int, Graded]]:
