@@ -3,12 +3,14 @@
 A notebook cell that demonstrates a statement of the lesson prints the number a student should see
 and raises if the statement does not hold::
 
-    claim("A matches finite differences", err, below=1e-8)
-    # [ok] A matches finite differences: 3.1e-10 (below 1e-08)
+    claim("F after the step as a fraction of F before", F_after / F_before, below=0.5)
+    # [ok] F after the step as a fraction of F before: 0.227 (below 0.5)
 
 The printed value is rounded to the precision the claim needs (``digits`` significant digits), so the
-line reads the same on every CPU; values smaller than ``below`` by orders of magnitude are round-off,
-and ``show="bound"`` prints only the bound they satisfy.
+line reads the same on every CPU. Two kinds of value have digits that differ between CPUs: round-off (a
+difference of 3e-16 between two ways of computing one matrix) and the end state of a long iterative run.
+For those, ``show="bound"`` prints only the bound they satisfy; keep it within a few orders of magnitude
+of the value, so that the line still tells its size.
 """
 
 from __future__ import annotations
