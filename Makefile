@@ -20,7 +20,7 @@ export PYDEVD_DISABLE_FILE_VALIDATION := 1
 
 NBVAL := --nbval-current-env --nbval-sanitize-with tests/nbval_sanitize.cfg --nbval-cell-timeout=600 -p no:cacheprovider
 
-.PHONY: lab test pytest nbval nbval-other-cpu notebooks exercises bench lint clean venv book
+.PHONY: lab test pytest nbval nbval-other-cpu notebooks exercises bench lint clean venv book book-pdf
 
 venv: $(STAMP)
 
@@ -72,6 +72,10 @@ exercises: $(STAMP)
 # The course as a static HTML site: _build/book/html/index.html (BOOK_REPOSITORY_URL: see book/build.py).
 book: $(STAMP)
 	$(BIN)/python book/build.py --out _build/book
+
+# The book on paper: every page printed by Chromium, in reading order, in one PDF (_build/book/course.pdf).
+book-pdf: book
+	$(BIN)/python book/pdf.py --site _build/book/html --out _build/book/course.pdf
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py

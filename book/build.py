@@ -252,7 +252,7 @@ def plain_title(title: str) -> str:
     tags and math delimiters dropped, font commands dropped, other commands by name (``\\xi`` is "xi")."""
     text = re.sub(r"<[^>]+>", "", title)
     text = re.sub(r"\\[()\[\]]|\$", "", text)
-    text = re.sub(r"\\(?:{})\b\s*".format("|".join(FONT_COMMANDS)), "", text)  # noqa: UP032 (a regex's braces)
+    text = re.sub(r"\\(?:{})(?![A-Za-z])\s*".format("|".join(FONT_COMMANDS)), "", text)  # noqa: UP032 (a regex's braces)
     text = re.sub(r"\\([A-Za-z]+)", r"\1", text)
     return re.sub(r"\s+", " ", text.replace("{", "").replace("}", "")).strip()
 

@@ -11,23 +11,27 @@ and repository buttons point to. Its default is a placeholder; the publish workf
 from __future__ import annotations
 
 import importlib.util
+import json
 import sys
 from pathlib import Path
 
+from docutils import nodes
 
-def _book_build():
-    """book/build.py as the module ``book_build`` (by path: a top-level name ``build`` may be another package)."""
-    if "book_build" not in sys.modules:
-        spec = importlib.util.spec_from_file_location("book_build", Path(__file__).resolve().parent / "build.py")
-        module = sys.modules["book_build"] = importlib.util.module_from_spec(spec)
+
+def _book_module(name: str):
+    """book/<name>.py as the module ``book_<name>`` (by path: a top-level name ``build`` may be another package)."""
+    if f"book_{name}" not in sys.modules:
+        spec = importlib.util.spec_from_file_location(f"book_{name}", Path(__file__).resolve().parent / f"{name}.py")
+        module = sys.modules[f"book_{name}"] = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
-    return sys.modules["book_build"]
+    return sys.modules[f"book_{name}"]
 
 
 # The settings live in book/build.py, in one place.
-REPOSITORY_URL = _book_build().REPOSITORY_URL
-REPOSITORY_BRANCH = _book_build().REPOSITORY_BRANCH
-plain_title = _book_build().plain_title
+REPOSITORY_URL = _book_module("build").REPOSITORY_URL
+REPOSITORY_BRANCH = _book_module("build").REPOSITORY_BRANCH
+plain_title = _book_module("build").plain_title
+figure_alternatives = _book_module("figures").figure_alternatives
 
 project = "Pose Graph Optimization"
 author = "posegraph-lesson"
@@ -60,7 +64,9 @@ html_sourcelink_suffix = ""
 
 html_theme = "sphinx_book_theme"
 html_title = "Pose Graph Optimization: the course"
-html_static_path: list[str] = []
+html_static_path = ["_static"]
+# Code wraps in the column, figures sit on a light panel in dark mode, pages print without cut code or figures.
+html_css_files = ["book.css"]
 # A page's icon (without one the browser asks the server for /favicon.ico).
 html_favicon = "_static/favicon.svg"
 html_last_updated_fmt = None
@@ -96,8 +102,22 @@ def _plain_page_title(app, pagename, templatename, context, doctree):
             context[key] = plain_title(context[key])
 
 
+def _figure_text(app, doctree):
+    # A notebook figure's <img alt>: its caption or its recorded titles and labels (book/figures.py), found by
+    # the image's file name, which MyST-NB makes from the hash of its bytes. An alt the cell sets stays.
+    source = Path(app.env.doc2path(app.env.docname))
+    if source.suffix != ".ipynb":
+        return
+    texts = figure_alternatives(json.loads(source.read_text(encoding="utf-8")), plain_title)
+    for image in doctree.findall(nodes.image):
+        name = Path(image["uri"]).stem
+        if "alt" not in image and name in texts:
+            image["alt"] = texts[name]
+
+
 def setup(app):
     # MathJax on every page, not only on pages with math: the sidebar's titles have math ($\mathbf H$) too.
     app.set_html_assets_policy("always")
     # After the book theme's handler, which sets pagetitle.
     app.connect("html-page-context", _plain_page_title, priority=900)
+    app.connect("doctree-read", _figure_text)

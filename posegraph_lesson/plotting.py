@@ -47,6 +47,57 @@ def use_lesson_style() -> None:
             "font.size": 10,
         }
     )
+    _record_figure_descriptions()
+
+
+def describe_figure(fig: Figure) -> str:
+    """What a figure says about itself, as one line of text: its title, and for each panel its title, axis
+    labels and legend entries (the text alternative of the figure on a web page).
+
+    Example: ``"Convergence. Panel 1: F per iteration; x: iteration; y: F; legend: GN, LM."``
+    """
+    parts = [fig.get_suptitle()] if fig.get_suptitle() else []
+    panels = [ax for ax in fig.axes if ax.get_visible() and ax.axison]
+    for number, ax in enumerate(panels, start=1):
+        title = " ".join(t for t in (ax.get_title("left"), ax.get_title(), ax.get_title("right")) if t)
+        words = [title] if title else []
+        words += [f"{axis}: {label}" for axis, label in (("x", ax.get_xlabel()), ("y", ax.get_ylabel())) if label]
+        legend = ax.get_legend()
+        entries = [t.get_text() for t in legend.get_texts()] if legend else []
+        words += [f"legend: {', '.join(entries)}"] if entries else []
+        if words:
+            parts.append(("" if len(panels) == 1 else f"Panel {number}: ") + "; ".join(words))
+    return ". ".join(parts) + "." if parts else "A figure without title or labels."
+
+
+def _record_figure_descriptions() -> None:
+    """In IPython, store ``describe_figure`` with each displayed figure, as the ``alt`` of its image output's
+    metadata (``"image/png": {"alt": ...}``), where a static page of the notebook finds a text alternative."""
+    try:
+        from IPython import get_ipython
+    except ImportError:  # plain Python: nothing is displayed
+        return
+    shell = get_ipython()
+    if shell is None or not hasattr(shell, "display_formatter"):
+        return
+    plt.close(plt.figure())  # the inline backend registers its figure formatter on first use: let it do so first
+    formatter = shell.display_formatter.formatters["image/png"]
+    try:
+        draw = formatter.lookup_by_type(Figure)
+    except KeyError:  # no PNG output of figures in this front end
+        return
+    if getattr(draw, "describes_figures", False):
+        return
+
+    def draw_described(fig: Figure):
+        data = draw(fig)
+        if data is None:
+            return None
+        data, metadata = data if isinstance(data, tuple) else (data, {})
+        return data, {**(metadata or {}), "alt": describe_figure(fig)}
+
+    draw_described.describes_figures = True
+    formatter.for_type(Figure, draw_described)
 
 
 def _axes(ax: Axes | None, figsize: tuple[float, float] | None = None) -> Axes:

@@ -11,15 +11,11 @@ their math, load every image, log no console error, and request nothing from ano
 
 from __future__ import annotations
 
-import functools
 import html as html_module
 import importlib.util
 import json
-import os
 import re
 import sys
-import threading
-from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -33,6 +29,11 @@ if "book_build" not in sys.modules:  # the name book/conf.py loads it under, too
     sys.modules["book_build"] = importlib.util.module_from_spec(_spec)
     _spec.loader.exec_module(sys.modules["book_build"])
 book = sys.modules["book_build"]
+_spec = importlib.util.spec_from_file_location("book_pdf", ROOT / "book" / "pdf.py")
+if "book_pdf" not in sys.modules:
+    sys.modules["book_pdf"] = importlib.util.module_from_spec(_spec)
+    _spec.loader.exec_module(sys.modules["book_pdf"])
+book_pdf = sys.modules["book_pdf"]
 
 try:
     from playwright.sync_api import sync_playwright
@@ -337,20 +338,8 @@ def pages_to_open(site: Path) -> list[str]:
 @pytest.fixture(scope="module")
 def served(site):
     """The site served on 127.0.0.1 (a thread; stopped at the end): its base URL."""
-    handler = functools.partial(_QuietHandler, directory=str(site))
-    server = ThreadingHTTPServer(("127.0.0.1", 0), handler)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    try:
-        yield f"http://127.0.0.1:{server.server_address[1]}"
-    finally:
-        server.shutdown()
-        server.server_close()
-
-
-class _QuietHandler(SimpleHTTPRequestHandler):
-    def log_message(self, format, *args):  # noqa: A002 (the base class's signature)
-        pass
+    with book_pdf.served(site) as base:
+        yield base
 
 
 @pytest.mark.browser
@@ -373,11 +362,6 @@ def test_pages_in_chromium(site, served, tmp_path_factory):
         try:
             for doc in chosen:
                 report[doc] = _open_and_inspect(context, f"{served}/{doc}.html")
-            if shot := os.environ.get("POSEGRAPH_LESSON_BOOK_SCREENSHOT"):
-                page = context.new_page()
-                page.goto(f"{served}/{chosen[1]}.html", wait_until="load")
-                page.evaluate(_MATH_STATE)
-                bh.save_palette_screenshot(page, Path(shot))
         finally:
             context.close()
     assert outside == [], f"requests to other hosts: {outside}"
