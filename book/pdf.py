@@ -98,7 +98,7 @@ def book_pdf(site: Path, out: Path) -> int:
                 reader = PdfReader(io.BytesIO(print_page(page, f"{base}/{rel}")))
                 writer.append(reader)
                 title = re.sub(r"\s+", " ", page.title()).split(" — ")[0].strip() or rel
-                writer.add_outline_item(title, start)
+                writer.add_outline_item(title, page_number=start)
         finally:
             browser.close()
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -20,6 +20,7 @@ the two pages in light and dark mode (``book_<page>_light.png``, ``book_<page>_d
 
 from __future__ import annotations
 
+import hashlib
 import html as html_module
 import importlib.util
 import io
@@ -298,31 +299,59 @@ def chromium(tmp_path_factory):
             context.close()
 
 
+#: What a page's reading found, by a fingerprint of everything that decides it (see ``_fingerprints``): a page
+#: is read again only when it, the theme's files, the figures, axe-core, Chromium or this test changed.
+READING_CACHE = ROOT / "_build" / "book-reader-cache.json"
+
+
+def _fingerprints(site: Path, pages: list[str], full: set[str], browser: str) -> dict[str, str]:
+    """``{page: SHA-256}`` of the page's HTML, the site's _static and _images files, axe-core, the browser's
+    version, this test's code and whether the page's code is audited token by token."""
+    shared = hashlib.sha256(f"{AXE_SCRIPT}{browser}{Path(__file__).read_text()}".encode())
+    for path in sorted((site / "_static").rglob("*")) + sorted((site / "_images").rglob("*")):
+        if path.is_file():
+            shared.update(path.relative_to(site).as_posix().encode() + path.read_bytes())
+    return {rel: hashlib.sha256(shared.digest() + (site / rel).read_bytes() + bytes([rel in full])).hexdigest()
+            for rel in pages}
+
+
+def _read_page(page, url: str, full: bool) -> dict:
+    """One page's audit and measurements on screen and in print (see ``read_every_page``)."""
+    page.emulate_media(media="screen")
+    page.set_viewport_size(WINDOW)
+    page.goto(url, wait_until="load")
+    page.evaluate(pdf.SETTLED)
+    found = {"axe": _axe(page, full), "wide": page.evaluate(_WIDE_CODE, SLACK)}
+    page.emulate_media(media="print")
+    page.set_viewport_size({"width": PRINT_WIDTH, "height": PRINT_HEIGHT})
+    found["print_wide"] = page.evaluate(_WIDE_CODE, SLACK)
+    found["print_images"] = page.evaluate(_PRINT_IMAGES, PRINT_HEIGHT)
+    return found
+
+
 @pytest.fixture(scope="module")
 def read_every_page(site, served, chromium):
     """Each page opened once: ``{page: {"axe": violations, "wide": code blocks, "print_wide": ...,
-    "print_images": ...}}``, and the seconds it all took (printed with -s)."""
+    "print_images": ...}}`` (a page unchanged since an earlier run: that run's findings, see READING_CACHE)."""
     if AXE_SCRIPT is None:
         pytest.skip("axe-playwright-python is not installed (it ships axe-core)")
     pages = site_pages(site)
     full = pages_to_audit_in_full(site, pages)
-    seen, start = {}, time.monotonic()
     page = chromium.new_page()
+    cache = json.loads(READING_CACHE.read_text()) if READING_CACHE.is_file() else {}
+    keys = _fingerprints(site, pages, full, page.evaluate("navigator.userAgent"))
+    seen, start, read = {}, time.monotonic(), 0
     try:
         for rel in pages:
-            page.emulate_media(media="screen")
-            page.set_viewport_size(WINDOW)
-            page.goto(f"{served}/{rel}", wait_until="load")
-            page.evaluate(pdf.SETTLED)
-            found = {"axe": _axe(page, rel in full), "wide": page.evaluate(_WIDE_CODE, SLACK)}
-            page.emulate_media(media="print")
-            page.set_viewport_size({"width": PRINT_WIDTH, "height": PRINT_HEIGHT})
-            found["print_wide"] = page.evaluate(_WIDE_CODE, SLACK)
-            found["print_images"] = page.evaluate(_PRINT_IMAGES, PRINT_HEIGHT)
-            seen[rel] = found
+            if keys[rel] not in cache:
+                cache[keys[rel]] = _read_page(page, f"{served}/{rel}", rel in full)
+                read += 1
+            seen[rel] = cache[keys[rel]]
     finally:
         page.close()
-    print(f"read {len(pages)} pages ({len(full)} with their code audited token by token) in "
+    READING_CACHE.parent.mkdir(exist_ok=True)
+    READING_CACHE.write_text(json.dumps({keys[rel]: seen[rel] for rel in pages}))
+    print(f"read {read} of {len(pages)} pages ({len(full)} with their code audited token by token) in "
           f"{time.monotonic() - start:.0f} s")
     return seen
 
@@ -412,7 +441,10 @@ def _switch_to_dark(page) -> None:
     page.locator(".theme-switch-button").first.click()
     page.locator('.theme-change-button[data-mode="dark"]').first.click()
     page.wait_for_function("() => document.documentElement.dataset.theme === 'dark'")
-    page.keyboard.press("Escape")  # the menu closes
+    # The menu stays open while the pointer or the focus is on it: move both away.
+    page.mouse.move(WINDOW["width"] // 2, WINDOW["height"] - 10)
+    page.evaluate("() => document.activeElement && document.activeElement.blur()")
+    page.locator(".theme-switch-container .dropdown-menu").first.wait_for(state="hidden")
 
 
 @pytest.mark.browser
