@@ -24,7 +24,7 @@ export PYDEVD_DISABLE_FILE_VALIDATION := 1
 
 NBVAL := --nbval-current-env --nbval-sanitize-with tests/nbval_sanitize.cfg --nbval-cell-timeout=600 -p no:cacheprovider
 
-.PHONY: lab test instructor pytest nbval nbval-other-cpu notebooks exercises bench lint clean venv book screenshots
+.PHONY: lab test instructor pytest nbval nbval-other-cpu notebooks exercises bench lint clean venv book book-pdf screenshots
 
 venv: $(STAMP)
 instructor: $(STAMP)
@@ -94,6 +94,10 @@ book: $(STAMP)
 screenshots: $(STAMP)
 	POSEGRAPH_LESSON_SCREENSHOT=$(CURDIR)/docs/first_notebook.png $(BIN)/python -m pytest -q -p no:cacheprovider \
 	  -m browser tests/test_browser.py -k make-lab-landing
+
+# The book on paper: every page printed by Chromium, in reading order, in one PDF (_build/book/course.pdf).
+book-pdf: book
+	$(BIN)/python book/pdf.py --site _build/book/html --out _build/book/course.pdf
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py
