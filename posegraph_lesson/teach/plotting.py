@@ -359,8 +359,9 @@ def plot_covariance_ellipses(poses: ArrayLike, covariances: ArrayLike, ax: Axes 
 
 
 def plot_edge_chi2(graph: PoseGraph, poses: ArrayLike | None, chi2: ArrayLike, ax: Axes | None = None, *,
-                   threshold: float = 7.81, title: str | None = None, cmap: str = "viridis") -> Axes:
-    """Every edge as a segment coloured by its chi2 (log scale), those above ``threshold`` drawn thick in red.
+                   threshold: float = 7.81, title: str | None = None, cmap: str = "viridis",
+                   vmin: float | None = None, vmax: float | None = None) -> Axes:
+    """Every edge as a segment coloured by its chi2 (log scale), those above ``threshold`` drawn thick in orange.
 
     Parameters
     ----------
@@ -371,6 +372,8 @@ def plot_edge_chi2(graph: PoseGraph, poses: ArrayLike | None, chi2: ArrayLike, a
         Per-edge ``e^T Omega e`` (:func:`posegraph_lesson.analysis.diagnostics.edge_chi2`).
     threshold : float
         Flag level, by default ``chi2_3(0.95) = 7.81``.
+    vmin, vmax : float, optional
+        The colour range (default: this graph's own); give both to compare several panels.
     """
     from matplotlib.collections import LineCollection
     from matplotlib.colors import LogNorm
@@ -382,8 +385,8 @@ def plot_edge_chi2(graph: PoseGraph, poses: ArrayLike | None, chi2: ArrayLike, a
     ax = _axes(ax)
     segs = np.stack([x[graph.i, :2], x[graph.j, :2]], axis=1)
     flagged = c > threshold
-    lo = max(float(np.min(c[c > 0])) if np.any(c > 0) else 1e-6, 1e-6)
-    norm = LogNorm(vmin=lo, vmax=max(float(c.max()), threshold, 10 * lo))
+    lo = max(float(np.min(c[c > 0])) if np.any(c > 0) else 1e-6, 1e-6) if vmin is None else float(vmin)
+    norm = LogNorm(vmin=lo, vmax=max(float(c.max()), threshold, 10 * lo) if vmax is None else float(vmax))
     lines = LineCollection(segs[~flagged], array=np.maximum(c[~flagged], lo), cmap=cmap, norm=norm, linewidths=0.8)
     ax.add_collection(lines)
     ax.add_collection(LineCollection(segs[flagged], colors="#D55E00", linewidths=2.0,

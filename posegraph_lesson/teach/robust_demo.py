@@ -66,9 +66,10 @@ def outliers_demo(n_outliers: int = 10, kernel: str = "dcs", log10_scale: float 
                               kernel_scale=None if kern is None else 10.0 ** float(log10_scale))
     rms = float(np.sqrt(np.mean(np.sum((res.poses[:, :2] - optimum[:, :2]) ** 2, axis=1))))
     precision, recall = (np.nan, np.nan) if res.weights is None else robust.rejection_scores(res.weights, out)
+    shown = "below 1 mm" if rms < 1e-3 else f"{rms:.3f} m"  # below a millimetre the digits are round-off
     ax = ax if ax is not None else plt.subplots(figsize=(6.4, 5.0))[1]
     plotting.plot_trajectory(optimum, ax, label="outlier-free optimum", color=plotting.COLORS["truth"], lw=2.5)
-    plotting.plot_trajectory(res.poses, ax, label=f"{kernel} (RMS {rms:.3f} m)", color=plotting.COLORS["optimized"])
+    plotting.plot_trajectory(res.poses, ax, label=f"{kernel} (RMS {shown})", color=plotting.COLORS["optimized"])
     w = np.ones(bad.n_edges) if res.weights is None else res.weights
     for sel, colour, label in ((out & (w >= 0.1), plotting.COLORS["loop"], "wrong closures kept"),
                                (out & (w < 0.1), "0.6", "wrong closures turned off (w < 0.1)")):
@@ -77,10 +78,10 @@ def outliers_demo(n_outliers: int = 10, kernel: str = "dcs", log10_scale: float 
             ax.plot(*np.transpose(segs, (2, 1, 0)), color=colour, lw=0.8)
             ax.plot([], [], color=colour, lw=0.8, label=f"{label} ({int(sel.sum())})")
     ax.legend(loc="best", fontsize=8)
-    ax.set_title(f"{int(n_outliers)} {kind} wrong closures, {kernel}: RMS {rms:.3f} m from the optimum")
+    ax.set_title(f"{int(n_outliers)} {kind} wrong closures, {kernel}: RMS {shown} from the optimum")
     print(f"{int(n_outliers)} {kind} outliers, {kernel}"
           + ("" if kern is None else f" (scale {10.0 ** float(log10_scale):.3g})")
-          + f": RMS {rms:.3f} m, precision {precision:.2f}, recall {recall:.2f}")
+          + f": RMS {shown}, precision {precision:.2f}, recall {recall:.2f}")
     return {"rms": rms, "precision": float(precision), "recall": float(recall),
             "iterations": float(res.iterations), "cost": float(res.cost)}
 
