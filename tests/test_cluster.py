@@ -36,9 +36,16 @@ cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the fake graders 
 
 
 @pytest.fixture(scope="module")
-def client():
+def cluster_client():
     with cluster.connect("local:2") as c:
         yield c
+
+
+@pytest.fixture
+def client(cluster_client):
+    """The module's cluster with both workers up (a test before may have killed one: its nanny restarts it)."""
+    cluster_client.wait_for_workers(2, timeout=120)
+    return cluster_client
 
 
 def _copy(src: Path, dst: Path, extra_cell: str | None = None) -> None:
