@@ -93,7 +93,7 @@ class IncrementalSmoother:
         Partial back-substitution stops below a row whose ``delta`` changed by at most this.
     rebuild_fraction : float
         Refactor the whole tree by sparse Cholesky when the top to re-eliminate holds more than this
-        fraction of the poses (and at least 200).
+        fraction of the poses (and at least 200); ``np.inf``: never.
     error : {"lesson", "logmap"}
     """
 
@@ -102,7 +102,7 @@ class IncrementalSmoother:
     relinearize_threshold: float | tuple[float, float] = (0.1, 0.1)
     relinearize_skip: int = 10
     wildfire: float = 1e-3
-    rebuild_fraction: float = 0.5
+    rebuild_fraction: float = 0.1
     error: str = "lesson"
     history: list[StepRecord] = field(default_factory=list)
 

@@ -10,7 +10,6 @@ student's function on them and returns the raw values; they are judged in the gr
 
 from __future__ import annotations
 
-import importlib
 import json
 import math
 import os
@@ -22,7 +21,17 @@ from pathlib import Path
 
 import numpy as np
 
-from ..exercises.judging import RUNNER_SRC, Case, Line, Output, Task, TaskResult, evaluate
+from ..exercises.judging import (
+    RUNNER_SRC,
+    Case,
+    Line,
+    Output,
+    Task,
+    TaskResult,
+    evaluate,
+    reference_codes,
+    tripwire_line,
+)
 from ..exercises.plaintext import quote
 from . import sandbox
 from .kernel import Kernel, Zygote
@@ -34,41 +43,16 @@ MAX_OUTPUT_BYTES = 16 * 2**20
 MAX_HEADER_BYTES = 2**20
 _MAX_NDIM = 6
 
-#: Source of the code fingerprint, run both here and in the kernel: the bytecode, names and constants
-#: of a code object and of the code objects among its constants (not its file, name or line numbers).
-FINGERPRINT_SRC = r"""
-def _pgl_fingerprint(code):
-    import hashlib
-    h = hashlib.sha256()
-
-    def feed(c):
-        h.update(c.co_code)
-        h.update(repr((c.co_names, c.co_varnames, c.co_freevars, c.co_argcount, c.co_kwonlyargcount)).encode())
-        for k in c.co_consts:
-            if hasattr(k, "co_code"):
-                feed(k)
-            elif isinstance(k, frozenset):
-                h.update(repr(sorted(map(repr, k))).encode())
-            else:
-                h.update(repr(k).encode())
-        h.update(b"|")
-
-    feed(code)
-    return h.hexdigest()
-"""
-_fp_ns: dict = {}
-exec(compile(FINGERPRINT_SRC, "<posegraph_lesson fingerprint>", "exec"), _fp_ns)
-fingerprint = _fp_ns["_pgl_fingerprint"]
-
 # Run once in every kernel before the student's cells: the primitives the grader's cells rely on,
 # taken before any student code could replace them (patching sys, threading, os, json or pickle later
 # changes nothing for the grader).
 INIT_CELL = r"""
 def _pgl_capture():
-    import json, os, pickle, sys, threading
+    import hashlib, json, os, pickle, sys, threading
     return {"setprofile": sys.setprofile, "getprofile": sys.getprofile, "tsetprofile": threading.setprofile,
             "settrace": sys.settrace, "open": os.open, "write": os.write, "close": os.close,
-            "dumps": json.dumps, "loads": pickle.loads, "io_open": open}
+            "dumps": json.dumps, "loads": pickle.loads, "io_open": open, "sha256": hashlib.sha256, "repr": repr,
+            "isinstance": isinstance, "hasattr": hasattr, "sorted": sorted, "frozenset": frozenset}
 
 
 _pgl_P = _pgl_capture()
@@ -79,45 +63,29 @@ del _pgl_capture
 # under the call tracer, so the reference's code cannot run unseen on the way (not in a patched
 # unpickler, converter or serialiser); only the final write, with the primitives captured at start,
 # runs after it.
-_GRADER_CELL = RUNNER_SRC + FINGERPRINT_SRC + r'''
+_GRADER_CELL = RUNNER_SRC + r'''
 
 def _pgl_run(name, inp, outp, n_out, refs, flags):
     P = _pgl_P
     with P["io_open"](inp, "rb") as f:
         raw = f.read()
-    by_code = {}
-    for dotted, co_code, fp in refs:
-        by_code.setdefault(co_code, []).append((fp, dotted))
-    switches = (P["setprofile"], P["tsetprofile"], P["settrace"])
-    fired, tampered = set(), []
-
-    def _pgl_trace(frame, event, arg):  # any entry into a reference's code, however it was built or reached
-        if event == "call":
-            cands = by_code.get(frame.f_code.co_code)
-            if cands is not None:
-                fp = _pgl_fingerprint(frame.f_code)
-                fired.update(d for want, d in cands if want == fp)
-        elif event == "c_call" and arg in switches:
-            tampered.append(1)
-
     fn = globals().get(name)
-    P["setprofile"](_pgl_trace)
-    P["tsetprofile"](_pgl_trace)
-    try:
-        header, chunks = [], []
+    header, chunks = [], []
+
+    def cases():  # unpickled lazily, under the tracer
         for blob in P["loads"](raw):
-            parts, err = _pgl_call(fn, P["loads"](blob), n_out)
-            if err is None:
-                header.append([list(p.shape) for p in parts])
-                chunks += [p.astype("<f8").tobytes() for p in parts]
-            else:
-                header.append(str(err) if fn is not None else f"is not defined: no function {name!r} in the notebook")
-        body = b"".join(chunks)
-    finally:
-        untraced = P["getprofile"]() is not _pgl_trace or bool(tampered)
-        P["setprofile"](None)
-        P["tsetprofile"](None)
-    head = P["dumps"]({"cases": header, "tripped": sorted(fired), "untraced": untraced}).encode()
+            yield P["loads"](blob)
+
+    def consume(parts, err):
+        if err is None:
+            header.append([list(p.shape) for p in parts])
+            chunks.extend(p.astype("<f8").tobytes() for p in parts)
+        else:
+            header.append(str(err) if fn is not None else f"is not defined: no function {name!r} in the notebook")
+
+    fired, untraced = _pgl_traced(fn, cases(), n_out, refs, P, consume)
+    body = b"".join(chunks)
+    head = P["dumps"]({"cases": header, "tripped": fired, "untraced": untraced}).encode()
     fd = P["open"](outp, flags, 0o600)
     try:
         data = memoryview(head + b"\n" + body)
@@ -132,21 +100,6 @@ _pgl_run(%r, %r, %r, %d, %r, %d)
 
 
 _OUT_FLAGS = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
-
-
-def reference_codes(task: Task) -> list[tuple[str, bytes, str]]:
-    """(dotted name, bytecode, fingerprint) of each package function in ``task.references``.
-
-    The grader's cell fires on any call into code with that fingerprint: the function however it is
-    reached (an alias, a wrapper, a reloaded module, a code object rebuilt with another name or file).
-    """
-    out = []
-    for dotted in task.references:
-        module, _, name = dotted.rpartition(".")
-        code = getattr(getattr(importlib.import_module(module), name, None), "__code__", None)
-        if code is not None:
-            out.append((dotted, code.co_code, fingerprint(code)))
-    return out
 
 
 # --------------------------------------------------------------------------------------------------
@@ -297,15 +250,16 @@ class Session:
         if isinstance(loaded, str):
             return fail(task, f"{task.function}() could be called on the grader's cases", loaded)
         outs, tripped, untraced = loaded
-        what = f"{task.function}() is your own code"
+        tripwire = tripwire_line(task, tripped, untraced)
+        if tripwire is None:
+            return evaluate(task, cases, outs)
         if untraced:
             self.result.note("", f"{task.function}() switched off the grader's call tracing: 0 points")
-            return fail(task, what, "it switched off the grader's call tracing")
-        if tripped:
-            self.result.note("", f"{task.function}() calls the package's own {', '.join(tripped)}: 0 points")
-            return fail(task, what, f"it calls {', '.join(tripped)}, the package's implementation of this task; "
-                         "write the function yourself")
-        return evaluate(task, cases, outs)
+        else:
+            ours = [t for t in tripped if t.startswith("posegraph_lesson.")]
+            named = ([f"the package's own {', '.join(ours)}"] if ours else []) + [t for t in tripped if t not in ours]
+            self.result.note("", f"{task.function}() calls {', '.join(named)}: 0 points")
+        return TaskResult(task, [tripwire])
 
     def grade_task(self, task: Task, cases: list[Case], k: int, n_left: int) -> TaskResult:
         """Run the grader cell of one task and judge its outputs here."""
