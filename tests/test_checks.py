@@ -270,8 +270,9 @@ def test_schur_that_ignores_the_order_of_keep_fails(solved):
 
 
 def test_conditional_covariance_is_not_the_marginal():
-    def marginal_covariance(H, keep):
-        return np.linalg.inv(_blocks(H, keep)[0])
+    def marginal_covariance(H, keep):  # H_kk^-1 by a solve (an inverse function is ruled out by itself)
+        Hkk = _blocks(H, keep)[0]
+        return np.linalg.solve(Hkk, np.eye(len(Hkk)))
 
     _one(failed("ex08_schur_complement", "marginal_covariance", marginal_covariance), "not H_kk^-1")
 
@@ -357,6 +358,7 @@ def test_points_and_columns():
     assert {ex: exercises.max_points(ex) for ex in exercises.EXERCISES} == {
         "ex01_map_objective": 4, "ex02_between_error": 4, "ex03_jacobians": 4,
         "ex04_normal_equations": 6, "ex05_gauge": 4, "ex06_lm": 5, "ex07_robust_kernels": 4,
-        "ex08_schur_complement": 3}
+        "ex08_schur_complement": 3, "ex09_initial_guesses": 5, "ex10_stopping_rules": 4,
+        "ex11_pose_covariances": 4, "ex12_manifold_jacobians": 3}
     cols = [t.column for tasks in exercises.EXERCISES.values() for t in tasks]
     assert len(cols) == len(set(cols)) and cols[0] == "ex01.weighted_squared_error"
