@@ -89,15 +89,18 @@ exercises: $(STAMP)
 book: $(STAMP)
 	$(BIN)/python book/build.py --out _build/book
 
-# The README's picture of what a student sees first (docs/first_notebook.png), taken by the browser test's landing
-# case: retake it when notebook 00, the lab's configuration or JupyterLab changes.
-screenshots: $(STAMP)
-	POSEGRAPH_LESSON_SCREENSHOT=$(CURDIR)/docs/first_notebook.png $(BIN)/python -m pytest -q -p no:cacheprovider \
-	  -m browser tests/test_browser.py -k make-lab-landing
-
 # The book on paper: every page printed by Chromium, in reading order, in one PDF (_build/book/course.pdf).
 book-pdf: book
 	$(BIN)/python book/pdf.py --site _build/book/html --out _build/book/course.pdf
+
+# The README's picture of what a student sees first (docs/first_notebook.png), taken by the browser test's landing
+# case: retake it when notebook 00, the lab's configuration or JupyterLab changes. The book's pictures
+# (docs/book_*.png) are taken by its dark-mode test.
+screenshots: $(STAMP)
+	POSEGRAPH_LESSON_SCREENSHOT=$(CURDIR)/docs/first_notebook.png $(BIN)/python -m pytest -q -p no:cacheprovider \
+	  -m browser tests/test_browser.py -k make-lab-landing
+	POSEGRAPH_LESSON_BOOK_SCREENSHOTS=$(CURDIR)/docs $(BIN)/python -m pytest -q -p no:cacheprovider \
+	  -m browser tests/test_book_reader.py -k dark
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py
