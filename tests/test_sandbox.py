@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -540,12 +541,15 @@ def test_a_rebuilt_or_hidden_reference_is_named(side_by_side):
     assert "between_error() calls the package's own posegraph_lesson.core.se2.between_error: 0 points" in text
 
 
-def test_a_kernel_s_socket_files_are_gone_once_the_grader_is_connected(tmp_path):
+def test_a_kernel_s_socket_files_are_gone_once_the_grader_is_connected():
+    import tempfile
     import time
 
     from posegraph_lesson.grading.kernel import Kernel
 
-    kernel = Kernel(tmp_path, 2048, 60)
+    # The grader's own work folders are short (a Unix socket path holds at most 107 bytes); pytest's tmp_path is not.
+    work = Path(tempfile.mkdtemp(prefix="pgl-"))
+    kernel = Kernel(work, 2048, 60)
     try:
         assert (kernel.own / "connection.json").is_file()  # the key and the socket paths, until it is ready
         assert kernel.wait_ready(time.monotonic() + 60).status == "ok"
@@ -554,3 +558,4 @@ def test_a_kernel_s_socket_files_are_gone_once_the_grader_is_connected(tmp_path)
         assert oct(kernel.own.stat().st_mode & 0o777) == "0o700" and len(kernel.own.name) == 32
     finally:
         kernel.kill()
+        shutil.rmtree(work, ignore_errors=True)

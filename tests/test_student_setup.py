@@ -9,6 +9,7 @@ configuration switches off every part of nbgrader that the instructor's install 
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -72,8 +73,10 @@ def _plan(target: str, tmp_path: Path) -> str:
     """What ``make <target>`` would run to set up a venv that does not exist yet (``make -n``, nothing runs)."""
     if shutil.which("make") is None:
         pytest.skip("no make")
+    # A plan of the Makefile's defaults: under `make test EXTRAS=...` (CI), MAKEFLAGS would hand that EXTRAS down.
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL", "MAKEOVERRIDES")}
     res = subprocess.run(["make", "-n", "--no-print-directory", target, f"VENV={tmp_path / 'venv'}",
-                          f"PYTHON={sys.executable}"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+                          f"PYTHON={sys.executable}"], cwd=ROOT, capture_output=True, text=True, timeout=60, env=env)
     assert res.returncode == 0, res.stderr
     return res.stdout
 
