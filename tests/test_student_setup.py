@@ -74,7 +74,9 @@ def _plan(target: str, tmp_path: Path) -> str:
     if shutil.which("make") is None:
         pytest.skip("no make")
     # A plan of the Makefile's defaults: under `make test EXTRAS=...` (CI), MAKEFLAGS would hand that EXTRAS down.
-    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL", "MAKEOVERRIDES")}
+    # (make also exports command-line variables such as EXTRAS into the environment of its recipes.)
+    outer = ("MAKEFLAGS", "MFLAGS", "MAKELEVEL", "MAKEOVERRIDES", "EXTRAS", "LAB_EXTRAS")
+    env = {k: v for k, v in os.environ.items() if k not in outer}
     res = subprocess.run(["make", "-n", "--no-print-directory", target, f"VENV={tmp_path / 'venv'}",
                           f"PYTHON={sys.executable}"], cwd=ROOT, capture_output=True, text=True, timeout=60, env=env)
     assert res.returncode == 0, res.stderr
