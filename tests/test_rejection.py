@@ -3,7 +3,9 @@
 Oracles: the cycle of two closures composed pose by pose and linearized by finite differences of every
 measurement on it (independent of the prefix sums and adjoints); the chi-square law on a world whose
 information is the true noise; brute force for the independent-set vote on small graphs; and, for
-robust_solve, the least-squares optimum of the graph without its wrong closures.
+robust_solve, the least-squares optimum of the graph without its wrong closures; for the innovation
+statistic, the rise of the optimal cost when the edge is added; for the sampled leverage correction, the
+exact one.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ from conftest import needs_data
 import posegraph_lesson
 from posegraph_lesson import datasets, robust, se2, synthetic
 from posegraph_lesson.analysis.consistency import ClosureSet, evidence, heaviest_consistent_set, noise_scale
+from posegraph_lesson.analysis.diagnostics import standardized_chi2
+from posegraph_lesson.analysis.rejection import predicted_chi2, sampled_corrected_chi2
 from posegraph_lesson.optimize.solvers import levenberg_marquardt
 
 
@@ -166,6 +170,35 @@ def test_robust_solve_on_m3500(kind, count, group_size):
     graph = datasets.load("m3500")
     reference = levenberg_marquardt(graph, init="odometry").poses
     _check_robust_solve(graph, reference, kind, count, group_size, seed=21)
+
+
+@needs_data
+@pytest.mark.slow
+def test_robust_solve_finds_a_wrong_closure_that_only_long_chains_contradict():
+    """Seed 4 draws a closure 3487 -> 883 that no closure pair contradicts (every cycle through it is long)
+    and that the joint optimum satisfies by bending the map (plain chi2 near 0): only its leverage gives it away."""
+    graph = datasets.load("m3500")
+    reference = levenberg_marquardt(graph, init="odometry").poses
+    _check_robust_solve(graph, reference, "random", 100, 10, seed=4)
+
+
+def test_predicted_chi2_is_the_rise_of_the_optimal_cost(world):
+    """Adding one measurement to a least-squares problem raises its optimum by the innovation statistic."""
+    full = levenberg_marquardt(world, init="odometry", max_iterations=200)
+    closures = np.flatnonzero(robust.loop_closure_mask(world))
+    for k in np.random.default_rng(0).choice(closures, 4, replace=False):
+        without = levenberg_marquardt(world.without_edges([k]), poses=full.poses, max_iterations=200)
+        pred = predicted_chi2(without, world, np.array([k]))[0]
+        assert pred == pytest.approx(full.cost - without.cost, rel=0.02, abs=1e-6)
+
+
+def test_sampled_corrected_chi2_converges_to_the_exact_one(world):
+    res = levenberg_marquardt(world, init="odometry")
+    closures = np.flatnonzero(robust.loop_closure_mask(world))
+    exact = standardized_chi2(res, closures)
+    errors = [np.abs(sampled_corrected_chi2(res, closures, samples=s, seed=1) / exact - 1) for s in (250, 4000)]
+    assert np.median(errors[1]) < 0.05 and errors[1].max() < 0.3
+    assert np.median(errors[1]) < 0.5 * np.median(errors[0])  # error ~ 1/sqrt(samples)
 
 
 def test_robust_solve_without_outliers_is_least_squares(world):

@@ -12,10 +12,15 @@ Three stages, each with a reason:
 2. **Initial estimate**: least squares (LM) from the odometry on the odometry and the kept closures;
    a kept closure that the joint optimum contradicts (chi2 above the same gate) is dropped and the
    solve repeated. From there every right closure has a small error and every wrong one a large one.
-3. **Final solve**: LM with DCS on *all* edges, started from that estimate, with ``Phi`` the chi-square
-   quantile times ``F*/dof`` of stage 2 (the noise level of the kept graph). A right closure that the
-   consistency test dropped comes back with weight 1; a wrong one stays near 0. The result's weights
-   are the final DCS weights, and ``rejected`` marks the closures whose weight ended below 0.1.
+3. **Final solve**: every closure left out is tested against that estimate (the innovation test,
+   :func:`predicted_chi2`: its residual under its own covariance plus that of the estimate of its two
+   poses); those DCS would give at least half their weight there (``chi2 <= 3 Phi``) come back, and LM
+   with DCS runs on the odometry, the kept and the returned closures, started from that estimate, with
+   ``Phi`` the chi-square quantile times ``F*/dof`` of stage 2 (the noise level of the kept graph). A
+   right closure that the vote dropped comes back; a wrong one stays out (weight 0), or near 0. Testing
+   before the solve matters: a wrong closure given even a fifth of its weight pulls the map towards it,
+   its chi2 shrinks, and DCS gives it back its full weight. The result's weights are the final DCS
+   weights (0 on the closures left out), and ``rejected`` marks the closures whose weight ended below 0.1.
 
 Where it fails, and why (chapter 13 shows both): a consistent group of wrong closures larger than the
 set of right closures it contradicts wins the consistency vote; a wrong closure between two places that
@@ -39,6 +44,9 @@ from .diagnostics import degrees_of_freedom, standardized_chi2
 
 #: A closure whose final weight is below this counts as rejected.
 REJECTED_WEIGHT = 0.1
+#: A dropped closure comes back when its predicted chi2 at the stage-2 estimate is at most this times Phi,
+#: where DCS would give it at least half its weight (``2 Phi / (Phi + chi2) >= 1/2``).
+READMIT = 3.0
 
 
 def consistent_closures(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5) -> dict[str, Any]:
@@ -100,7 +108,7 @@ def _vote(unary: NDArray[np.float64], p: NDArray[np.int64], q: NDArray[np.int64]
 
 def robust_solve(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5,
                  max_iterations: int = 100, linear_solver: str = "auto") -> SolverResult:
-    """Reject wrong loop closures and solve: consistency test, least squares on the kept set, then DCS on all.
+    """Reject wrong loop closures and solve: consistency test, least squares on the kept set, then DCS.
 
     No kernel scale is asked for: both thresholds are chi-square quantiles scaled by the noise level the
     data show (see the module docstring). The odometry (edges ``k -> k+1``) is trusted.
@@ -114,7 +122,7 @@ def robust_solve(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5,
         noise scale), the check of the kept closures and the final DCS ``Phi`` (times ``F*/dof`` of the
         kept graph). A right edge is judged wrong by chance with about ``1 - confidence``.
     max_iterations : int
-        Cap of each of the two LM runs.
+        Cap of each LM run.
     linear_solver : str
 
     Returns
@@ -123,17 +131,74 @@ def robust_solve(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5,
         Of the final DCS run (its ``initial_cost`` is the robust cost at the stage-2 estimate), with
         ``weights`` (M,) the final DCS weights (1 on the odometry) and ``rejected`` (M,) True on the
         loop closures whose weight ended below :data:`REJECTED_WEIGHT`. ``details`` holds what the
-        stages found: ``consistency`` (the stage-1 dict), ``initial`` (the stage-2 result), ``phi``.
+        stages found: ``consistency`` (the stage-1 dict, with ``kept_after_check`` and ``readmitted``,
+        masks (M,)), ``initial`` (the stage-2 result), ``phi``.
     """
     stage1 = consistent_closures(graph, confidence=confidence)
     kept, first, noise = _initial_estimate(graph, stage1["kept"], confidence, max_iterations, linear_solver)
     stage1["kept_after_check"] = kept
-    phi = noise * float(stats.chi2.ppf(confidence, 3))
-    final = levenberg_marquardt(graph, poses=first.poses, kernel="dcs", kernel_scale=phi,
-                                max_iterations=max_iterations, linear_solver=linear_solver)
-    final.rejected = _rejected(graph, final.weights)
+    quantile = float(stats.chi2.ppf(confidence, 3))
+    phi = noise * quantile
+    candidates = kept.copy()
+    dropped = np.flatnonzero(~kept)
+    if dropped.size:
+        candidates[dropped[predicted_chi2(first, graph, dropped) <= READMIT * phi]] = True
+    stage1["readmitted"] = candidates & ~kept
+    final = levenberg_marquardt(graph.without_edges(np.flatnonzero(~candidates)), poses=first.poses, kernel="dcs",
+                                kernel_scale=phi, max_iterations=max_iterations, linear_solver=linear_solver)
+    weights = np.zeros(graph.n_edges)
+    weights[candidates] = np.ones(candidates.sum()) if final.weights is None else final.weights
+    final.weights = weights
+    final.rejected = _rejected(graph, weights)
     final.details = {"consistency": stage1, "initial": first, "phi": phi}
     return final
+
+
+def predicted_chi2(result: SolverResult, graph: PoseGraph, edges: NDArray[np.int64],
+                   chunk: int = 100) -> NDArray[np.float64]:
+    """How well a solve predicts edges it did not use: ``e^T (Sigma_k + J_k H^-1 J_k^T)^-1 e`` (K,).
+
+    The innovation test: at the optimum of a graph without edge ``k`` (``result``, on the same poses as
+    ``graph``), the edge's residual has the covariance of its own noise plus that of the estimate of its
+    two poses, so the statistic is chi-square with 3 dof for a right edge, in the units of ``graph``'s
+    information (compare it with the noise level times a quantile).
+
+    Parameters
+    ----------
+    result : SolverResult
+        A least-squares solve of a subgraph of ``graph`` with all its poses.
+    graph : PoseGraph
+    edges : array_like of int, shape (K,)
+        Edges of ``graph``.
+    chunk : int
+        Edges per block of right-hand sides (memory: ``3 chunk`` vectors of the state's size).
+    """
+    from ..core import se2
+    from ..optimize.linalg import make_solver
+    from ..optimize.linearize import residuals as edge_residuals
+    from .covariance import posterior_information
+
+    x = result.poses
+    k = np.asarray(edges, dtype=np.int64).reshape(-1)
+    H, var = posterior_information(result)
+    solver = make_solver("auto")
+    solver.factor(H)
+    e = edge_residuals(graph, x, error=result.problem.error)[k]
+    A, B = se2.between_jacobians(x[graph.i[k]], x[graph.j[k]], graph.z[k])
+    out = np.empty(len(k))
+    for c0 in range(0, len(k), chunk):
+        rows = np.arange(c0, min(c0 + chunk, len(k)))
+        J = np.zeros((3 * len(rows), H.shape[0]))
+        for blk, ends in ((A, graph.i[k]), (B, graph.j[k])):
+            for r, m in enumerate(rows):
+                if var[ends[m]] >= 0:
+                    J[3 * r:3 * r + 3, var[ends[m]]:var[ends[m]] + 3] = blk[m]
+        X = solver.solve(J.T)
+        for r, m in enumerate(rows):
+            JHJ = J[3 * r:3 * r + 3] @ X[:, 3 * r:3 * r + 3]
+            S = np.linalg.inv(graph.info[k[m]]) + 0.5 * (JHJ + JHJ.T)
+            out[m] = float(e[m] @ np.linalg.solve(S, e[m]))
+    return out
 
 
 def _initial_estimate(graph: PoseGraph, kept: NDArray[np.bool_], confidence: float, max_iterations: int,
@@ -145,7 +210,8 @@ def _initial_estimate(graph: PoseGraph, kept: NDArray[np.bool_], confidence: flo
     from the leverage-corrected one. The noise level of the optimum is ``F*/dof`` of the kept graph;
     while some kept closure's corrected chi2 exceeds that times the ``confidence`` quantile, the ones
     above half the largest are dropped and the solve is repeated (iterative removal of the worst edges,
-    at most ``rounds`` times). A right closure dropped here is not lost: stage 3 weighs every edge again.
+    at most ``rounds`` times). A right closure dropped here is not lost: stage 3 tests every closure
+    left out against this optimum.
 
     Returns
     -------
@@ -180,16 +246,63 @@ def _suspect_chi2(res: SolverResult, graph: PoseGraph, sub: NDArray[np.int64], c
     """Leverage-corrected chi2 (:func:`~posegraph_lesson.analysis.diagnostics.standardized_chi2`) of the kept closures
     most likely to be wrong, 0 elsewhere, shape (len(sub),).
 
-    The suspects: closures whose plain chi2 at the optimum is in the top tenth a right edge would reach
-    even without the deflation (at most ``most``, the largest): only those need the correction's solves.
+    The suspects (at most ``most``, the largest first): closures whose plain chi2 at the optimum is in
+    the top tenth a right edge would reach even without the deflation, and closures whose corrected
+    chi2 estimated by sampling (:func:`sampled_corrected_chi2`) is above half the gate. The second kind
+    matters: a wrong closure between two places that only long odometry chains join carries nearly all
+    the information about their relative pose, so the optimum satisfies it (plain chi2 near 0) by
+    bending the map. Only the suspects need the exact correction's solves.
     """
     plain = edge_costs(graph, res.poses)[sub]
-    cand = np.flatnonzero(closure & (plain > noise * float(stats.chi2.ppf(0.9, 3))))
-    cand = cand[np.argsort(plain[cand])[::-1][:most]]
+    quantile = float(stats.chi2.ppf(0.9, 3))
+    rough = np.zeros(len(sub))
+    loops = np.flatnonzero(closure)
+    rough[loops] = sampled_corrected_chi2(res, loops)
+    gate = noise * float(stats.chi2.ppf(1.0 - 1e-5, 3))
+    cand = np.flatnonzero(closure & ((plain > noise * quantile) | (rough > 0.5 * gate)))
+    cand = cand[np.argsort(np.maximum(plain, rough)[cand])[::-1][:most]]
     out = np.zeros(len(sub))
     if cand.size:
         # Edge indices of the kept graph: the kept edges keep their order.
         out[cand] = standardized_chi2(res, cand)
+    return out
+
+
+def sampled_corrected_chi2(result: SolverResult, edges: NDArray[np.int64], samples: int = 64,
+                           seed: int = 0) -> NDArray[np.float64]:
+    """A cheap estimate of the leverage-corrected chi2 of edges of a solved graph (K,), for screening.
+
+    ``J_k H^-1 J_k^T`` is estimated from ``samples`` draws ``dx ~ N(0, H^-1)``: with ``u_m`` drawn with
+    covariance ``Omega_m`` on every edge, ``g = sum_m J_m^T u_m`` has covariance ``H``, so one solve
+    ``dx = H^-1 g`` per draw (instead of three per edge). An edge whose estimated
+    ``Sigma_k - J_k H^-1 J_k^T`` is not positive definite (nearly all the information on its relative
+    pose is its own) gets ``inf``. Relative error of the covariance estimate about ``sqrt(2 / samples)``.
+    """
+    from ..core import se2
+    from ..optimize.linalg import make_solver
+    from ..optimize.linearize import residuals as edge_residuals
+    from .covariance import posterior_information
+
+    graph, x = result.problem.graph, result.poses
+    k = np.asarray(edges, dtype=np.int64).reshape(-1)
+    H, var = posterior_information(result)
+    solver = make_solver("auto")
+    solver.factor(H)
+    A, B = se2.between_jacobians(x[graph.i], x[graph.j], graph.z)
+    rng = np.random.default_rng(seed)
+    u = np.linalg.cholesky(graph.info) @ rng.standard_normal((graph.n_edges, 3, samples))
+    g = np.zeros((H.shape[0], samples))
+    for blk, ends in ((A, graph.i), (B, graph.j)):
+        ok = var[ends] >= 0
+        np.add.at(g, var[ends[ok]][:, None] + np.arange(3), np.einsum("mji,mjs->mis", blk[ok], u[ok]))
+    dx = np.vstack([solver.solve(g), np.zeros((3, samples))])  # a last zero block for anchored poses
+    rows = np.where(var >= 0, var, H.shape[0])[:, None] + np.arange(3)  # (N, 3) rows of dx of each pose
+    r = np.einsum("kij,kjs->kis", A[k], dx[rows[graph.i[k]]]) + np.einsum("kij,kjs->kis", B[k], dx[rows[graph.j[k]]])
+    S = np.linalg.inv(graph.info[k]) - np.einsum("kis,kjs->kij", r, r) / samples
+    e = edge_residuals(graph, x, error=result.problem.error)[k]
+    out = np.full(len(k), np.inf)
+    pd = np.all(np.linalg.eigvalsh(S) > 0, axis=1)
+    out[pd] = np.einsum("ki,ki->k", e[pd], np.linalg.solve(S[pd], e[pd][..., None])[..., 0])
     return out
 
 
