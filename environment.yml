@@ -9,6 +9,7 @@ dependencies:
   - scipy>=1.11
   - sympy>=1.12
   - matplotlib>=3.8
+  - pillow>=9.1
   - ipywidgets>=8.1
   - jupyterlab>=4.0
   - ipykernel>=6.29

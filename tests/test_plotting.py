@@ -135,3 +135,61 @@ def test_is_loop_closure(arc):
     np.testing.assert_array_equal(graph.is_loop_closure, mask)  # the property the alias forwards to
     world, _ = synthetic.loop_world(5)
     assert world.is_loop_closure.sum() == 5 and not world.is_loop_closure[: world.n_poses - 1].any()
+
+
+def _png_of(fig) -> bytes:
+    import io
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=80)
+    return buffer.getvalue()
+
+
+def test_compact_png_keeps_the_picture(arc):
+    """A trajectory plot re-encoded with a palette: fewer bytes, at most the palette's colours, and no pixel
+    visibly changed (the mean channel difference is printed before it is bounded)."""
+    import io
+
+    from PIL import Image
+
+    graph, truth = arc
+    fig, ax = plt.subplots()
+    plotting.plot_graph(graph, truth, ax=ax)
+    full = _png_of(fig)
+    plt.close(fig)
+    small = plotting.compact_png(full)
+    before, after = (np.asarray(Image.open(io.BytesIO(b)).convert("RGB"), dtype=float) for b in (full, small))
+    with Image.open(io.BytesIO(small)) as image:
+        assert image.mode == "P" and len(image.getcolors()) <= plotting.FIGURE_PALETTE_SIZE
+    difference = np.abs(before - after)
+    print(f"bytes {len(full)} -> {len(small)}; mean channel difference {difference.mean():.3f} of 255")
+    assert len(small) < len(full) and before.shape == after.shape
+    assert difference.mean() < 1.0
+
+
+def test_shown_figures_are_compact_and_described():
+    """In IPython, a displayed figure is stored at most MAX_FIGURE_WIDTH_PX wide, as a palette PNG, with
+    its description as ``alt``; the figure's own resolution is left as it was."""
+    import base64
+    import io
+
+    from IPython.core.interactiveshell import InteractiveShell
+    from IPython.core.pylabtools import select_figure_formats
+    from PIL import Image
+
+    shell = InteractiveShell.instance()
+    select_figure_formats(shell, {"png"})  # what the inline backend registers in a kernel
+    plotting.use_lesson_style()
+    fig, ax = plt.subplots(figsize=(20, 4))
+    ax.plot([0, 1], [0, 1], label="line")
+    ax.set_title("wide")
+    ax.legend()
+    data, metadata = shell.display_formatter.formatters["image/png"](fig)
+    raw = base64.b64decode(data) if isinstance(data, str) else data
+    with Image.open(io.BytesIO(raw)) as image:
+        width, mode = image.width, image.mode
+    print(f"stored width {width} px (figure 20 in at {fig.dpi:g} dpi), mode {mode}")
+    assert width <= plotting.MAX_FIGURE_WIDTH_PX + 20  # "tight" bounding box may add a few pixels
+    assert mode == "P" and fig.dpi == plt.rcParams["figure.dpi"]
+    assert "wide" in metadata["alt"]
+    plt.close(fig)

@@ -6,6 +6,8 @@ notebook cell stays short. Figures have a white face colour so they stay readabl
 
 from __future__ import annotations
 
+import base64
+import io
 from collections.abc import Mapping, Sequence
 
 import matplotlib.pyplot as plt
@@ -15,6 +17,7 @@ from matplotlib.axes import Axes
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from numpy.typing import ArrayLike
+from PIL import Image
 
 from ..core.graph import PoseGraph
 
@@ -38,7 +41,7 @@ def use_lesson_style() -> None:
             "axes.facecolor": "white",
             "savefig.facecolor": "white",
             "figure.figsize": (6.4, 4.4),
-            "figure.dpi": 90,
+            "figure.dpi": 80,
             "axes.grid": True,
             "grid.alpha": 0.3,
             "axes.spines.top": False,
@@ -70,9 +73,51 @@ def describe_figure(fig: Figure) -> str:
     return ". ".join(parts) + "." if parts else "A figure without title or labels."
 
 
+#: Widest figure shown, in pixels: a notebook column or a book page is no wider, so a wider figure is drawn
+#: at a lower resolution (crisp) rather than stored large and scaled down by the browser.
+MAX_FIGURE_WIDTH_PX = 960
+#: Colours kept in a shown figure. A plot uses a handful of colours plus their anti-aliased blends, so a
+#: palette of 256 keeps it visually unchanged at about a third of the bytes of full colour.
+FIGURE_PALETTE_SIZE = 128
+
+
+def compact_png(data: bytes) -> bytes:
+    """The same image as a palette PNG of at most :data:`FIGURE_PALETTE_SIZE` colours.
+
+    Median-cut palette, no dithering (dither noise would cost bytes and blur thin lines). Returns the input
+    unchanged if the palette image is not smaller.
+    """
+    with Image.open(io.BytesIO(data)) as image:
+        palette = image.convert("RGB").quantize(FIGURE_PALETTE_SIZE, method=Image.Quantize.MEDIANCUT,
+                                                dither=Image.Dither.NONE)
+    out = io.BytesIO()
+    palette.save(out, "PNG", optimize=True)
+    return out.getvalue() if out.tell() < len(data) else data
+
+
+def _draw_compact(draw, fig: Figure):
+    """Call IPython's PNG formatter ``draw`` at a resolution that keeps ``fig`` within
+    :data:`MAX_FIGURE_WIDTH_PX`, and store the palette PNG (base64 text if the formatter gave text)."""
+    dpi = fig.dpi
+    fig.set_dpi(min(dpi, MAX_FIGURE_WIDTH_PX / fig.get_figwidth()))
+    try:
+        data = draw(fig)
+    finally:
+        fig.set_dpi(dpi)
+    if data is None:
+        return None
+    data, metadata = data if isinstance(data, tuple) else (data, {})
+    if isinstance(data, str):
+        data = base64.b64encode(compact_png(base64.b64decode(data))).decode("ascii")
+    else:
+        data = compact_png(data)
+    return data, metadata or {}
+
+
 def _record_figure_descriptions() -> None:
     """In IPython, store ``describe_figure`` with each displayed figure, as the ``alt`` of its image output's
-    metadata (``"image/png": {"alt": ...}``), where a static page of the notebook finds a text alternative."""
+    metadata (``"image/png": {"alt": ...}``), where a static page of the notebook finds a text alternative.
+    The figure is stored compactly (:func:`_draw_compact`)."""
     try:
         from IPython import get_ipython
     except ImportError:  # plain Python: nothing is displayed
@@ -90,11 +135,11 @@ def _record_figure_descriptions() -> None:
         return
 
     def draw_described(fig: Figure):
-        data = draw(fig)
-        if data is None:
+        drawn = _draw_compact(draw, fig)
+        if drawn is None:
             return None
-        data, metadata = data if isinstance(data, tuple) else (data, {})
-        return data, {**(metadata or {}), "alt": describe_figure(fig)}
+        data, metadata = drawn
+        return data, {**metadata, "alt": describe_figure(fig)}
 
     draw_described.describes_figures = True
     formatter.for_type(Figure, draw_described)
