@@ -38,7 +38,7 @@ def arc():
 def arc_open():
     """The lesson's arc without its loop closure (the last edge), solved."""
     graph, _ = synthetic.lesson_arc()
-    chain = cv.without_edges(graph, graph.n_edges - 1)
+    chain = graph.without_edges(graph.n_edges - 1)
     return chain, solvers.gauss_newton(chain).poses
 
 
@@ -204,7 +204,7 @@ def test_retract_jacobian_is_first_order_map_of_both_retractions(theta):
             diff = p - m
             diff[2] = se2.wrap(diff[2])
             J[:, k] = diff / (2 * h)
-    M = cv.retract_jacobian(theta)
+    M = se2.retract_jacobian(theta)
     np.testing.assert_allclose(J_exp, M, atol=1e-9)
     np.testing.assert_allclose(J_chart, M, atol=1e-9)
     # the two retractions differ at second order only
@@ -234,7 +234,7 @@ def test_pose_frame_covariance_is_the_information_in_local_coordinates(arc):
     H, _, _ = linearize.normal_equations(graph, x, fixed=[0])
     Mb = np.zeros_like(H.toarray())
     for r in range(1, graph.n_poses):
-        Mb[3 * (r - 1) : 3 * r, 3 * (r - 1) : 3 * r] = cv.retract_jacobian(x[r, 2])
+        Mb[3 * (r - 1) : 3 * r, 3 * (r - 1) : 3 * r] = se2.retract_jacobian(x[r, 2])
     local = np.linalg.inv(Mb.T @ H.toarray() @ Mb)
     L = cv.to_pose_frame(cv.marginal_covariances(graph, x), x[:, 2])
     for r in (1, 14, 29):
@@ -261,7 +261,7 @@ def test_bad_input_raises_clear_errors(arc):
     with pytest.raises(ValueError, match="shape"):
         cv.to_pose_frame(np.zeros((2, 3, 3)), np.zeros(3))
     with pytest.raises(ValueError, match="outside"):
-        cv.without_edges(graph, [99])
+        graph.without_edges([99])
     with pytest.raises(ValueError, match="shape"):
         cv.sample_covariance(np.zeros((1, 3)))
 
@@ -275,7 +275,7 @@ def test_disconnected_graph_is_refused():
 
 def test_without_edges_keeps_everything_else(arc):
     graph, _ = arc
-    g = cv.without_edges(graph, np.arange(graph.n_edges) == 3)
+    g = graph.without_edges(np.arange(graph.n_edges) == 3)
     assert g.n_edges == graph.n_edges - 1 and g.n_poses == graph.n_poses
     assert not np.any((g.i == 3) & (g.j == 4))
     assert graph.n_edges == 30  # the original is untouched

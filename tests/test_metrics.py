@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from posegraph_lesson import metrics, se2, widgets
+from posegraph_lesson import metrics, se2
 
 
 def random_trajectory(seed: int, n: int = 40) -> np.ndarray:
@@ -22,7 +22,6 @@ def test_position_rms_by_hand():
     truth = np.zeros((2, 3))
     est = np.array([[3.0, 4.0, 1.0], [0.0, 0.0, -2.0]])  # errors 5 and 0; headings do not count
     assert metrics.position_rms(est, truth) == pytest.approx(np.sqrt(25.0 / 2))
-    assert widgets.position_rms is metrics.position_rms  # the notebooks' old name
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -103,7 +103,7 @@ def test_gtsam_between_factor_is_the_logmap_error():
             assert np.abs(e - lesson[m]).max() > 1e-4  # it is not the lesson's error
         if abs(E[m, 2]) > 1e-2:  # away from GTSAM's small-angle trouble
             J, _ = f.linearize(vals).jacobian()  # unit noise: J is the raw Jacobian [H1 H2]
-            ours_local = np.hstack([A[m] @ cv.retract_jacobian(xi[m, 2]), B[m] @ cv.retract_jacobian(xj[m, 2])])
+            ours_local = np.hstack([A[m] @ se2.retract_jacobian(xi[m, 2]), B[m] @ se2.retract_jacobian(xj[m, 2])])
             np.testing.assert_allclose(J, ours_local, atol=1e-9)
 
 
@@ -120,7 +120,7 @@ def test_gtsam_retract_first_order_map_is_rotation():
             a, b = p.retract(d), p.retract(-d)
             diff = np.array([a.x() - b.x(), a.y() - b.y(), se2.wrap(a.theta() - b.theta())])
             J[:, k] = diff / (2 * h)
-        np.testing.assert_allclose(J, cv.retract_jacobian(x[2]), atol=1e-9)
+        np.testing.assert_allclose(J, se2.retract_jacobian(x[2]), atol=1e-9)
 
 
 @needs_gtsam
@@ -134,7 +134,7 @@ def test_gtsam_logmap_derivative_is_inaccurate_at_small_angles():
         # our dLog/dE (global) times dE/dxi for E Exp(xi): the right-perturbation derivative of Log
         xi, xj, z = np.zeros(3), E, np.zeros(3)
         _, B = se2.logmap_jacobians(xi, xj, z)
-        ours = B @ cv.retract_jacobian(phi)
+        ours = B @ se2.retract_jacobian(phi)
         gaps[phi] = np.abs(gtsam.Pose2.LogmapDerivative(gtsam.Pose2(*E.tolist())) - ours).max()
         fd = np.zeros((3, 3))
         for k in range(3):

@@ -130,8 +130,7 @@ def test_plot_pose_frames():
 
 def test_is_loop_closure(arc):
     graph, _ = arc
-    mask = plotting.is_loop_closure(graph)
+    mask = graph.is_loop_closure
     assert mask.sum() == 1 and mask[-1]
-    np.testing.assert_array_equal(graph.is_loop_closure, mask)  # the property the alias forwards to
     world, _ = synthetic.loop_world(5)
     assert world.is_loop_closure.sum() == 5 and not world.is_loop_closure[: world.n_poses - 1].any()

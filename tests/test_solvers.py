@@ -455,9 +455,8 @@ def test_gradient_norm_is_the_final_max_gradient(arc, method):
 
 
 def test_damped_step_lives_with_the_solvers():
-    from posegraph_lesson import solvers, widgets
+    from posegraph_lesson import solvers
 
-    assert widgets.damped_step is solvers.damped_step
     graph, _ = synthetic.lesson_arc()
     H, g, _ = L.normal_equations(graph, graph.poses, fixed=(0,))
     for damping in ("identity", "diagonal"):

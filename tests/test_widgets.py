@@ -6,7 +6,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from posegraph_lesson import synthetic, widgets
+from posegraph_lesson import metrics, solvers, synthetic, widgets
 from posegraph_lesson.optimize.linearize import NormalEquations
 
 
@@ -68,8 +68,7 @@ def test_more_loop_closures_give_less_drift():
 
 def test_loop_world_rejects_too_many_closures():
     with pytest.raises(ValueError, match="n_loops"):
-        widgets.loop_world(41)
-    assert widgets.loop_world is synthetic.loop_world  # the generator lives in synthetic
+        synthetic.loop_world(41)
 
 
 def test_larger_lambda_gives_a_shorter_step_closer_to_the_gradient():
@@ -91,7 +90,7 @@ def test_huge_lambda_step_is_minus_gradient_over_lambda():
     # lam dx = -g - H dx, so the gap shrinks like ||H|| / lam.
     gaps = []
     for lam in (1e8, 1e10, 1e12):
-        dx = widgets.damped_step(H, g, lam)
+        dx = solvers.damped_step(H, g, lam)
         gaps.append(np.linalg.norm(lam * dx + g) / np.linalg.norm(g))
     assert gaps[0] > gaps[1] > gaps[2] and gaps[2] < 1e-5
 
@@ -100,9 +99,9 @@ def test_damped_step_rejects_bad_arguments():
     graph, _ = synthetic.lesson_arc()
     H, g, _ = NormalEquations(graph, fixed=(0,)).assemble(graph.poses)
     with pytest.raises(ValueError, match="lambda"):
-        widgets.damped_step(H, g, -1.0)
+        solvers.damped_step(H, g, -1.0)
     with pytest.raises(ValueError, match="damping"):
-        widgets.damped_step(H, g, 1.0, damping="trace")
+        solvers.damped_step(H, g, 1.0, damping="trace")
 
 
 def test_more_gauss_newton_iterations_lower_the_cost():
@@ -122,5 +121,5 @@ def test_gn_step_demo_rejects_negative_iterations():
 
 def test_position_rms_checks_shapes():
     with pytest.raises(ValueError, match="shape"):
-        widgets.position_rms(np.zeros((3, 3)), np.zeros((4, 3)))
-    assert widgets.position_rms(np.array([[3.0, 4.0, 0.0]]), np.zeros((1, 3))) == pytest.approx(5.0)
+        metrics.position_rms(np.zeros((3, 3)), np.zeros((4, 3)))
+    assert metrics.position_rms(np.array([[3.0, 4.0, 0.0]]), np.zeros((1, 3))) == pytest.approx(5.0)

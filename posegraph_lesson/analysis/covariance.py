@@ -232,10 +232,6 @@ def marginal_covariances(
     return 0.5 * (out + np.swapaxes(out, 1, 2))
 
 
-#: The derivative of the right perturbation at zero; lives in :mod:`posegraph_lesson.core.se2` (alias kept).
-retract_jacobian = se2.retract_jacobian
-
-
 def to_pose_frame(cov: ArrayLike, theta: ArrayLike) -> Array:
     """Global ``[x, y, theta]`` covariances -> the pose's own tangent frame: ``M^T C M``.
 
@@ -305,11 +301,6 @@ def anchor_to_prior(cov_anchor: ArrayLike, poses: ArrayLike, anchor: int, prior_
     rel = x - np.array([x[anchor, 0], x[anchor, 1], 0.0])
     G = gauge_directions(rel).reshape(len(x), 3, 3)
     return C + G @ P_inv @ np.swapaxes(G, 1, 2)
-
-
-def without_edges(graph: PoseGraph, edges: int | Sequence[int] | ArrayLike) -> PoseGraph:
-    """Alias of :meth:`PoseGraph.without_edges <posegraph_lesson.core.graph.PoseGraph.without_edges>`."""
-    return graph.without_edges(edges)
 
 
 def sample_covariance(samples: ArrayLike) -> Array:

@@ -443,11 +443,6 @@ def shape_line(outputs: Sequence[Output], shapes: Sequence[Sequence[tuple[int, .
     return Line(what, True)
 
 
-def scalar_line(outputs: Sequence[Output], what: str) -> Line:
-    """:func:`shape_line` for a function that returns one number per case."""
-    return shape_line(outputs, [[()]] * len(outputs), what)
-
-
 def close(a: Array, b: Array, rtol: float = 1e-6, atol: float = 1e-9) -> bool:
     """Same shape and ``|a - b| <= atol + rtol |b|`` everywhere."""
     a, b = np.asarray(a, float), np.asarray(b, float)

@@ -107,11 +107,6 @@ def _axes(ax: Axes | None, figsize: tuple[float, float] | None = None) -> Axes:
     return ax
 
 
-def is_loop_closure(graph: PoseGraph) -> np.ndarray:
-    """Alias of :attr:`PoseGraph.is_loop_closure <posegraph_lesson.core.graph.PoseGraph.is_loop_closure>`."""
-    return graph.is_loop_closure
-
-
 def plot_trajectory(
     poses: ArrayLike,
     ax: Axes | None = None,

@@ -34,24 +34,15 @@ from . import plotting
 Array = NDArray[np.float64]
 
 __all__ = [
-    "damped_step",
     "gn_step_demo",
     "gn_step_widget",
     "lambda_demo",
     "lambda_widget",
     "loop_closures_demo",
     "loop_closures_widget",
-    "loop_world",
     "noise_demo",
     "noise_widget",
-    "position_rms",
 ]
-
-
-#: Helpers that live elsewhere, kept under their old names for the notebooks.
-position_rms = metrics.position_rms
-loop_world = synthetic.loop_world
-damped_step = solvers.damped_step  # the LM step lives with the solvers; this name is kept for the notebooks
 
 
 def _angle_deg(a: Array, b: Array) -> float:
@@ -163,7 +154,7 @@ def _lambda_problem() -> tuple[PoseGraph, Array, Any, Array, Array]:
     """The lesson's arc at its odometry guess: graph, poses, H, g and the Gauss-Newton step."""
     graph, _ = synthetic.lesson_arc()
     H, g, _ = NormalEquations(graph, fixed=(0,)).assemble(graph.poses)
-    return graph, graph.poses.copy(), H, g, damped_step(H, g, 0.0)
+    return graph, graph.poses.copy(), H, g, solvers.damped_step(H, g, 0.0)
 
 
 def lambda_demo(log10_lambda: float = 0.0, *, damping: str = "identity", ax: Axes | None = None) -> dict[str, float]:
@@ -185,7 +176,7 @@ def lambda_demo(log10_lambda: float = 0.0, *, damping: str = "identity", ax: Axe
     """
     graph, x, H, g, dx_gn = _lambda_problem()
     lam = float(10.0**log10_lambda)
-    dx = damped_step(H, g, lam, damping)
+    dx = solvers.damped_step(H, g, lam, damping)
     x_new = apply_increment(x, dx, (0,))
     out = {
         "lam": lam,
@@ -207,7 +198,7 @@ def lambda_demo(log10_lambda: float = 0.0, *, damping: str = "identity", ax: Axe
     ax.legend(loc="upper left", fontsize=8)
     if ax2 is not None:
         grid = np.logspace(-4, 8, 49)
-        steps = [damped_step(H, g, lam_k, damping) for lam_k in grid]
+        steps = [solvers.damped_step(H, g, lam_k, damping) for lam_k in grid]
         ax2.semilogx(grid, [_angle_deg(s, -g) for s in steps], label="angle(dx, -g)")
         ax2.semilogx(grid, [_angle_deg(s, dx_gn) for s in steps], label="angle(dx, GN step)")
         ax2.axvline(lam, color="black", lw=0.8, ls=":", label=f"lambda = {lam:.3g}")
