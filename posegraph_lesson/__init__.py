@@ -35,7 +35,8 @@ __version__ = "0.1.0"
 
 #: Each module's short name -> the sub-package holding it.
 _MODULES = {
-    **dict.fromkeys(("se2", "graph", "io", "datasets", "synthetic", "outliers", "metrics"), "core"),
+    **dict.fromkeys(("se2", "graph", "trees", "io", "file_records", "datasets", "synthetic", "outliers", "metrics"),
+                    "core"),
     **dict.fromkeys(("problem", "linearize", "linalg", "gauge", "objective", "stopping", "solvers",
                      "trust_region", "robust", "gnc", "initial", "auto"), "optimize"),
     **dict.fromkeys(("covariance", "diagnostics", "consistency", "rejection", "sqrt_information",

@@ -356,12 +356,8 @@ LAYERS = {
     "exercises": {"core", "optimize", "analysis", "teach"},
     "grading": {"core", "optimize", "analysis", "teach", "exercises"},
 }
-#: Imports against the layering that are still to be moved (each is a module-to-module edge): the file reader
-#: chains its initial poses with the spanning tree of optimize.initial, and the log-map error's numerics are
-#: still the SymPy derivation's.
-LAYERING_EXCEPTIONS = {
-    ("posegraph_lesson.core.io", "posegraph_lesson.optimize.initial"),
-}
+#: Imports against the layering that are still to be moved (each is a module-to-module edge); none at present.
+LAYERING_EXCEPTIONS: set[tuple[str, str]] = set()
 
 
 def layering_violations(edges: dict[str, set[str]]) -> set[tuple[str, str]]:

@@ -346,7 +346,7 @@ _GUESSES = ("posegraph_lesson.optimize.initial.initial_guess", "posegraph_lesson
 EXERCISE = Exercise("ex09_initial_guesses", (
     Task("odometry_chain", 1, 1, _cases_chain, _judge_chain,
          references=(*_GUESSES, "posegraph_lesson.core.synthetic.odometry_chain",
-                     "posegraph_lesson.optimize.initial.compose_along_tree")),
+                     "posegraph_lesson.core.trees.compose_along_tree")),
     Task("estimate_headings", 2, 1, _cases_headings, _judge_headings,
          references=(*_GUESSES, "posegraph_lesson.optimize.initial.estimate_headings",
                      "posegraph_lesson.optimize.initial.chordal_headings",
