@@ -29,8 +29,9 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from posegraph_lesson import datasets, linearize, peers, se2, solvers  # noqa: E402
-from posegraph_lesson.analysis.incremental import IncrementalSmoother, arrival_steps, prefix_graph  # noqa: E402
+from posegraph_lesson import datasets, linearize, peers, solvers  # noqa: E402
+from posegraph_lesson.analysis.arrivals import arrival_steps, chained_pose, prefix_graph  # noqa: E402
+from posegraph_lesson.analysis.incremental import IncrementalSmoother  # noqa: E402
 from posegraph_lesson.analysis.tree_rebuild import cholesky_method  # noqa: E402
 
 
@@ -60,7 +61,7 @@ def batch_samples(graph, every: int) -> tuple[np.ndarray, np.ndarray]:
         # the previous estimate for the poses that had arrived, the file's relative guess chained on for the rest
         guess = x[:n].copy()
         for t in range(done, n):
-            guess[t] = se2.compose(guess[t - 1], se2.relative_pose(graph.poses[t - 1], graph.poses[t]))
+            guess[t] = chained_pose(guess[t - 1], graph.poses, t)
         t0 = time.perf_counter()
         res = solvers.gauss_newton(pg, poses=guess)
         seconds.append(time.perf_counter() - t0)
@@ -90,7 +91,7 @@ def run_isam2(graph, threshold: float = 0.1, skip: int = 10) -> dict | None:
             prior = gtsam.noiseModel.Isotropic.Sigma(3, 1e-3)
             factors.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*graph.poses[0]), prior))
         else:
-            est[t] = se2.compose(est[t - 1], se2.relative_pose(graph.poses[t - 1], graph.poses[t]))
+            est[t] = chained_pose(est[t - 1], graph.poses, t)
         values.insert(t, gtsam.Pose2(*est[t]))
         for m in order[starts[t] : starts[t + 1]]:
             noise = gtsam.noiseModel.Gaussian.Information(np.ascontiguousarray(graph.info[m]))

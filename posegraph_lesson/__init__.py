@@ -36,11 +36,11 @@ __version__ = "0.1.0"
 #: Each module's short name -> the sub-package holding it.
 _MODULES = {
     **dict.fromkeys(("se2", "graph", "io", "datasets", "synthetic", "outliers", "metrics"), "core"),
-    **dict.fromkeys(("problem", "linearize", "linalg", "gauge", "objective", "stopping", "solvers",
+    **dict.fromkeys(("problem", "linearize", "hessian_layout", "linalg", "gauge", "objective", "stopping", "solvers",
                      "trust_region", "robust", "gnc", "initial", "auto"), "optimize"),
     **dict.fromkeys(("covariance", "diagnostics", "consistency", "rejection", "sqrt_information",
-                     "marginalization", "incremental", "factor_tree", "tree_rebuild", "constrained_ordering",
-                     "peers"), "analysis"),
+                     "marginalization", "arrivals", "incremental", "factor_tree", "tree_rebuild",
+                     "constrained_ordering", "peers"), "analysis"),
     **dict.fromkeys(("plotting", "widgets", "claims", "symbolic", "robust_demo"), "teach"),
     **dict.fromkeys(("catalogue", "judging", "checks"), "exercises"),
     **dict.fromkeys(("grader", "kernel", "sandbox", "submissions", "report", "generator", "nbgrader_stubs"),

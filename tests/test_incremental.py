@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from conftest import needs_data
 
+from posegraph_lesson import arrivals, datasets, hessian_layout, linearize, se2, solvers, synthetic, tree_rebuild
 from posegraph_lesson import constrained_ordering as co
-from posegraph_lesson import datasets, linearize, solvers, synthetic, tree_rebuild
 from posegraph_lesson import incremental as inc
 from posegraph_lesson import sqrt_information as sqi
 from posegraph_lesson.core.graph import PoseGraph
@@ -100,10 +100,10 @@ def path_length(parent: np.ndarray, v: int) -> int:
 
 @needs_data
 def test_recent_poses_last_and_what_an_arrival_touches():
-    graph = inc.prefix_graph(datasets.load("m3500"), 400)
+    graph = arrivals.prefix_graph(datasets.load("m3500"), 400)
     s = inc.IncrementalSmoother(graph, relinearize_threshold=np.inf, rebuild_fraction=np.inf)
     loops = np.abs(graph.i - graph.j) > 1
-    steps = inc.arrival_steps(graph)
+    steps = arrivals.arrival_steps(graph)
     odometry_only = set(range(1, graph.n_poses)) - set(steps[loops].tolist())
     for t in range(graph.n_poses):
         parent = parents_before(s)
@@ -169,7 +169,7 @@ def test_incremental_m3500_prefix_matches_batch():
     s = inc.IncrementalSmoother(graph, rebuild_fraction=0.2)
     s.run(600)
     x = s.finish()
-    pg = inc.prefix_graph(graph, 600)
+    pg = arrivals.prefix_graph(graph, 600)
     batch = solvers.gauss_newton(pg)
     assert abs(linearize.cost(pg, x[:600]) - batch.cost) <= 1e-6 * batch.cost
     assert any(h.rebuilt for h in s.history) or s.rebuilds >= 1
@@ -177,9 +177,9 @@ def test_incremental_m3500_prefix_matches_batch():
 
 def test_prefix_graph_and_arrivals():
     graph = looped_arc()
-    steps = inc.arrival_steps(graph)
+    steps = arrivals.arrival_steps(graph)
     assert np.all(steps == np.maximum(graph.i, graph.j))
-    pg = inc.prefix_graph(graph, 26)
+    pg = arrivals.prefix_graph(graph, 26)
     assert pg.n_poses == 26 and np.all(np.maximum(pg.i, pg.j) < 26)
     assert pg.n_edges == int((np.maximum(graph.i, graph.j) < 26).sum())
 
@@ -211,3 +211,123 @@ def test_constrained_order_puts_the_chosen_nodes_last(backend, monkeypatch):
     assert sqi.factor_nonzeros(H, co.minimum_degree(60, g.i, g.j)) < sqi.factor_nonzeros(H)
     with pytest.raises(ValueError, match="distinct"):
         co.constrained_order(60, g.i, g.j, last=[3, 3])
+
+
+# ----------------------------------------------------------------------------------------------
+# The problem's options, the stream's rules, the shared layout
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("options", [
+    {"gauge": "prior"},
+    {"gauge": "prior", "prior_info": np.diag([100.0, 100.0, 400.0])},
+    {"error": "logmap"},
+    {"update": "manifold"},
+    {"error": "logmap", "update": "manifold", "gauge": "prior"},
+    {"kernel": "huber"},
+    {"kernel": "cauchy", "kernel_scale": 0.5, "robust_edges": "all"},
+    {"anchor": [0, 30]},
+])
+def test_the_smoother_minimises_the_batch_solvers_problem(options):
+    graph = random_graph(21, n=45, loops=14)
+    loops = np.flatnonzero(np.abs(graph.i - graph.j) != 1)[:2]
+    z = graph.z.copy()
+    z[loops] += [1.5, -1.0, 0.3]  # two wrong loop closures: a kernel moves the optimum
+    graph = PoseGraph(graph.poses, graph.i, graph.j, z, graph.info)
+    s = inc.IncrementalSmoother(graph, relinearize_threshold=0.02, relinearize_skip=2, **options)
+    s.run()
+    x = s.finish(max_rebuilds=40)
+    batch = solvers.gauss_newton(graph, max_iterations=200, step_tol=1e-12, cost_tol=0.0, rate_tol=0.0, **options)
+    F_inc, F_batch = s.cost(x), s.cost(batch.poses)
+    assert abs(F_inc - F_batch) <= 1e-6 * F_batch
+    np.testing.assert_allclose(x, batch.poses, atol=1e-5)
+    if "kernel" in options:  # the kernel changed the optimum: least squares would end elsewhere
+        plain = solvers.gauss_newton(graph)
+        assert np.abs(plain.poses - batch.poses).max() > 1e-2
+
+
+def test_a_problem_or_its_fields_and_refused_combinations():
+    graph = random_graph(22)
+    problem = solvers.gauss_newton(graph, gauge="prior", error="logmap").problem
+    a = inc.IncrementalSmoother(problem=problem).run()
+    b = inc.IncrementalSmoother(graph, gauge="prior", error="logmap").run()
+    np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="already sets the objective"):
+        inc.IncrementalSmoother(problem=problem, error="lesson", kernel="huber")
+    with pytest.raises(ValueError, match="no gauge fix"):
+        inc.IncrementalSmoother(graph, gauge="none")
+
+
+def test_priors_arrive_with_their_pose_and_the_anchor_can_be_any_pose():
+    graph = looped_arc()
+    s = inc.IncrementalSmoother(graph, gauge="prior", anchor=[0, 12])
+    assert s.anchor.size == 0 and len(s.priors) == 2
+    arriving = s._arrival[graph.n_edges :]
+    assert arriving.tolist() == [0, 12]
+    s.run()
+    assert_exact_factor_with_priors(s, graph)
+
+
+def assert_exact_factor_with_priors(s: inc.IncrementalSmoother, graph: PoseGraph) -> None:
+    """R^T R = H at theta (the batch assembly with the same priors), in the smoother's order."""
+    nodes, R = s.tree.dense_R()
+    ne = linearize.NormalEquations(graph, (), s.priors)
+    H, g, _ = ne.assemble(s.theta)
+    cols = np.concatenate([ne.var[p] + np.arange(3) for p in nodes])
+    Hp = H.toarray()[np.ix_(cols, cols)]
+    np.testing.assert_allclose(R.T @ R, Hp, atol=1e-9 * np.abs(Hp).max())
+    np.testing.assert_allclose(s.delta()[nodes].reshape(-1), -np.linalg.solve(Hp, g[cols]), atol=1e-8)
+
+
+def test_arrivals_with_several_anchors_and_the_chained_guess():
+    graph = looped_arc()
+    steps = arrivals.arrival_steps(graph, [0, 30])
+    to_30 = (graph.i == 30) | (graph.j == 30)
+    other = np.where(graph.i == 30, graph.j, graph.i)
+    np.testing.assert_array_equal(steps[to_30], np.where(other[to_30] == 0, 30, other[to_30]))
+    np.testing.assert_array_equal(steps[~to_30], arrivals.arrival_steps(graph)[~to_30])
+    rng = np.random.default_rng(3)
+    guess = np.c_[rng.normal(size=(20, 2)) * 5, rng.uniform(-np.pi, np.pi, 20)]
+    for t in range(1, 20):
+        previous = np.r_[rng.normal(size=2), rng.uniform(-np.pi, np.pi)]
+        expected = se2.compose(previous, se2.relative_pose(guess[t - 1], guess[t]))
+        got = arrivals.chained_pose(previous, guess, t)
+        np.testing.assert_allclose(got[:2], expected[:2], atol=1e-12)
+        assert abs(se2.wrap(got[2] - expected[2])) < 1e-12
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_layout_scatters_blocks_at_any_positions(seed):
+    """edge_layout in a random order of the poses, anchored ends included, against a dense loop."""
+    graph = random_graph(seed, n=25, loops=10)
+    rng = np.random.default_rng(seed)
+    pos = rng.permutation(graph.n_poses)
+    pos[[0, 5]] = -1  # two anchored poses
+    keep = np.sort(pos[pos >= 0])
+    pos[pos >= 0] = np.searchsorted(keep, pos[pos >= 0])  # positions 0 .. n-1
+    n = graph.n_poses - 2
+    blocks, vectors = rng.normal(size=(graph.n_edges, 6, 6)), rng.normal(size=(graph.n_edges, 6))
+    layout = hessian_layout.edge_layout(pos[graph.i], pos[graph.j], n)
+    H, b = np.zeros((3 * n + 3, 3 * n + 3)), np.zeros(3 * n + 3)
+    for k in range(graph.n_edges):
+        s = np.concatenate([3 * p + np.arange(3) if p >= 0 else 3 * n + np.arange(3)
+                            for p in (pos[graph.i[k]], pos[graph.j[k]])])
+        H[np.ix_(s, s)] += blocks[k]
+        b[s] += vectors[k]
+    U = layout.hessian(blocks)
+    np.testing.assert_allclose(U.toarray(), np.triu(H[: 3 * n, : 3 * n]), atol=1e-12)
+    np.testing.assert_allclose(layout.vector(vectors), b[: 3 * n], atol=1e-12)
+    assert U.has_sorted_indices
+
+
+def test_edge_blocks_are_the_per_edge_normal_equations():
+    graph = random_graph(4)
+    x = graph.poses + np.random.default_rng(4).normal(scale=0.05, size=graph.poses.shape)
+    fun, jac = linearize.error_model("logmap")
+    e = fun(x[graph.i], x[graph.j], graph.z)
+    A, B = jac(x[graph.i], x[graph.j], graph.z)
+    JtOJ, JtOe = linearize.edge_blocks(e, A, B, graph.info)
+    for k in (0, 7, graph.n_edges - 1):
+        J = np.hstack([A[k], B[k]])
+        np.testing.assert_allclose(JtOJ[k], J.T @ graph.info[k] @ J, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(JtOe[k], J.T @ graph.info[k] @ e[k], rtol=1e-12, atol=1e-9)

@@ -83,7 +83,7 @@ def test_real_maps_agree_with_a_dense_solve(map_name):
     graph = datasets.load(map_name)
     ne = linearize.NormalEquations(graph, (0,))
     U, g, _ = ne.assemble_upper(graph.poses)
-    H = ne.full_from_upper(U)
+    H = linalg.symmetric_from_upper(U)
     ref = dense_solution(H, -g)
     for name in ALL:
         for upper in (False, True):
@@ -260,7 +260,7 @@ def test_cholmod_orders_large_systems_with_metis_when_it_can(monkeypatch, metis)
     graph, _ = synthetic.manhattan_world(600, seed=5)
     ne = linearize.NormalEquations(graph, (0,))
     U, g, _ = ne.assemble_upper(graph.poses)
-    ref = dense_solution(ne.full_from_upper(U), g)
+    ref = dense_solution(linalg.symmetric_from_upper(U), g)
     for threshold, expected in ((U.shape[0] + 1, "amd"), (10, "metis" if metis else "amd")):
         monkeypatch.setattr(linalg, "METIS_MIN_UNKNOWNS", threshold)
         s = linalg.make_solver("cholmod")
@@ -276,7 +276,7 @@ def test_cholmod_ordering_can_be_chosen():
     graph, _ = synthetic.manhattan_world(300, seed=6)
     ne = linearize.NormalEquations(graph, (0,))
     U, g, _ = ne.assemble_upper(graph.poses)
-    ref = dense_solution(ne.full_from_upper(U), g)
+    ref = dense_solution(linalg.symmetric_from_upper(U), g)
     choices = ["amd"] + (["metis"] if HAVE_METIS else [])
     for ordering in choices:
         s = linalg.CholmodSolver(ordering=ordering)

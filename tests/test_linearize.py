@@ -12,7 +12,7 @@ import pytest
 import scipy.sparse as sp
 from conftest import needs_data
 
-from posegraph_lesson import datasets, se2, synthetic
+from posegraph_lesson import datasets, linalg, se2, synthetic
 from posegraph_lesson import linearize as L
 from posegraph_lesson.core.graph import PoseGraph
 
@@ -65,7 +65,8 @@ def assert_assemblies_agree(graph, poses=None, fixed=(0,), priors=(), error="les
     U, g3, F3 = ne.assemble_upper(graph.poses if poses is None else poses)
     assert (U.indices == ne.upper_pattern.indices).all() and (sp.tril(U, -1).nnz == 0)
     np.testing.assert_allclose(U.toarray(), np.triu(H1.toarray()), rtol=RTOL, atol=RTOL * abs(H1).max())
-    np.testing.assert_allclose(ne.full_from_upper(U).toarray(), H1.toarray(), rtol=RTOL, atol=RTOL * abs(H1).max())
+    np.testing.assert_allclose(linalg.symmetric_from_upper(U).toarray(), H1.toarray(), rtol=RTOL,
+                               atol=RTOL * abs(H1).max())
     assert rel_err(g1, g3) <= RTOL and abs(F1 - F3) <= RTOL * abs(F1)
     return H2, g2, F2
 

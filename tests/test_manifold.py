@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from test_linearize import priors_for, random_graph, rel_err
 
+from posegraph_lesson import linalg, se2, symbolic
 from posegraph_lesson import linearize as L
-from posegraph_lesson import se2, symbolic
 
 
 def random_edges(seed: int, m: int = 200, seam: bool = False):
@@ -126,7 +126,7 @@ def test_manifold_assembly_matches_the_loop(error):
         H2, g2, F2 = ne.assemble(graph.poses)
         assert rel_err(H1, H2) <= 1e-10 and rel_err(g1, g2) <= 1e-10 and abs(F1 - F2) <= 1e-10 * F1
         U, _, _ = ne.assemble_upper(graph.poses)
-        assert rel_err(ne.full_from_upper(U), H2) <= 1e-10
+        assert rel_err(linalg.symmetric_from_upper(U), H2) <= 1e-10
 
 
 def test_manifold_gradient_is_the_derivative_along_local_steps():

@@ -26,30 +26,28 @@ clique of its Bayes tree and Cholesky (not QR) on each front.
 
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from ..core import se2
 from ..core.graph import PoseGraph
-from ..optimize.linearize import error_model
+from ..optimize import robust
+from ..optimize.gauge import gauge_fix
+from ..optimize.linearize import NormalEquations, edge_blocks, error_model
+from ..optimize.objective import resolve_problem
+from ..optimize.problem import Problem
+from .arrivals import arrival_steps, chained_pose
 from .factor_tree import FactorTree
 from .tree_rebuild import rebuild
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-
-def arrival_steps(graph: PoseGraph, anchor: int = 0) -> IntArray:
-    """The step (pose row) at which each edge arrives, shape (M,).
-
-    An edge arrives with its later end; an edge to the anchor (known from the start) with its other end.
-    """
-    i, j = graph.i, graph.j
-    return np.where(i == anchor, j, np.where(j == anchor, i, np.maximum(i, j))).astype(np.int64)
+__all__ = ["IncrementalSmoother", "StepRecord"]
 
 
 @dataclass
@@ -73,17 +71,22 @@ def _thresholds(value: float | tuple[float, float]) -> Array:
     return np.array([m, m, rad], dtype=float)
 
 
-@dataclass
 class IncrementalSmoother:
     """An iSAM2-style incremental smoother over a pose graph whose poses arrive in row order.
 
+    What is minimised is the batch solvers' problem (:class:`~posegraph_lesson.optimize.problem.Problem`): give
+    the graph with the solvers' keywords ``error, gauge, anchor, prior_info, update, kernel, kernel_scale,
+    robust_edges``, or ``problem=`` itself. With a robust kernel each measurement's information is weighted by
+    ``rho'(s)`` at its linearization point (iteratively reweighted least squares, as the batch solvers do), so
+    relinearizing also re-weighs.
+
     Parameters
     ----------
-    graph : PoseGraph
-        The whole graph; ``graph.poses`` is only used for the relative initial guess of each new pose
-        (chained onto the current estimate of the previous pose).
-    anchor : int
-        The pose held fixed (it arrives first).
+    graph : PoseGraph, optional
+        The whole graph; its poses (the problem's initial guess) are only used for the relative guess of each
+        new pose (chained onto the current estimate of the previous pose).
+    problem : Problem, optional
+        Instead of ``graph`` and the options.
     relinearize_threshold : float or (float, float)
         A pose is relinearized when ``|delta_x|`` or ``|delta_y|`` exceeds the first number (metres) or
         ``|delta_theta|`` the second (radians); one number for both.
@@ -94,55 +97,84 @@ class IncrementalSmoother:
     rebuild_fraction : float
         Refactor the whole tree by sparse Cholesky when the top to re-eliminate holds more than this
         fraction of the poses (and at least 200); ``np.inf``: never.
-    error : {"lesson", "logmap"}
+    error, gauge, anchor, prior_info, update, kernel, kernel_scale, robust_edges
+        The problem's options, as the batch solvers take them (``gauge="none"`` leaves H singular: refused).
     """
 
-    graph: PoseGraph
-    anchor: int = 0
-    relinearize_threshold: float | tuple[float, float] = (0.1, 0.1)
-    relinearize_skip: int = 10
-    wildfire: float = 1e-3
-    rebuild_fraction: float = 0.1
-    error: str = "lesson"
-    history: list[StepRecord] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        g = self.graph
-        if not 0 <= self.anchor < g.n_poses:
-            raise ValueError(f"anchor {self.anchor} is outside the {g.n_poses} poses")
-        self._threshold = _thresholds(self.relinearize_threshold)
-        self._fun, self._jac = error_model(self.error)
-        self._arrival = arrival_steps(g, self.anchor)
+    def __init__(self, graph: PoseGraph | None = None, *, problem: Problem | None = None,
+                 relinearize_threshold: float | tuple[float, float] = (0.1, 0.1), relinearize_skip: int = 10,
+                 wildfire: float = 1e-3, rebuild_fraction: float = 0.1, error: str = "lesson",
+                 gauge: str = "anchor", anchor: int | Sequence[int] | None = None, prior_info: ArrayLike | None = None,
+                 update: str = "additive", kernel: object = None, kernel_scale: float | None = None,
+                 robust_edges: str | ArrayLike = "loop_closures") -> None:
+        self.problem = p = resolve_problem(graph, problem, poses=None, init="file", error=error, gauge=gauge,
+                                           anchor=anchor, prior_info=prior_info, update=update, kernel=kernel,
+                                           kernel_scale=kernel_scale, robust_edges=robust_edges)
+        if p.gauge == "none":
+            gauge_fix(p, require=True)  # raises, saying why
+        self.graph = g = p.graph
+        self.relinearize_threshold, self.relinearize_skip = relinearize_threshold, relinearize_skip
+        self.wildfire, self.rebuild_fraction = wildfire, rebuild_fraction
+        self._threshold = _thresholds(relinearize_threshold)
+        fixed, self.priors = gauge_fix(p, require=False)
+        self.anchor = fixed  # anchored pose rows (empty with priors)
+        self._fun, self._jac = error_model(p.error, p.update)
+        self._kernel = None if p.kernel is None else robust.make_kernel(p.kernel, p.kernel_scale)
+        self._robust_mask = None if p.kernel is None else robust.robust_edge_mask(g, p.robust_edges)
+        n_factors = g.n_edges + len(self.priors)  # the measurements, then the priors (unary factors)
+        self._arrival = np.r_[arrival_steps(g, fixed), [pr.pose for pr in self.priors]].astype(np.int64)
         self._by_step = np.argsort(self._arrival, kind="stable")
         self._starts = np.searchsorted(self._arrival[self._by_step], np.arange(g.n_poses + 1))
-        self.theta = g.poses.copy()  # linearization point (rows of arrived poses are meaningful)
-        self._odometry = np.zeros((g.n_poses, 3))  # the file's guess of each pose relative to the one before
-        if g.n_poses > 1:
-            self._odometry[1:] = se2.relative_pose(g.poses[:-1], g.poses[1:])
-        self.tree = FactorTree(g.n_poses, g.n_edges)
-        self.edges: list[int] = []  # edges in the problem, in arrival order
+        self._fixed = np.zeros(g.n_poses, bool)
+        self._fixed[fixed] = True
+        self.theta = p.initial.copy()  # linearization point (rows of arrived poses are meaningful)
+        self.tree = FactorTree(g.n_poses, n_factors)
+        self.edges: list[int] = []  # factors in the problem, in arrival order (priors numbered after the edges)
         self._edges_of: list[list[int]] = [[] for _ in range(g.n_poses)]
         self.next_pose = 0
         self.rebuilds = 0
         self.relinearizations = 0  # poses relinearized, counted once per relinearization
+        self.history: list[StepRecord] = []
 
     # ------------------------------------------------------------------------------------------
     # Linearization
     # ------------------------------------------------------------------------------------------
 
-    def _linearize(self, edges: IntArray) -> None:
-        """Cache each edge's ``J^T Omega J`` (6, 6) and ``-J^T Omega e`` (6,) at theta, and its free ends."""
-        if not len(edges):
-            return
+    def _retract(self, poses: Array, delta: Array) -> Array:
+        """``poses ⊕ delta`` (K, 3) by the problem's update (the lesson's ``x + dx`` or ``x ⊞ dx``)."""
+        if self.problem.update == "manifold":
+            return se2.boxplus(poses, delta)
+        out = poses + delta
+        out[..., 2] = se2.wrap(out[..., 2])
+        return out
+
+    def _linearize(self, factors: IntArray) -> None:
+        """Cache each factor's ``J^T Omega J`` (6, 6) and ``-J^T Omega e`` (6,) at theta, and its free ends."""
         g, x, t = self.graph, self.theta, self.tree
-        i, j = g.i[edges], g.j[edges]
-        e = self._fun(x[i], x[j], g.z[edges])
-        A, B = self._jac(x[i], x[j], g.z[edges])
-        J = np.concatenate([A, B], axis=2)
-        JtO = np.swapaxes(J, 1, 2) @ g.info[edges]
-        t.H[edges] = JtO @ J
-        t.b[edges] = -np.einsum("mij,mj->mi", JtO, e)
-        t.ends[edges] = np.where(np.stack([i, j], 1) == self.anchor, -1, np.stack([i, j], 1))
+        edges, priors = factors[factors < g.n_edges], factors[factors >= g.n_edges]
+        if len(edges):
+            i, j = g.i[edges], g.j[edges]
+            e = self._fun(x[i], x[j], g.z[edges])
+            A, B = self._jac(x[i], x[j], g.z[edges])
+            info = g.info[edges]
+            if self._kernel is not None:  # IRLS: the weight rho'(s) at this linearization point
+                s = np.einsum("mi,mij,mj->m", e, info, e)
+                w = np.ones(len(edges))
+                mask = self._robust_mask[edges]
+                w[mask] = self._kernel.weight(s[mask])
+                info = info * w[:, None, None]
+            t.H[edges], JtOe = edge_blocks(e, A, B, info)
+            t.b[edges] = -JtOe
+            ends = np.stack([i, j], 1)
+            t.ends[edges] = np.where(self._fixed[ends], -1, ends)
+        for k in priors.tolist():
+            pr = self.priors[k - g.n_edges]
+            Jp = pr.jacobian(x, self.problem.update)
+            t.H[k] = 0.0
+            t.b[k] = 0.0
+            t.H[k, :3, :3] = Jp.T @ pr.info @ Jp
+            t.b[k, :3] = -Jp.T @ pr.info @ pr.residual(x)
+            t.ends[k] = (pr.pose, -1)
 
     def _relinearize(self) -> IntArray:
         """Move theta to theta + delta for the poses past the threshold; relinearize their edges. Returns them."""
@@ -150,8 +182,7 @@ class IncrementalSmoother:
         d = self.tree.delta[nodes]
         moved = nodes[np.any(np.abs(d) > self._threshold, axis=1)]
         if len(moved):
-            self.theta[moved] += self.tree.delta[moved]
-            self.theta[moved, 2] = se2.wrap(self.theta[moved, 2])
+            self.theta[moved] = self._retract(self.theta[moved], self.tree.delta[moved])
             self.tree.delta[moved] = 0.0
             self._linearize(np.unique(np.concatenate([self._edges_of[v] for v in moved.tolist()])).astype(np.int64))
             self.relinearizations += len(moved)
@@ -162,25 +193,27 @@ class IncrementalSmoother:
     # ------------------------------------------------------------------------------------------
 
     def step(self) -> StepRecord:
-        """Add the next pose with the edges that arrive with it; relinearize when due; update R and delta."""
+        """Add the next pose with the factors that arrive with it; relinearize when due; update R and delta."""
         t0 = time.perf_counter()
-        t, g, tree = self.next_pose, self.graph, self.tree
-        if t >= g.n_poses:
+        t, tree = self.next_pose, self.tree
+        if t >= self.graph.n_poses:
             raise ValueError("every pose has arrived")
         self.next_pose += 1
         arriving = self._by_step[self._starts[t] : self._starts[t + 1]].astype(np.int64)
-        if t != self.anchor and t >= 1:  # chained onto the estimate theta + delta of the previous pose
-            x, y, h = (self.theta[t - 1] + (tree.delta[t - 1] if tree.rank[t - 1] >= 0 else 0.0)).tolist()
-            dx, dy, dh = self._odometry[t].tolist()
-            c, s = math.cos(h), math.sin(h)
-            self.theta[t] = (x + c * dx - s * dy, y + s * dx + c * dy, float(se2.wrap(h + dh)))
-        for k in arriving.tolist():
-            self.edges.append(k)
-            for p in (int(g.i[k]), int(g.j[k])):
-                self._edges_of[p].append(k)
+        free = not self._fixed[t]
+        if free and t >= 1:  # chained onto the current estimate theta ⊕ delta of the previous pose
+            previous = self.theta[t - 1]
+            if tree.rank[t - 1] >= 0:
+                previous = self._retract(previous[None], tree.delta[t - 1][None])[0]
+            self.theta[t] = chained_pose(previous, self.problem.initial, t)
         self._linearize(arriving)
+        for k, ends_k in zip(arriving.tolist(), tree.ends[arriving].tolist(), strict=True):
+            self.edges.append(k)
+            for p in ends_k:
+                if p >= 0:
+                    self._edges_of[p].append(k)
         ends = tree.ends[arriving].reshape(-1)
-        new_vars = [v for v in np.unique(ends[ends >= 0]).tolist() if v != t] + ([t] if t != self.anchor else [])
+        new_vars = [v for v in np.unique(ends[ends >= 0]).tolist() if v != t] + ([t] if free else [])
         seeds = list(new_vars)
         moved = np.zeros(0, np.int64)
         if (len(self.history) + 1) % self.relinearize_skip == 0:
@@ -223,12 +256,11 @@ class IncrementalSmoother:
         return self.tree.solve_all().copy()
 
     def estimate(self) -> Array:
-        """The current estimate ``theta + delta`` of every arrived pose (N, 3); later rows keep theta."""
+        """The current estimate ``theta ⊕ delta`` of every arrived pose (N, 3); later rows keep theta."""
         x = self.theta.copy()
         nodes = self.tree.nodes
         if len(nodes):
-            x[nodes] += self.delta()[nodes]
-            x[nodes, 2] = se2.wrap(x[nodes, 2])
+            x[nodes] = self._retract(x[nodes], self.delta()[nodes])
         return x
 
     def finish(self, tol: float = 1e-8, max_rebuilds: int = 10) -> Array:
@@ -236,19 +268,25 @@ class IncrementalSmoother:
 
         During the stream the estimate carries the linearization error of a ``delta`` up to the threshold;
         at the end (or whenever an exact answer is wanted) a few whole-factor rebuilds, which are Gauss-Newton
-        iterations, remove it.
+        iterations (with a kernel, reweighted ones), remove it.
         """
         tree = self.tree
         for _ in range(max_rebuilds):
             nodes = tree.nodes
             if not len(nodes) or np.abs(self.delta()[nodes]).max() < tol:
                 break
-            self.theta[nodes] += tree.delta[nodes]
-            self.theta[nodes, 2] = se2.wrap(self.theta[nodes, 2])
+            self.theta[nodes] = self._retract(self.theta[nodes], tree.delta[nodes])
             self._linearize(np.asarray(self.edges, np.int64))
             rebuild(tree, nodes, np.asarray(self.edges, np.int64), nodes[-1:])
             self.rebuilds += 1
         return self.estimate()
+
+    def cost(self, poses: ArrayLike | None = None) -> float:
+        """The problem's objective (robust cost with a kernel, priors included) at ``poses`` (default the estimate)."""
+        x = self.estimate() if poses is None else self.graph.checked_poses(poses)
+        p = self.problem
+        equations = NormalEquations(self.graph, self.anchor, self.priors, p.error, p.update)
+        return float(robust.robustify(equations, p.kernel, p.kernel_scale, p.robust_edges).cost(x))
 
     def step_times(self) -> Array:
         """Wall time of each step so far (s), shape (steps,)."""
@@ -257,11 +295,3 @@ class IncrementalSmoother:
     def elimination_order(self) -> IntArray:
         """The poses in the current elimination order (the root, the newest pose, last)."""
         return self.tree.nodes
-
-
-def prefix_graph(graph: PoseGraph, n_poses: int, anchor: int = 0) -> PoseGraph:
-    """The graph as it stands after ``n_poses`` arrivals: the first poses and the edges that arrived with them."""
-    keep = arrival_steps(graph, anchor) < n_poses
-    keep &= (graph.i < n_poses) & (graph.j < n_poses)
-    return PoseGraph(graph.poses[:n_poses].copy(), graph.i[keep], graph.j[keep], graph.z[keep], graph.info[keep],
-                     graph.vertex_ids[:n_poses].copy(), graph.fixed[graph.fixed < n_poses].copy(), graph.name)

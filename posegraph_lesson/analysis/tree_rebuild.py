@@ -22,6 +22,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
+from ..optimize.hessian_layout import edge_layout
 from .constrained_ordering import constrained_order
 from .factor_tree import FactorTree, _scalar
 
@@ -94,29 +95,11 @@ def _postorder(parent: IntArray) -> IntArray:
 
 
 def _assemble(tree: FactorTree, edges: IntArray, pos: IntArray, n: int) -> tuple[sp.csc_matrix, Array]:
-    """H's upper triangle (3n, 3n) and b (3n,) from the measurements' cached blocks, poses at block ``pos``."""
+    """H's upper triangle (3n, 3n) and b (3n,) from the factors' cached blocks, poses at block ``pos``."""
     e = tree.ends[edges]
-    Hk, bk = tree.H[edges], tree.b[edges]
-    rows, cols, vals, g_rows, g_vals = [], [], [], [], []
-    a, bb = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
-    for s in (0, 1):
-        ok = e[:, s] >= 0
-        g_rows.append(_scalar(pos[e[ok, s]]))
-        g_vals.append(bk[ok, 3 * s : 3 * s + 3].reshape(-1))
-        for t in (0, 1):
-            both = ok & (e[:, t] >= 0)
-            r = 3 * pos[e[both, s]][:, None, None] + a
-            c = 3 * pos[e[both, t]][:, None, None] + bb
-            rows.append(r.reshape(-1))
-            cols.append(c.reshape(-1))
-            vals.append(Hk[both, 3 * s : 3 * s + 3, 3 * t : 3 * t + 3].reshape(-1))
-    r, c, v = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
-    upper = r <= c
-    U = sp.csc_matrix((v[upper], (r[upper], c[upper])), shape=(3 * n, 3 * n))
-    U.sum_duplicates()
-    U.sort_indices()
-    b = np.bincount(np.concatenate(g_rows), weights=np.concatenate(g_vals), minlength=3 * n)
-    return U, b
+    at = np.where(e >= 0, pos[np.maximum(e, 0)], -1)
+    layout = edge_layout(at[:, 0], at[:, 1], n)
+    return layout.hessian(tree.H[edges]), layout.vector(tree.b[edges])
 
 
 @dataclass

@@ -18,7 +18,6 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -26,6 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..core import se2
 from ..core.graph import PoseGraph
+from .hessian_layout import edge_layout
 
 Array = NDArray[np.float64]
 ErrorFn = Callable[[Array, Array, Array], Array]
@@ -226,95 +226,16 @@ def normal_equations_loop(
     return H.tocsr(), g, F
 
 
-class UpperPattern(NamedTuple):
-    """Where H's upper triangle (with the diagonal) stores its entries, as CSC arrays.
+def edge_blocks(e: Array, A: Array, B: Array, info: Array) -> tuple[Array, Array]:
+    """Each measurement's ``J^T Omega J`` (M, 6, 6) and ``J^T Omega e`` (M, 6), with ``J = [A B]`` (M, 3, 6).
 
-    H is made of dense 3x3 blocks: one on the diagonal per free pose, and one above the diagonal per
-    pair of free poses joined by at least one edge. Block column ``Q`` (the pose of rank ``Q``) holds
-    its ``above[Q]`` off-diagonal blocks first, by row, then the upper part of its diagonal block, so
-    scalar column ``3 Q + b`` stores ``3 above[Q] + b + 1`` entries.
-
-    Attributes
-    ----------
-    indptr : ndarray of int32, shape (n + 1,)
-    indices : ndarray of int32, shape (nnz,)
-        Row of each stored entry.
-    block_slots : ndarray of int64, shape (K, 3, 3)
-        Data position of entry ``(a, b)`` of each of the K off-diagonal blocks.
-    diagonal_block_slots : ndarray of int64, shape (N_free, 3, 3)
-        Data position of entry ``(a, b)`` of each diagonal block; ``nnz`` (a spare slot) for ``a > b``.
+    ``e`` (M, 3), ``A``, ``B`` (M, 3, 3), ``info`` (M, 3, 3): the residuals, Jacobians and (possibly weighted)
+    information matrices. Summed into H and g these are the normal equations; the batch assembly and the
+    incremental smoother both take their blocks from here.
     """
-
-    indptr: NDArray[np.int32]
-    indices: NDArray[np.int32]
-    block_slots: NDArray[np.int64]
-    diagonal_block_slots: NDArray[np.int64]
-
-
-def _off_diagonal_blocks(
-    rank_i: NDArray[np.int64], rank_j: NDArray[np.int64], n_free: int
-) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
-    """The distinct blocks above H's diagonal that the edges fill, and each edge's block.
-
-    Parameters
-    ----------
-    rank_i, rank_j : ndarray of int, shape (M,)
-        Rank of each edge's end among the free poses, -1 for an anchored one.
-
-    Returns
-    -------
-    block_row, block_col : ndarray of int, shape (K,)
-        Pose ranks of each block (``block_row < block_col``), sorted by column, then row.
-    edge_block : ndarray of int, shape (M,)
-        Index of each edge's block, -1 when an end is anchored.
-    """
-    both_free = (rank_i >= 0) & (rank_j >= 0)
-    lo, hi = np.minimum(rank_i, rank_j), np.maximum(rank_i, rank_j)
-    keys = hi[both_free] * max(n_free, 1) + lo[both_free]  # column-major order of the blocks
-    unique_keys, which = np.unique(keys, return_inverse=True)
-    edge_block = np.full(len(rank_i), -1, np.int64)
-    edge_block[both_free] = which.reshape(-1)
-    return unique_keys % max(n_free, 1), unique_keys // max(n_free, 1), edge_block
-
-
-def _upper_pattern(block_row: NDArray[np.int64], block_col: NDArray[np.int64], n_free: int) -> UpperPattern:
-    """The CSC layout of H's upper triangle from its off-diagonal blocks (see :class:`UpperPattern`)."""
-    a, b = np.arange(3)[:, None], np.arange(3)[None, :]  # entry (a, b) of a block
-    above = np.bincount(block_col, minlength=n_free)  # off-diagonal blocks per block column
-    column_nnz = 3 * above[:, None] + np.arange(1, 4)  # (N_free, 3): entries of scalar columns 3Q + b
-    indptr = np.concatenate([[0], np.cumsum(column_nnz.reshape(-1))]).astype(np.int32)
-    column_start = indptr[:-1].astype(np.int64).reshape(n_free, 3)  # (N_free, 3): start of column 3Q + b
-    first_of_column = np.concatenate([[0], np.cumsum(above)])[:-1]
-    rank_in_column = np.arange(len(block_col)) - first_of_column[block_col]
-    block_slots = column_start[block_col][:, None, :] + 3 * rank_in_column[:, None, None] + a
-    nnz = int(indptr[-1])
-    diagonal = column_start[:, None, :] + 3 * above[:, None, None] + a
-    diagonal_block_slots = np.where(a <= b, diagonal, nnz)
-    indices = np.empty(nnz, np.int32)
-    indices[block_slots.reshape(-1)] = np.broadcast_to(3 * block_row[:, None, None] + a, block_slots.shape).reshape(-1)
-    upper = a <= b
-    rows_of_diagonal = np.broadcast_to(3 * np.arange(n_free)[:, None, None] + a, diagonal.shape)
-    indices[diagonal[:, upper].reshape(-1)] = rows_of_diagonal[:, upper].reshape(-1)
-    return UpperPattern(indptr, indices, block_slots.astype(np.int64), diagonal_block_slots.astype(np.int64))
-
-
-def _edge_entry_slots(
-    pattern: UpperPattern, rank_i: NDArray[np.int64], rank_j: NDArray[np.int64], edge_block: NDArray[np.int64], nnz: int
-) -> NDArray[np.int64]:
-    """Data slot of each of the 36 entries of every edge's ``J^T Omega J``, shape (M * 36,).
-
-    The edge block ``[[Hii, Hij], [Hji, Hjj]]`` is taken row-major, ``(s_r, a, s_c, b)`` with
-    ``s in {i, j}``. Entries that H's upper triangle does not store (the lower triangle, anchored
-    poses) go to the spare slot ``nnz``, which the assembly cuts off.
-    """
-    spare = np.full((1, 3, 3), nnz, np.int64)
-    diagonal = np.concatenate([pattern.diagonal_block_slots, spare])  # row -1 -> spare
-    off = np.concatenate([pattern.block_slots, spare])[edge_block]  # edge_block -1 -> spare
-    ii, jj = diagonal[rank_i], diagonal[rank_j]
-    ij = np.where((rank_i < rank_j)[:, None, None], off, nnz)  # rows of pose i above columns of pose j
-    ji = np.where((rank_j < rank_i)[:, None, None], off, nnz)
-    blocks = np.stack([np.stack([ii, ij], 1), np.stack([ji, jj], 1)], 1)  # (M, s_r, s_c, a, b)
-    return blocks.transpose(0, 1, 3, 2, 4).reshape(-1)
+    J = np.concatenate([A, B], axis=2)
+    JtO = np.swapaxes(J, 1, 2) @ info
+    return JtO @ J, np.einsum("mij,mj->mi", JtO, e)
 
 
 class NormalEquations:
@@ -322,8 +243,8 @@ class NormalEquations:
 
     The graph's structure (which poses each edge joins, which are anchored, which carry a prior)
     fixes where H has nonzeros; only the values change between iterations. The constructor lays
-    out H's upper triangle (:class:`UpperPattern`) and, for each of the 36 entries of every edge's
-    6x6 block ``J^T Omega J`` (``J = [A B]``, 3x6), the slot of the data array it adds into.
+    out H's upper triangle and the slot of its data array that each entry of every edge's 6x6 block
+    ``J^T Omega J`` adds into (:func:`~posegraph_lesson.optimize.hessian_layout.edge_layout`).
     :meth:`assemble` then fills the upper triangle with one ``np.bincount`` and no Python loop over
     edges; the full symmetric H is a gather from it.
 
@@ -346,8 +267,7 @@ class NormalEquations:
     upper_pattern : csc_matrix, shape (n, n)
         The pattern of the upper triangle with the diagonal (values are ones).
     upper_diagonal_slots : ndarray of int, shape (n,)
-        Positions of H's diagonal in the data of the upper triangle (``assemble(..., upper=True)``);
-        :attr:`diagonal_slots` are those in the full H's data.
+        Positions of H's diagonal in the data of the upper triangle (``assemble(..., upper=True)``).
     """
 
     def __init__(
@@ -367,32 +287,20 @@ class NormalEquations:
         self.var = variable_index(graph.n_poses, self.fixed)
         self.n = n = 3 * int((self.var >= 0).sum())
         rank = np.where(self.var >= 0, self.var // 3, -1)  # rank of each pose among the free ones
-        rank_i, rank_j = rank[graph.i], rank[graph.j]
-        block_row, block_col, edge_block = _off_diagonal_blocks(rank_i, rank_j, n // 3)
-        self._upper = _upper_pattern(block_row, block_col, n // 3)
-        self._nnz = nnz = int(self._upper.indptr[-1])
-        self.upper_pattern = sp.csc_matrix((np.ones(nnz), self._upper.indices, self._upper.indptr), shape=(n, n))
-        self.upper_diagonal_slots = self._upper.indptr[1:].astype(np.int64) - 1  # the last entry of each column
+        self._layout = edge_layout(rank[graph.i], rank[graph.j], n // 3)
+        pattern = self._layout.pattern
+        self.upper_pattern = pattern.matrix(np.ones(pattern.nnz))
+        self.upper_diagonal_slots = pattern.indptr[1:].astype(np.int64) - 1  # the last entry of each column
         self._prior_rows = [int(self.var[pr.pose]) for pr in self.priors]
-        prior_slots = [self._upper.diagonal_block_slots[rank[pr.pose]].reshape(-1)
-                       for pr in self.priors if rank[pr.pose] >= 0]
-        self._slots = np.concatenate([_edge_entry_slots(self._upper, rank_i, rank_j, edge_block, nnz)] + prior_slots)
-        # g: 3 rows for pose i and 3 for pose j per edge, (M * 6,); anchored rows go to a spare row n.
-        ends = np.stack([self.var[graph.i], self.var[graph.j]], axis=1)[:, :, None]
-        self._g_rows = np.where(ends >= 0, ends + np.arange(3), n).reshape(-1)
-
-    @functools.cached_property
-    def diagonal_slots(self) -> NDArray[np.int64]:
-        """Positions of H's diagonal (n,) in the data of the full H (what :meth:`assemble` returns by default)."""
-        _, indices, indptr = self._full_layout
-        column = np.repeat(np.arange(self.n), np.diff(indptr))
-        return np.flatnonzero(indices == column).astype(np.int64)
+        self._prior_slots = np.concatenate(
+            [pattern.diagonal_block_slots[rank[pr.pose]].reshape(-1) for pr in self.priors if rank[pr.pose] >= 0]
+            or [np.zeros(0, np.int64)])
 
     @functools.cached_property
     def _full_layout(self) -> tuple[NDArray[np.int64], NDArray[np.int32], NDArray[np.int32]]:
         """The full H's CSC arrays: for each entry, its source in the upper data; indices; indptr."""
-        position = sp.csc_matrix((np.arange(1.0, self._nnz + 1), self._upper.indices, self._upper.indptr),
-                                 shape=(self.n, self.n))
+        pattern = self._layout.pattern
+        position = pattern.matrix(np.arange(1.0, pattern.nnz + 1))
         full = sp.csc_matrix(position + sp.triu(position, k=1).T)  # disjoint supports: nothing adds up
         full.sort_indices()
         return full.data.astype(np.int64) - 1, full.indices, full.indptr
@@ -471,25 +379,19 @@ class NormalEquations:
         x = np.asarray(poses, dtype=float)
         e, A, B = self.linearize(x, residuals)
         Om = self._information(weights)
-        J = np.concatenate([A, B], axis=2)  # (M, 3, 6)
-        JtO = np.swapaxes(J, 1, 2) @ Om  # J^T Omega, (M, 6, 3)
-        values = [(JtO @ J).reshape(-1)]  # J^T Omega J = [[Hii, Hij], [Hji, Hjj]], one triangle is read
-        Oe = np.einsum("mij,mj->mi", Om, e)
-        F = float(np.einsum("mi,mi->", e, Oe))
-        g_values = np.einsum("mki,mk->mi", J, Oe)  # J^T Omega e, (M, 6)
-        g = np.bincount(self._g_rows, weights=g_values.reshape(-1), minlength=self.n + 1)[: self.n]
+        JtOJ, JtOe = edge_blocks(e, A, B, Om)  # J^T Omega J = [[Hii, Hij], [Hji, Hjj]], one triangle is read
+        F = float(np.einsum("mi,mi->", e, np.einsum("mij,mj->mi", Om, e)))
+        g = self._layout.vector(JtOe)
+        prior_values = []
         for pr, v in zip(self.priors, self._prior_rows, strict=True):
             r = pr.residual(x)
             F += float(r @ pr.info @ r)
             if v >= 0:
                 Jp = pr.jacobian(x, self.update)
-                values.append((Jp.T @ pr.info @ Jp).reshape(-1))
+                prior_values.append((Jp.T @ pr.info @ Jp).reshape(-1))
                 g[v : v + 3] += Jp.T @ pr.info @ r
-        vals = values[0] if len(values) == 1 else np.concatenate(values)
-        data = np.bincount(self._slots, weights=vals, minlength=self._nnz + 1)[: self._nnz]
-        if upper:
-            return sp.csc_matrix((data, self._upper.indices, self._upper.indptr), shape=(self.n, self.n)), g, F
-        return self._full(data), g, F
+        U = self._layout.hessian(JtOJ, self._prior_slots, np.concatenate(prior_values) if prior_values else None)
+        return (U if upper else self._full(U.data)), g, F
 
     def gradient(self, poses: ArrayLike, residuals: ArrayLike | None = None, *,
                  weights: ArrayLike | None = None) -> tuple[Array, float]:
@@ -498,8 +400,7 @@ class NormalEquations:
         e, A, B = self.linearize(x, residuals)
         Oe = np.einsum("mij,mj->mi", self._information(weights), e)
         F = float(np.einsum("mi,mi->", e, Oe))
-        g_values = np.concatenate([np.einsum("mki,mk->mi", A, Oe), np.einsum("mki,mk->mi", B, Oe)], axis=1)
-        g = np.bincount(self._g_rows, weights=g_values.reshape(-1), minlength=self.n + 1)[: self.n]
+        g = self._layout.vector(np.concatenate([np.einsum("mki,mk->mi", A, Oe), np.einsum("mki,mk->mi", B, Oe)], 1))
         for pr, v in zip(self.priors, self._prior_rows, strict=True):
             r = pr.residual(x)
             F += float(r @ pr.info @ r)
@@ -516,10 +417,6 @@ class NormalEquations:
                        weights: ArrayLike | None = None) -> tuple[sp.csc_matrix, Array, float]:
         """``assemble(poses, ..., upper=True)``: H as its upper triangle with the diagonal."""
         return self.assemble(poses, residuals, weights=weights, upper=True)
-
-    def full_from_upper(self, U: sp.csc_matrix) -> sp.csc_matrix:
-        """The full symmetric H from :meth:`assemble`'s upper triangle ``U`` (pattern :attr:`pattern`)."""
-        return self._full(np.asarray(U.data))
 
 
 def normal_equations(
