@@ -164,6 +164,19 @@ def test_robust_solve_when_wrong_closures_outnumber_the_right_ones(count):
 
 
 @needs_data
+def test_robust_solve_leaves_out_what_the_clean_estimate_contradicts():
+    """On intel, DCS over every closure kept some wrong ones at small weights that still bent the map by
+    3 cm (seed 5); tested against the stage-2 estimate before the last solve, they get weight 0 and the
+    result is the outlier-free optimum itself."""
+    graph = datasets.load("intel")
+    reference = levenberg_marquardt(graph, init="odometry").poses
+    bad, out = synthetic.add_outliers(graph, 100, kind="random", seed=5)
+    res = posegraph_lesson.robust_solve(bad)
+    assert np.all(res.weights[out] == 0.0)
+    assert _rms(res.poses, reference) < 1e-3
+
+
+@needs_data
 @pytest.mark.slow
 @pytest.mark.parametrize(("kind", "count", "group_size"), [("random", 50, 10), ("consistent", 30, 30)])
 def test_robust_solve_on_m3500(kind, count, group_size):
