@@ -37,13 +37,13 @@ __version__ = "0.1.0"
 _MODULES = {
     **dict.fromkeys(("se2", "graph", "trees", "io", "file_records", "datasets", "synthetic", "outliers", "metrics"),
                     "core"),
-    **dict.fromkeys(("problem", "linearize", "linalg", "gauge", "objective", "stopping", "solvers",
-                     "trust_region", "robust", "gnc", "initial", "auto"), "optimize"),
+    **dict.fromkeys(("problem", "linearize", "linalg", "nested_dissection", "gauge", "objective", "stopping",
+                     "solvers", "trust_region", "robust", "gnc", "initial", "auto"), "optimize"),
     **dict.fromkeys(("covariance", "diagnostics", "consistency", "rejection", "sqrt_information",
                      "marginalization", "incremental", "factor_tree", "tree_rebuild", "constrained_ordering",
                      "peers"), "analysis"),
-    **dict.fromkeys(("plotting", "widgets", "claims", "symbolic", "robust_demo"), "teach"),
-    **dict.fromkeys(("catalogue", "judging", "checks"), "exercises"),
+    **dict.fromkeys(("plotting", "widgets", "claims", "symbolic", "lambdified", "robust_demo"), "teach"),
+    **dict.fromkeys(("catalogue", "judging", "comparisons", "case_inputs", "checks"), "exercises"),
     **dict.fromkeys(("grader", "kernel", "sandbox", "submissions", "report", "generator", "nbgrader_stubs"),
                     "grading"),
 }

@@ -15,6 +15,7 @@ import scipy.sparse as sp
 from conftest import needs_data
 
 from posegraph_lesson import datasets, linalg, linearize, solvers, synthetic
+from posegraph_lesson.optimize import nested_dissection
 
 HAVE_QDLDL = linalg._import_qdldl() is not None
 HAVE_CHOLMOD = linalg._import_cholmod() is not None
@@ -232,7 +233,7 @@ needs_metis = pytest.mark.skipif(not HAVE_METIS, reason="pymetis is not installe
 def test_block_nested_dissection_keeps_each_poses_unknowns_together():
     graph, _ = synthetic.manhattan_world(500, seed=4)
     U, _, _ = linearize.NormalEquations(graph, (0,)).assemble_upper(graph.poses)
-    p = linalg.block_nested_dissection(U)
+    p = nested_dissection.block_nested_dissection(U)
     n = U.shape[0]
     assert p.shape == (n,) and np.array_equal(np.sort(p), np.arange(n))
     blocks = p.reshape(-1, 3)
@@ -242,11 +243,11 @@ def test_block_nested_dissection_keeps_each_poses_unknowns_together():
 
 def test_block_nested_dissection_declines_what_it_cannot_order(monkeypatch):
     H = random_spd(60, 0.05, 0)  # not made of 3x3 blocks
-    assert linalg.block_nested_dissection(sp.triu(H, format="csc")) is None
+    assert nested_dissection.block_nested_dissection(sp.triu(H, format="csc")) is None
     monkeypatch.setitem(sys.modules, "pymetis", None)
     graph, _ = synthetic.manhattan_world(100, seed=0)
     U, _, _ = linearize.NormalEquations(graph, (0,)).assemble_upper(graph.poses)
-    assert linalg.block_nested_dissection(U) is None
+    assert nested_dissection.block_nested_dissection(U) is None
 
 
 @needs_cholmod

@@ -2,7 +2,10 @@
 
 Layout (one role per module)::
 
-    judging        Exercise, Task, Manual, Case, Line, TaskResult; helpers the judges share
+    judging        Exercise, Task, Manual, Case, Line, TaskResult; running a function on the cases, evaluate()
+    comparisons    the verdicts judges share: shapes, closeness, counts of failed cases
+    case_inputs    what cases are built from: random poses and matrices, reweighted graphs, reference H, g
+    hints          the classic mistakes a judge recognises and names
     exNN_<name>    one exercise: its cases, judges and ``EXERCISE`` (points of tasks and questions)
     catalogue      EXERCISES found by module name; check() / run_check() for the notebooks
     checks         the self-check under its first name (``checks.check(...)`` in notebooks handed out earlier)

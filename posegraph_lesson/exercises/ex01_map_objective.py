@@ -11,20 +11,9 @@ import numpy as np
 from ..core.graph import PoseGraph
 from ..core.synthetic import random_graph
 from ..optimize import linearize
+from .comparisons import close, compare_line, count_failed, shape_line
 from .hints import Mistake, recognise
-from .judging import (
-    Array,
-    Case,
-    Exercise,
-    Line,
-    Manual,
-    Output,
-    Task,
-    close,
-    compare_line,
-    count_failed,
-    shape_line,
-)
+from .judging import Array, Case, Exercise, Line, Manual, Output, Task
 
 
 def _nll_scipy(graph: PoseGraph, poses: Array) -> float:

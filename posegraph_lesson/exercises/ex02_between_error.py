@@ -9,19 +9,10 @@ from __future__ import annotations
 import numpy as np
 
 from ..core import se2
+from .case_inputs import random_pose
+from .comparisons import angle_close, close, count_failed, shape_line
 from .hints import Mistake, recognise, with_angle
-from .judging import (
-    Case,
-    Exercise,
-    Line,
-    Output,
-    Task,
-    angle_close,
-    close,
-    count_failed,
-    random_pose,
-    shape_line,
-)
+from .judging import Case, Exercise, Line, Output, Task
 
 
 def _cases_wrap(rng: np.random.Generator) -> list[Case]:

@@ -12,23 +12,10 @@ from ..core import se2
 from ..core.graph import PoseGraph
 from ..core.synthetic import random_graph, random_information
 from ..optimize import linearize
+from .case_inputs import dense_normal_equations, random_pose, random_spd, scaled
+from .comparisons import close, count_failed, shape_line
 from .hints import Mistake, recognise
-from .judging import (
-    Array,
-    Case,
-    Exercise,
-    Line,
-    Manual,
-    Output,
-    Task,
-    close,
-    count_failed,
-    dense_normal_equations,
-    random_pose,
-    random_spd,
-    scaled,
-    shape_line,
-)
+from .judging import Array, Case, Exercise, Line, Manual, Output, Task
 
 
 def _cases_assemble(rng: np.random.Generator) -> list[Case]:
@@ -92,6 +79,12 @@ def _judge_assemble(cases: list[Case], outputs: list[Output]) -> list[Line]:
     if hint:  # one classic mistake explains every case: say so once, not in every line it breaks
         return [*lines, Line("H = sum_ij J_ij^T Omega_ij J_ij and g = sum_ij J_ij^T Omega_ij e_ij", False, hint)]
     by = {c.kind: (c, o) for c, o in zip(cases, outputs, strict=True)}
+    return [*lines, *_sum_lines(cases, outputs), *_property_lines(by)]
+
+
+def _sum_lines(cases: list[Case], outputs: list[Output]) -> list[Line]:
+    """H symmetric, H and g equal to the sums over the edges (with the classic mistakes named)."""
+    lines = []
     refs = [dense_normal_equations(c.args[0], c.args[1], c.args[2]) for c in cases]
     sym = [close(o[0], o[0].T, 1e-10, 1e-9) for o in outputs]
     lines.append(Line("H is symmetric", all(sym), "H must equal its transpose (sum of J^T Omega J)"))
@@ -117,6 +110,12 @@ def _judge_assemble(cases: list[Case], outputs: list[Output]) -> list[Line]:
         whyg = ("g ignores the information matrices Omega_ij" if close(outputs[k][1], plain, 1e-7, 1e-8)
                 else f"g differs from sum_ij J_ij^T Omega_ij e_ij ({count_failed(okg)} cases)")
     lines.append(Line("g = sum_ij J_ij^T Omega_ij e_ij", all(okg), whyg))
+    return lines
+
+
+def _property_lines(by: dict[str, tuple[Case, Output]]) -> list[Line]:
+    """What H and g must do: 2 g the gradient, a repeated anchor harmless, the step scale-free, weights felt."""
+    lines = []
     # Problem 2: 2 g is the gradient of F (finite differences on the free poses).
     c, o = by["base"]
     graph, x, fixed = c.args

@@ -12,22 +12,10 @@ import numpy as np
 from ..core import se2
 from ..core.synthetic import random_graph
 from ..optimize import linearize
+from .case_inputs import dense_normal_equations, random_pose
+from .comparisons import angle_close, close, count_failed, shape_line
 from .hints import Mistake, recognise
-from .judging import (
-    Array,
-    Case,
-    Exercise,
-    Line,
-    Manual,
-    Output,
-    Task,
-    angle_close,
-    close,
-    count_failed,
-    dense_normal_equations,
-    random_pose,
-    shape_line,
-)
+from .judging import Array, Case, Exercise, Line, Manual, Output, Task
 
 
 def _cases_transform(rng: np.random.Generator) -> list[Case]:

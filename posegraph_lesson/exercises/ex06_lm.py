@@ -12,19 +12,10 @@ from ..core import se2
 from ..core.graph import PoseGraph
 from ..core.synthetic import random_graph
 from ..optimize import linearize, solvers
+from .case_inputs import random_spd
+from .comparisons import close, count_failed, shape_line
 from .hints import Mistake, recognise
-from .judging import (
-    Case,
-    Exercise,
-    Line,
-    Manual,
-    Output,
-    Task,
-    close,
-    count_failed,
-    random_spd,
-    shape_line,
-)
+from .judging import Case, Exercise, Line, Manual, Output, Task
 
 
 def _cases_lm_step(rng: np.random.Generator) -> list[Case]:

@@ -15,20 +15,10 @@ from ..core import se2
 from ..core.graph import PoseGraph
 from ..core.synthetic import random_graph
 from ..optimize import linearize
+from .case_inputs import dense_normal_equations, scaled
+from .comparisons import close, count_failed, shape_line
 from .hints import Mistake, recognise
-from .judging import (
-    Array,
-    Case,
-    Exercise,
-    Line,
-    Output,
-    Task,
-    close,
-    count_failed,
-    dense_normal_equations,
-    scaled,
-    shape_line,
-)
+from .judging import Array, Case, Exercise, Line, Output, Task
 
 
 def _rho(name: str, s: Array, c: float) -> Array:

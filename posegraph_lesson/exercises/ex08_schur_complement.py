@@ -13,19 +13,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.synthetic import random_graph
-from .judging import (
-    Array,
-    Case,
-    Exercise,
-    Line,
-    Output,
-    Task,
-    close,
-    count_failed,
-    dense_normal_equations,
-    random_spd,
-    shape_line,
-)
+from .case_inputs import dense_normal_equations, random_spd
+from .comparisons import close, count_failed, shape_line
+from .judging import Array, Case, Exercise, Line, Output, Task
 
 
 def _entries(rows: list[int]) -> Array:

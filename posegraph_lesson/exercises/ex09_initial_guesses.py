@@ -14,8 +14,9 @@ import numpy as np
 from ..core import se2
 from ..core.graph import PoseGraph
 from ..optimize import initial
+from .comparisons import angle_close, close, count_failed, shape_line
 from .hints import Mistake, recognise, with_angle
-from .judging import Array, Case, Exercise, Line, Output, Task, angle_close, close, count_failed, shape_line
+from .judging import Array, Case, Exercise, Line, Output, Task
 
 _TWO_PI = 2.0 * np.pi
 

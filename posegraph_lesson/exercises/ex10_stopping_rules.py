@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from .comparisons import close, count_failed, shape_line
 from .hints import Mistake, recognise
-from .judging import Array, Case, Exercise, Line, Output, Task, close, count_failed, shape_line
+from .judging import Array, Case, Exercise, Line, Output, Task
 
 #: Stop reasons returned by ``run_until_stopped``.
 CAP, STEP, COST = 0, 1, 2

@@ -15,9 +15,11 @@ import numpy as np
 from ..analysis import covariance
 from ..core import se2
 from ..core.synthetic import lesson_arc, random_graph
+from .case_inputs import dense_normal_equations, random_spd
+from .comparisons import close, count_failed
+from .comparisons import shape_line as _shape_line
 from .hints import Mistake, recognise
-from .judging import Array, Case, Exercise, Line, Output, Task, close, count_failed, dense_normal_equations, random_spd
-from .judging import shape_line as _shape_line
+from .judging import Array, Case, Exercise, Line, Output, Task
 
 
 def _blocks(P: Array) -> Array:

@@ -13,9 +13,11 @@ from __future__ import annotations
 import numpy as np
 
 from ..core import se2
+from .case_inputs import random_pose
+from .comparisons import angle_close, close, count_failed
+from .comparisons import shape_line as _shape_line
 from .hints import Mistake, recognise, with_angle
-from .judging import Array, Case, Exercise, Line, Output, Task, angle_close, close, count_failed, random_pose
-from .judging import shape_line as _shape_line
+from .judging import Array, Case, Exercise, Line, Output, Task
 
 
 def _pose_close(a: Array, b: Array, rtol: float = 1e-9, atol: float = 1e-10) -> bool:

@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from .judging import Array, Case, Output, close, parts
+from .comparisons import close
+from .judging import Array, Case, Output, parts
 
 
 @dataclass(frozen=True)

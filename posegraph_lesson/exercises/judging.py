@@ -1,4 +1,4 @@
-"""What every exercise is made of, and the helpers its judges share.
+"""What every exercise is made of, and how a student's function is run on its cases and judged.
 
 An exercise module (``ex01_map_objective.py``, ...) defines one :class:`Exercise`: its :class:`Task`
 list (the function the student writes, its points, a generator of test cases drawn from a seeded
@@ -29,9 +29,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..core import se2
-from ..core.graph import PoseGraph
-from ..optimize import linearize
 from .plaintext import quote
 
 Array = NDArray[np.float64]
@@ -422,72 +419,3 @@ def evaluate(task: Task, cases: Sequence[Case], outputs: Sequence[Output]) -> Ta
     except Exception as exc:  # noqa: BLE001 - odd outputs must give a verdict, not a crash
         lines = [Line("the outputs could be checked", False, f"checking them failed ({type(exc).__name__}: {exc})")]
     return TaskResult(task, lines)
-
-
-# --------------------------------------------------------------------------------------------------
-# Helpers for the judges
-# --------------------------------------------------------------------------------------------------
-
-
-def shape_line(outputs: Sequence[Output], shapes: Sequence[Sequence[tuple[int, ...]]], what: str) -> Line:
-    """All outputs exist, are finite and have the expected shapes (one tuple of shapes per case)."""
-    for k, (out, want) in enumerate(zip(outputs, shapes, strict=True)):
-        if isinstance(out, str):
-            return Line(what, False, f"on case {k + 1} the function {out}")
-        for m, (part, shp) in enumerate(zip(out, want, strict=True)):
-            if part.shape != tuple(shp):
-                name = "the result" if len(want) == 1 else f"return value {m + 1}"
-                return Line(what, False, f"on case {k + 1} {name} has shape {part.shape}, expected {tuple(shp)}")
-            if not np.all(np.isfinite(part)):
-                return Line(what, False, f"on case {k + 1} the result contains NaN or inf")
-    return Line(what, True)
-
-
-def close(a: Array, b: Array, rtol: float = 1e-6, atol: float = 1e-9) -> bool:
-    """Same shape and ``|a - b| <= atol + rtol |b|`` everywhere."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    return a.shape == b.shape and bool(np.all(np.abs(a - b) <= atol + rtol * np.abs(b)))
-
-
-def angle_close(a: Array, b: Array, atol: float = 1e-9) -> bool:
-    """Angles equal up to whole turns."""
-    return bool(np.all(np.abs(se2.wrap(np.asarray(a, float) - np.asarray(b, float))) <= atol))
-
-
-def count_failed(flags: Sequence[bool]) -> str:
-    """``"2 of 7"``: how many of the flags are False."""
-    return f"{len(flags) - sum(flags)} of {len(flags)}"
-
-
-def compare_line(what: str, pairs: Sequence[tuple[Array, Array]], why: str, rtol: float = 1e-6,
-                 atol: float = 1e-9) -> Line:
-    """One verdict on (got, want) pairs, counting the disagreeing cases in the reason."""
-    flags = [close(got, want, rtol, atol) for got, want in pairs]
-    return Line(what, all(flags), "" if all(flags) else f"{why} ({count_failed(flags)} cases disagree)")
-
-
-def random_pose(rng: np.random.Generator, n: int | None = None, spread: float = 3.0) -> Array:
-    """A pose (3,) or ``n`` poses (n, 3): positions U(-spread, spread), headings U(-pi, pi)."""
-    shape = (3,) if n is None else (n, 3)
-    p = rng.uniform(-spread, spread, size=shape)
-    p[..., 2] = rng.uniform(-np.pi, np.pi, size=shape[:-1])
-    return p
-
-
-def random_spd(rng: np.random.Generator, n: int) -> Array:
-    """A well-conditioned random symmetric positive definite (n, n) matrix."""
-    M = rng.normal(size=(n, n))
-    return M @ M.T + n * np.eye(n)
-
-
-def dense_normal_equations(graph: PoseGraph, poses: Array, fixed: Sequence[int]) -> tuple[Array, Array]:
-    """The reference ``(H, g)`` of the package, H dense, the poses in ``fixed`` left out."""
-    H, g, _ = linearize.normal_equations(graph, poses, fixed=sorted(set(int(f) for f in fixed)))
-    return H.toarray(), g
-
-
-def scaled(graph: PoseGraph, factor: float | Array) -> PoseGraph:
-    """A copy of ``graph`` with every information matrix (or edge k's, for an array) multiplied by ``factor``."""
-    g = graph.copy()
-    g.info = g.info * np.asarray(factor, float).reshape(-1, 1, 1)
-    return g

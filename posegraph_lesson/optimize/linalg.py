@@ -43,6 +43,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
+from .nested_dissection import block_nested_dissection, import_metis
+
 Array = NDArray[np.float64]
 
 
@@ -157,59 +159,14 @@ def _import_cholmod():
     return cvxopt
 
 
-def _import_metis():
-    try:
-        import pymetis
-    except ImportError:
-        return None
-    return pymetis
-
-
 def metis_available() -> bool:
     """True when the package ``pymetis`` imports (the METIS ordering of :class:`CholmodSolver`)."""
-    return _import_metis() is not None
+    return import_metis() is not None
 
 
 #: Below this many unknowns CHOLMOD's own AMD ordering is used even when METIS is installed: there the
 #: factorization is cheap and AMD's fill is as good (M3500, city10000), and METIS would only add its time.
 METIS_MIN_UNKNOWNS = 50_000
-
-
-def block_nested_dissection(U: sp.csc_matrix, block: int = 3) -> NDArray[np.int64] | None:
-    """A nested-dissection ordering of H's unknowns from METIS, computed on H's graph of ``block`` x ``block`` blocks.
-
-    Parameters
-    ----------
-    U : csc_matrix, shape (n, n)
-        The upper triangle of H.
-    block : int
-        Unknowns per pose. The ordering keeps each pose's unknowns together: METIS orders the pose
-        graph (n / block nodes, one per block column), and each pose's unknowns follow in turn.
-
-    Returns
-    -------
-    ndarray of int64, shape (n,), or None
-        The elimination order (a permutation of 0..n-1), or None when the package ``pymetis`` is
-        missing or H is not made of full ``block`` x ``block`` blocks.
-    """
-    metis = _import_metis()
-    n = U.shape[0]
-    if metis is None or n % block or n < 2 * block:
-        return None
-    S = sp.csc_matrix((np.ones(U.nnz), U.indices, U.indptr), shape=U.shape)
-    S = (S + S.T).tocsc()
-    B = S[::block, ::block]  # block rows/columns: one unknown of each pose
-    if B.nnz * block * block != S.nnz:  # not full blocks (some pose pair couples only some unknowns)
-        return None
-    B = B.tocsr()
-    B.setdiag(0)
-    B.eliminate_zeros()
-    if hasattr(metis, "CSRAdjacency"):  # pymetis >= 2025.2 (xadj/adjncy keywords deprecated)
-        order, _ = metis.nested_dissection(metis.CSRAdjacency(B.indptr, B.indices))
-    else:
-        order, _ = metis.nested_dissection(xadj=B.indptr, adjncy=B.indices)
-    poses = np.asarray(order, dtype=np.int64)
-    return (block * poses[:, None] + np.arange(block)).reshape(-1)
 
 
 def _upper_csc(H: sp.spmatrix, upper: bool) -> sp.csc_matrix:
@@ -305,7 +262,8 @@ class CholmodSolver(_ReusedAnalysisSolver):
     the supernodes make it faster than ``"qdldl"`` once the factor is large, the more so the larger
     (``benchmarks/RESULTS.md``). The ordering is CHOLMOD's AMD, or, from
     :data:`METIS_MIN_UNKNOWNS` unknowns on and when the package ``pymetis`` is installed, METIS's
-    nested dissection of the pose graph (:func:`block_nested_dissection`), whose factor on large 2D
+    nested dissection of the pose graph
+    (:func:`~posegraph_lesson.optimize.nested_dissection.block_nested_dissection`), whose factor on large 2D
     maps takes less work; :attr:`ordering` says which. Needs H positive definite (gauge
     fixed, or damped): a zero or negative pivot raises :class:`SingularSystemError`.
     """

@@ -21,16 +21,16 @@ opaque function (:class:`alpha`, :class:`alpha_prime`), evaluated numerically by
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import numpy as np
 import sympy as sp
 from numpy.typing import ArrayLike, NDArray
 
 from ..core import se2
+from .lambdified import JacobianFn, edge_arrays, edge_columns, edge_jacobians, lambdify_matrices
 
 Array = NDArray[np.float64]
-JacobianFn = Callable[[ArrayLike, ArrayLike, ArrayLike], tuple[Array, Array]]
 ErrorFn = Callable[[ArrayLike, ArrayLike, ArrayLike], Array]
 
 # --------------------------------------------------------------------------------------------------
@@ -127,54 +127,6 @@ def latex_jacobians() -> tuple[str, str]:
     return sp.latex(A), sp.latex(B)
 
 
-# --------------------------------------------------------------------------------------------------
-# Lambdify helpers
-# --------------------------------------------------------------------------------------------------
-
-
-def _edge_arrays(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array, Array, Array, tuple[int, ...]]:
-    a, b, c = (np.asarray(v, dtype=float) for v in (xi, xj, z))
-    for name, v in (("xi", a), ("xj", b), ("z", c)):
-        if v.shape[-1:] != (3,):
-            raise ValueError(f"{name} must have shape (3,) or (M, 3); got {v.shape}")
-    shape = np.broadcast_shapes(a.shape, b.shape, c.shape)[:-1]
-    return a, b, c, shape
-
-
-def _lambdify_matrices(
-    args: Sequence[sp.Symbol],
-    matrices: Sequence[sp.MatrixBase],
-    modules: list | None = None,
-) -> Callable[..., list[Array]]:
-    """Lambdify several matrices into one numpy function with full broadcasting.
-
-    The returned ``f(*arrays)`` gives a list of arrays of shape ``broadcast(arrays) + matrix.shape``:
-    constant entries (the 0 and +-1 of the Jacobians) are broadcast too, so every output is a full
-    array, never a ragged list of scalars and vectors.
-    """
-    shapes = [m.shape for m in matrices]
-    entries = [entry for m in matrices for entry in m]
-    fn = sp.lambdify(args, entries, modules=(modules or []) + ["numpy"], cse=True)
-
-    def evaluate(*values: Array) -> list[Array]:
-        lead = np.broadcast_shapes(*(np.shape(v) for v in values))
-        flat = np.empty(lead + (len(entries),))
-        for k, val in enumerate(fn(*values)):
-            flat[..., k] = val
-        out, start = [], 0
-        for shp in shapes:
-            size = shp[0] * shp[1]
-            out.append(flat[..., start : start + size].reshape(lead + shp))
-            start += size
-        return out
-
-    return evaluate
-
-
-def _edge_columns(xi: Array, xj: Array, z: Array) -> list[Array]:
-    return [v[..., k] for v in (xi, xj, z) for k in range(3)]
-
-
 @functools.cache
 def lambdify_jacobians() -> JacobianFn:
     """A numpy function ``f(xi, xj, z) -> (A, B)`` from the SymPy Jacobians (derived once, cached).
@@ -186,14 +138,7 @@ def lambdify_jacobians() -> JacobianFn:
         other) returning ``A, B`` of shape ``(3, 3)`` or ``(M, 3, 3)``; equal to
         :func:`posegraph_lesson.core.se2.between_jacobians`.
     """
-    A, B = lesson_jacobians_expr()
-    evaluate = _lambdify_matrices(EDGE_ARGS, [A, B])
-
-    def jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array, Array]:
-        a, b, c, _ = _edge_arrays(xi, xj, z)
-        JA, JB = evaluate(*_edge_columns(a, b, c))
-        return JA, JB
-
+    jacobians = edge_jacobians(EDGE_ARGS, *lesson_jacobians_expr())
     jacobians.__doc__ = "Lesson Jacobians (A, B) = (de/dx_i, de/dx_j), lambdified from SymPy."
     return jacobians
 
@@ -347,12 +292,12 @@ def lambdify_logmap_jacobians() -> JacobianFn:
     e = sp.Matrix(lesson_error_expr())
     JL = sp.Matrix(logmap_local_jacobian_expr())
     mats = [JL * e.jacobian(XI), JL * e.jacobian(XJ)]
-    evaluate = _lambdify_matrices(EDGE_ARGS + (p_x, p_y, phi), mats, modules=_ALPHA_MODULES)
+    evaluate = lambdify_matrices(EDGE_ARGS + (p_x, p_y, phi), mats, modules=_ALPHA_MODULES)
 
     def jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array, Array]:
-        a, b, c, _ = _edge_arrays(xi, xj, z)
+        a, b, c, _ = edge_arrays(xi, xj, z)
         E = se2.between_error(a, b, c)
-        JA, JB = evaluate(*_edge_columns(a, b, c), E[..., 0], E[..., 1], E[..., 2])
+        JA, JB = evaluate(*edge_columns(a, b, c), E[..., 0], E[..., 1], E[..., 2])
         return JA, JB
 
     return jacobians
@@ -385,7 +330,7 @@ def finite_difference_jacobians(
     -------
     A, B : ndarray, shape (3, 3) or (M, 3, 3)
     """
-    a, b, c, shape = _edge_arrays(xi, xj, z)
+    a, b, c, shape = edge_arrays(xi, xj, z)
     a = np.broadcast_to(a, shape + (3,))
     b = np.broadcast_to(b, shape + (3,))
     c = np.broadcast_to(c, shape + (3,))
@@ -462,11 +407,4 @@ def local_jacobians_expr() -> tuple[sp.ImmutableMatrix, sp.ImmutableMatrix]:
 @functools.cache
 def lambdify_local_jacobians() -> JacobianFn:
     """A numpy ``f(xi, xj, z) -> (A, B)`` from :func:`local_jacobians_expr` (derived once, cached)."""
-    evaluate = _lambdify_matrices(EDGE_ARGS, list(local_jacobians_expr()))
-
-    def jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array, Array]:
-        a, b, c, _ = _edge_arrays(xi, xj, z)
-        JA, JB = evaluate(*_edge_columns(a, b, c))
-        return JA, JB
-
-    return jacobians
+    return edge_jacobians(EDGE_ARGS, *local_jacobians_expr())
