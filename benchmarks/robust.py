@@ -37,6 +37,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from posegraph_lesson import datasets, linearize, peers, robust, se2, synthetic  # noqa: E402
+from posegraph_lesson.core.metrics import position_rms  # noqa: E402
 from posegraph_lesson.optimize.initial import initial_guess  # noqa: E402
 from posegraph_lesson.optimize.objective import Objective  # noqa: E402
 from posegraph_lesson.optimize.problem import Problem  # noqa: E402
@@ -56,10 +57,6 @@ def load_map(name: str) -> tuple[object, np.ndarray | None]:
     graph = datasets.load(name)
     truth = datasets.ground_truth(name) if name in ("m3500", "ring") else None
     return graph, truth
-
-
-def position_rms(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.sum((a[:, :2] - b[:, :2]) ** 2, axis=1))))
 
 
 def aligned_truth(truth: np.ndarray, poses: np.ndarray) -> np.ndarray:

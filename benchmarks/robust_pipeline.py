@@ -29,6 +29,7 @@ import numpy as np
 
 from posegraph_lesson import datasets, peers, robust, synthetic
 from posegraph_lesson.analysis.rejection import robust_solve
+from posegraph_lesson.core.metrics import position_rms
 from posegraph_lesson.optimize.gnc import gnc
 from posegraph_lesson.optimize.initial import initial_guess
 from posegraph_lesson.optimize.solvers import levenberg_marquardt
@@ -37,10 +38,6 @@ HERE = Path(__file__).resolve().parent
 BEGIN, END = "<!-- robust pipeline benchmark: begin -->", "<!-- robust pipeline benchmark: end -->"
 SETTINGS = (("random", 30, 10), ("random", 100, 10), ("consistent", 10, 10), ("consistent", 30, 30),
             ("consistent", 40, 20))
-
-
-def _rms(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.sum((a[:, :2] - b[:, :2]) ** 2, axis=1))))
 
 
 def _scores(rejected: np.ndarray, out: np.ndarray) -> tuple[float, float]:
@@ -65,7 +62,7 @@ def gtsam_gnc(graph, x0: np.ndarray, loss: str):
     fg, values = gtsam_graph(graph, x0)
     params = gtsam.GncLMParams()
     params.setLossType(gtsam.GncLossType.TLS if loss == "tls" else gtsam.GncLossType.GM)
-    known = [m for m in range(graph.n_edges) if abs(int(graph.j[m]) - int(graph.i[m])) == 1] + [graph.n_edges]
+    known = np.flatnonzero(~graph.is_loop_closure).tolist() + [graph.n_edges]
     params.setKnownInliers(known)
     params.setMaxIterations(100)  # mu steps (GTSAM's default), each an LM solve capped like ours
     params.baseOptimizerParams.setMaxIterations(10)
@@ -111,7 +108,8 @@ def bench(name: str, seeds: list[int], use_gtsam: bool, rows: list[dict], solver
     x0 = initial_guess(graph, "odometry")
     if use_gtsam:
         rows.append({"map": name, "setting": "none", "solver": "GTSAM LM (outlier-free)", "seed": -1,
-                     "rms": _rms(gtsam_ls(graph, x0), ref), "p": float("nan"), "r": float("nan"), "t": float("nan")})
+                     "rms": position_rms(gtsam_ls(graph, x0), ref), "p": float("nan"), "r": float("nan"),
+                     "t": float("nan")})
     for kind, count, size in settings:
         for seed in seeds:
             bad, out = synthetic.add_outliers(graph, count, kind=kind, seed=seed, group_size=size)
@@ -122,7 +120,8 @@ def bench(name: str, seeds: list[int], use_gtsam: bool, rows: list[dict], solver
             for lab, poses, rej, dt, r0 in runs:
                 p, r = _scores(rej, out)
                 rows.append({"map": name, "setting": f"{count} {kind}" + (f" (groups of {size})" if kind != "random"
-                             else ""), "solver": lab, "seed": seed, "rms": _rms(poses, r0), "p": p, "r": r, "t": dt})
+                             else ""), "solver": lab, "seed": seed, "rms": position_rms(poses, r0), "p": p, "r": r,
+                             "t": dt})
                 print(f"{name} {kind} {count}/{size} seed {seed} {lab}: rms {rows[-1]['rms']:.4g} P/R {p:.2f}/{r:.2f}"
                       f" {dt:.1f} s", flush=True)
 

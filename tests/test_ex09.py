@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import assert_not_written, judged
 
 from posegraph_lesson import se2
 from posegraph_lesson.exercises import ex09_initial_guesses as ex
-from posegraph_lesson.exercises.judging import evaluate, run_cases
 
-TASKS = {t.name: t for t in ex.EXERCISE.tasks}
+TASKS, result, hints = judged(ex.EXERCISE)
 
 
 def chain_with(step):
@@ -74,17 +74,6 @@ def chain_positions(graph, headings):
     return x
 
 
-def result(task: str, fn, seed: int):
-    cases = TASKS[task].make_cases(np.random.default_rng(seed))
-    return evaluate(TASKS[task], cases, run_cases(fn, cases, TASKS[task].n_out))
-
-
-def hints(task: str, fn, seed: int) -> str:
-    r = result(task, fn, seed)
-    assert r.points == 0
-    return " ".join(line.why for line in r.lines if not line.ok)
-
-
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_reference_answers_score_full_marks(seed):
     assert result("odometry_chain", chain_with(compose), seed).points == 1
@@ -120,5 +109,4 @@ def test_untouched_stub_is_not_written_yet(task):
     n_out = {"odometry_chain": lambda z, s: np.zeros((len(z) + 1, 3)),
              "estimate_headings": lambda g: np.zeros(g.n_poses),
              "estimate_positions": lambda g, h: np.zeros((g.n_poses, 3))}[task]
-    r = result(task, n_out, 0)
-    assert r.points == 0 and len(r.lines) == 1 and r.lines[0].why.startswith("not written yet")
+    assert_not_written(result(task, n_out, 0))

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import assert_not_written, judged
 
 from posegraph_lesson.exercises import ex10_stopping_rules as ex
-from posegraph_lesson.exercises.judging import evaluate, run_cases
 
-TASKS = {t.name: t for t in ex.EXERCISE.tasks}
+TASKS, result, hints = judged(ex.EXERCISE)
 CAP, STEP, COST = ex.CAP, ex.STEP, ex.COST
 
 
@@ -43,17 +43,6 @@ def loop(absolute=False, signed=False, stale=False, before=False, extra=0, count
             x, F = x_new, F_new
         return x, max_iterations + extra - (1 if count_from_zero else 0), CAP
     return run_until_stopped
-
-
-def result(task: str, fn, seed: int):
-    cases = TASKS[task].make_cases(np.random.default_rng(seed))
-    return evaluate(TASKS[task], cases, run_cases(fn, cases, TASKS[task].n_out))
-
-
-def hints(task: str, fn, seed: int) -> str:
-    r = result(task, fn, seed)
-    assert r.points == 0
-    return " ".join(line.why for line in r.lines if not line.ok)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
@@ -94,5 +83,4 @@ def test_loop_slips_score_nothing_with_their_hint(seed, slip, hint):
     ("small_step", lambda dx, tol: False), ("small_decrease", lambda a, b, tol: False),
     ("run_until_stopped", lambda step, cost, x0, m, st, ct: (np.zeros(len(x0)), 0, 0))])
 def test_untouched_stub_is_not_written_yet(task, stub):
-    r = result(task, stub, 0)
-    assert r.points == 0 and len(r.lines) == 1 and r.lines[0].why.startswith("not written yet")
+    assert_not_written(result(task, stub, 0))

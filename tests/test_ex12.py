@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import assert_not_written, judged
 
 from posegraph_lesson import se2
 from posegraph_lesson.exercises import ex12_manifold_jacobians as ex
-from posegraph_lesson.exercises.judging import evaluate, run_cases
 
-TASKS = {t.name: t for t in ex.EXERCISE.tasks}
+TASKS, result, hints = judged(ex.EXERCISE)
 
 
 def exp_with(kind):
@@ -47,17 +47,6 @@ def local_with(kind):
     return local_jacobians
 
 
-def result(task: str, fn, seed: int):
-    cases = TASKS[task].make_cases(np.random.default_rng(seed))
-    return evaluate(TASKS[task], cases, run_cases(fn, cases, TASKS[task].n_out))
-
-
-def hints(task: str, fn, seed: int) -> str:
-    r = result(task, fn, seed)
-    assert r.points == 0
-    return " ".join(line.why for line in r.lines if not line.ok)
-
-
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_reference_answers_score_full_marks(seed):
     assert result("exp_se2", exp_with("right"), seed).points == 1
@@ -84,5 +73,4 @@ def test_local_slips_score_nothing_with_their_hint(seed):
 @pytest.mark.parametrize(("task", "stub"), [
     ("exp_se2", lambda v: np.zeros(3)), ("local_jacobians", lambda xi, xj, z: (np.zeros((3, 3)), np.zeros((3, 3))))])
 def test_untouched_stub_is_not_written_yet(task, stub):
-    r = result(task, stub, 0)
-    assert r.points == 0 and len(r.lines) == 1 and r.lines[0].why.startswith("not written yet")
+    assert_not_written(result(task, stub, 0))

@@ -112,7 +112,7 @@ def test_gnc_tls_rejects_what_gtsams_gnc_rejects(world_with_outliers):
     fg.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*x0[0].tolist()), gtsam.noiseModel.Isotropic.Sigma(3, 1e-4)))
     params = gtsam.GncLMParams()
     params.setLossType(gtsam.GncLossType.TLS)
-    params.setKnownInliers([m for m in range(bad.n_edges) if abs(bad.j[m] - bad.i[m]) == 1] + [bad.n_edges])
+    params.setKnownInliers(np.flatnonzero(~bad.is_loop_closure).tolist() + [bad.n_edges])
     opt = gtsam.GncLMOptimizer(fg, values, params)
     opt.setInlierCostThresholdsAtProbability(0.99)
     opt.optimize()

@@ -8,6 +8,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import se2
+
 IntArray = NDArray[np.int64]
 Array = NDArray[np.float64]
 
@@ -141,12 +143,7 @@ class PoseGraph:
         ValueError
             When the shape is not (N, 3) or an entry is NaN or inf.
         """
-        x = self.poses if poses is None else np.asarray(poses, dtype=float)
-        if x.shape != self.poses.shape:
-            raise ValueError(f"poses must have shape {self.poses.shape}, got {x.shape}")
-        if not np.all(np.isfinite(x)):
-            raise ValueError(f"poses contain NaN or inf (pose row {int(np.argwhere(~np.isfinite(x))[0, 0])})")
-        return x
+        return se2.as_poses(self.poses if poses is None else poses, rows=True, n=self.n_poses)
 
     def with_poses(self, poses: ArrayLike) -> PoseGraph:
         """A copy of the graph whose estimate is ``poses`` (N, 3); edges shared, not copied."""

@@ -18,12 +18,8 @@ Array = NDArray[np.float64]
 
 
 def _pair(poses: ArrayLike, truth: ArrayLike) -> tuple[Array, Array]:
-    x, t = np.asarray(poses, dtype=float), np.asarray(truth, dtype=float)
-    if x.shape != t.shape or x.ndim != 2 or x.shape[1] != 3:
-        raise ValueError(f"poses {x.shape} and truth {t.shape} must both have shape (N, 3)")
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(t))):
-        raise ValueError("poses or truth contain NaN or inf")
-    return x, t
+    x = se2.as_poses(poses, rows=True)
+    return x, se2.as_poses(truth, rows=True, n=len(x), name="truth")
 
 
 def position_rms(poses: ArrayLike, truth: ArrayLike) -> float:

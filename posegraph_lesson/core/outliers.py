@@ -116,9 +116,9 @@ def _consistent_claims(graph: PoseGraph, oi: IntArray, oj: IntArray, label: IntA
 
 
 def _closure_information(graph: PoseGraph, info: ArrayLike | None) -> Array:
-    odo = np.abs(graph.j - graph.i) == 1
+    closure = graph.is_loop_closure
     if info is None:
-        pool = graph.info[~odo] if (~odo).any() else graph.info
+        pool = graph.info[closure] if closure.any() else graph.info
         return np.median(pool, axis=0)
     om = np.asarray(info, dtype=float)
     if om.shape != (3, 3):
@@ -212,8 +212,7 @@ def add_outliers(
         oi, oj, label, dirs = _group_pairs(graph.n_poses, count, group_size, rng, kind == "consistent")
     else:
         (oi, oj), label = _single_pairs(graph.n_poses, count, kind, rng, window), np.arange(count)
-    odo = np.abs(graph.j - graph.i) == 1
-    steps = np.linalg.norm(graph.z[odo, :2], axis=1)
+    steps = np.linalg.norm(graph.z[~graph.is_loop_closure, :2], axis=1)
     r = float(np.median(steps)) if steps.size else 1.0
     n_claims = int(label.max()) + 1
     claims = np.column_stack([rng.uniform(-r, r, (n_claims, 2)), rng.uniform(-np.pi, np.pi, n_claims)])

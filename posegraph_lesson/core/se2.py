@@ -53,10 +53,32 @@ def rot(theta: ArrayLike) -> Array:
     return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
 
 
-def _as_poses(x: ArrayLike) -> Array:
+def as_poses(x: ArrayLike, *, rows: bool = False, n: int | None = None, name: str = "poses") -> Array:
+    """``x`` as a float array of poses ``[x, y, theta]``: the one check of a pose array in the package.
+
+    Parameters
+    ----------
+    x : array_like
+        One pose (3,) or a stack (..., 3); with ``rows``, a list of poses (N, 3).
+    rows : bool
+        Require shape (N, 3) (``N = n`` when given) and finite entries, as for a graph's estimate or a truth.
+    n, name : int, str
+        The number of rows required, and the name the error gives the array.
+
+    Raises
+    ------
+    ValueError
+        Naming the shape expected and the shape got, or the first row that holds NaN or inf.
+    """
     a = np.asarray(x, dtype=float)
-    if a.shape[-1:] != (3,):
-        raise ValueError(f"a pose has 3 entries [x, y, theta]; got an array of shape {a.shape}")
+    if not rows:
+        if a.shape[-1:] != (3,):
+            raise ValueError(f"a pose has 3 entries [x, y, theta]; got an array of shape {a.shape}")
+        return a
+    if a.ndim != 2 or a.shape[1] != 3 or (n is not None and len(a) != n):
+        raise ValueError(f"{name} must have shape ({'N' if n is None else n}, 3), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contain NaN or inf (pose row {int(np.argwhere(~np.isfinite(a))[0, 0])})")
     return a
 
 
@@ -71,7 +93,7 @@ def _edge_shape(*poses: Array) -> tuple[int, ...]:
 
 def to_matrix(x: ArrayLike) -> Array:
     """Homogeneous 3x3 matrices ``[[R, t], [0, 1]]`` of poses ``(..., 3)``."""
-    p = _as_poses(x)
+    p = as_poses(x)
     T = np.zeros(p.shape[:-1] + (3, 3))
     T[..., :2, :2] = rot(p[..., 2])
     T[..., :2, 2] = p[..., :2]
@@ -90,7 +112,7 @@ def from_matrix(T: ArrayLike) -> Array:
 
 def compose(a: ArrayLike, b: ArrayLike) -> Array:
     """Pose composition ``a (+) b = [t_a + R(theta_a) t_b ; wrap(theta_a + theta_b)]``."""
-    pa, pb = _as_poses(a), _as_poses(b)
+    pa, pb = as_poses(a), as_poses(b)
     _edge_shape(pa, pb)
     t = pa[..., :2] + np.einsum("...ij,...j->...i", rot(pa[..., 2]), pb[..., :2])
     return np.concatenate([t, wrap(pa[..., 2] + pb[..., 2])[..., None]], axis=-1)
@@ -98,7 +120,7 @@ def compose(a: ArrayLike, b: ArrayLike) -> Array:
 
 def inverse(a: ArrayLike) -> Array:
     """Pose inverse ``[-R(theta)^T t ; -theta]``, so ``compose(a, inverse(a)) == 0``."""
-    pa = _as_poses(a)
+    pa = as_poses(a)
     Rt = np.swapaxes(rot(pa[..., 2]), -1, -2)
     t = -np.einsum("...ij,...j->...i", Rt, pa[..., :2])
     return np.concatenate([t, wrap(-pa[..., 2])[..., None]], axis=-1)
@@ -116,7 +138,7 @@ def relative_pose(xi: ArrayLike, xj: ArrayLike) -> Array:
     ndarray, shape (3,) or (M, 3)
         ``[R(theta_i)^T (t_j - t_i) ; wrap(theta_j - theta_i)]``.
     """
-    pi_, pj = _as_poses(xi), _as_poses(xj)
+    pi_, pj = as_poses(xi), as_poses(xj)
     _edge_shape(pi_, pj)
     Rt = np.swapaxes(rot(pi_[..., 2]), -1, -2)
     t = np.einsum("...ij,...j->...i", Rt, pj[..., :2] - pi_[..., :2])
@@ -150,7 +172,7 @@ def unwrapped_between_error(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> Array
     row jumps by ``2 pi`` although the poses did not move (the pitfall the lesson's wrap avoids).
     Shapes as for :func:`between_error`.
     """
-    pi_, pj, pz = _as_poses(xi), _as_poses(xj), _as_poses(z)
+    pi_, pj, pz = as_poses(xi), as_poses(xj), as_poses(z)
     shape = _edge_shape(pi_, pj, pz)
     # Written out entry by entry (no stacks of 2x2 rotations): the solvers call this at every
     # iteration on every edge. u = R(theta_i)^T (t_j - t_i) is z_hat's translation.
@@ -181,7 +203,7 @@ def between_jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array
     -------
     A, B : ndarray, shape (3, 3) or (M, 3, 3)
     """
-    pi_, pj, pz = _as_poses(xi), _as_poses(xj), _as_poses(z)
+    pi_, pj, pz = as_poses(xi), as_poses(xj), as_poses(z)
     shape = _edge_shape(pi_, pj, pz)
     ci, si = np.cos(pi_[..., 2]), np.sin(pi_[..., 2])
     cz, sz = np.cos(pz[..., 2]), np.sin(pz[..., 2])
@@ -223,7 +245,7 @@ def exp(v: ArrayLike) -> Array:
     -------
     ndarray, shape (3,) or (M, 3)
     """
-    u = _as_poses(v)
+    u = as_poses(v)
     w = u[..., 2]
     small = np.abs(w) < _SERIES_ANGLE
     q = np.where(small, 1.0, w)
@@ -252,7 +274,7 @@ def log(x: ArrayLike) -> Array:
     -------
     ndarray, shape (3,) or (M, 3)
     """
-    p = _as_poses(x)
+    p = as_poses(x)
     th = wrap(p[..., 2])
     a = log_alpha(th)
     out = np.empty(p.shape)
@@ -401,7 +423,7 @@ def between_jacobians_local(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple
     -------
     A, B : ndarray, shape (3, 3) or (M, 3, 3)
     """
-    pi_, pj, pz = _as_poses(xi), _as_poses(xj), _as_poses(z)
+    pi_, pj, pz = as_poses(xi), as_poses(xj), as_poses(z)
     shape = _edge_shape(pi_, pj, pz)
     ci, si = np.cos(pi_[..., 2]), np.sin(pi_[..., 2])
     cz, sz = np.cos(pz[..., 2]), np.sin(pz[..., 2])

@@ -117,6 +117,8 @@ def check(exercise: str, name: str, fn: Callable[..., Any], *, seed: int | None 
         ``NBGRADER_EXECUTION``), when a check fails. Otherwise a failure never stops the notebook.
     """
     result = run_check(exercise, name, fn, seed=seed)
-    print(result.report())
+    # One write with its newline, flushed: a kernel under load otherwise may send the text and the newline that
+    # print() writes separately as two output messages.
+    print(result.report() + "\n", end="", flush=True)
     if _strict() and not result.passed:
         raise AssertionError(result.report())

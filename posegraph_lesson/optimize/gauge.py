@@ -15,7 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.sparse.csgraph import connected_components
 
 from ..core.graph import PoseGraph
-from ..core.se2 import compose
+from ..core.se2 import as_poses, compose
 from .linearize import Prior
 from .problem import Problem, default_anchors
 
@@ -146,7 +146,7 @@ def gauge_directions(poses: ArrayLike) -> Array:
     origin rotates every position (dx = -y dtheta, dy = x dtheta) and adds dtheta to every heading.
     These span the null space of H (they change no relative measurement to first order).
     """
-    x = _pose_rows(poses)
+    x = as_poses(poses, rows=True)
     n = len(x)
     D = np.zeros((n, 3, 3))
     D[:, 0, 0] = 1.0
@@ -176,15 +176,10 @@ def null_space(H: sp.spmatrix | ArrayLike, tol: float = 1e-8) -> tuple[Array, Ar
 
 def apply_global_transform(poses: ArrayLike, transform: ArrayLike) -> Array:
     """Left-multiply every pose by one SE(2) transform ``[tx, ty, phi]``: ``T (+) x_k`` for all k."""
-    x = _pose_rows(poses)
+    x = as_poses(poses, rows=True)
     T = np.asarray(transform, dtype=float)
     if T.shape != (3,):
         raise ValueError(f"the global transform is one pose [tx, ty, phi], shape (3,); got shape {T.shape}")
     return compose(np.broadcast_to(T, x.shape), x)
 
 
-def _pose_rows(poses: ArrayLike) -> Array:
-    x = np.asarray(poses, dtype=float)
-    if x.ndim != 2 or x.shape[1] != 3:
-        raise ValueError(f"poses must have shape (N, 3), got {x.shape}")
-    return x

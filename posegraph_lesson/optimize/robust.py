@@ -164,8 +164,9 @@ def make_kernel(kernel: str | Kernel, scale: float | None = None) -> Kernel:
 
 
 def loop_closure_mask(graph: PoseGraph) -> NDArray[np.bool_]:
-    """Edges that are not odometry, shape (M,): ``|i - j| != 1`` (odometry joins consecutive rows)."""
-    return np.abs(graph.j - graph.i) != 1
+    """Edges that are not odometry, shape (M,): the graph's
+    :attr:`~posegraph_lesson.core.graph.PoseGraph.is_loop_closure`."""
+    return graph.is_loop_closure
 
 
 def robust_edge_mask(graph: PoseGraph, robust_edges: str | ArrayLike = "loop_closures") -> NDArray[np.bool_]:

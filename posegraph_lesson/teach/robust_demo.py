@@ -15,7 +15,7 @@ import numpy as np
 from matplotlib.axes import Axes
 from numpy.typing import NDArray
 
-from ..core import synthetic
+from ..core import metrics, synthetic
 from ..core.graph import PoseGraph
 from ..optimize import robust
 from ..optimize.solvers import levenberg_marquardt
@@ -64,7 +64,7 @@ def outliers_demo(n_outliers: int = 10, kernel: str = "dcs", log10_scale: float 
     kern = None if kernel == "none" else kernel
     res = levenberg_marquardt(bad, init="odometry", kernel=kern,
                               kernel_scale=None if kern is None else 10.0 ** float(log10_scale))
-    rms = float(np.sqrt(np.mean(np.sum((res.poses[:, :2] - optimum[:, :2]) ** 2, axis=1))))
+    rms = metrics.position_rms(res.poses, optimum)
     precision, recall = (np.nan, np.nan) if res.weights is None else robust.rejection_scores(res.weights, out)
     shown = "below 1 mm" if rms < 1e-3 else f"{rms:.3f} m"  # below a millimetre the digits are round-off
     ax = ax if ax is not None else plt.subplots(figsize=(6.4, 5.0))[1]
