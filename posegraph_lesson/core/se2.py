@@ -91,6 +91,21 @@ def _edge_shape(*poses: Array) -> tuple[int, ...]:
         raise ValueError(f"pose arrays of shapes {shapes} do not match: give (3,) or (M, 3) with one M") from None
 
 
+def _edge(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple:
+    """What every between-error formula starts from: ``(shape, xi, xj, z, ci, si, cz, sz, ux, uy)``.
+
+    The common leading shape, the checked poses, cos and sin of ``theta_i`` and of ``dtheta``, and
+    ``u = R(theta_i)^T (t_j - t_i)`` (z_hat's translation), written out entry by entry (no stacks of 2x2
+    rotations): the solvers evaluate the error and its Jacobians at every iteration on every edge.
+    """
+    pi_, pj, pz = as_poses(xi), as_poses(xj), as_poses(z)
+    shape = _edge_shape(pi_, pj, pz)
+    ci, si = np.cos(pi_[..., 2]), np.sin(pi_[..., 2])
+    dx, dy = pj[..., 0] - pi_[..., 0], pj[..., 1] - pi_[..., 1]
+    return (shape, pi_, pj, pz, ci, si, np.cos(pz[..., 2]), np.sin(pz[..., 2]),
+            ci * dx + si * dy, -si * dx + ci * dy)
+
+
 def to_matrix(x: ArrayLike) -> Array:
     """Homogeneous 3x3 matrices ``[[R, t], [0, 1]]`` of poses ``(..., 3)``."""
     p = as_poses(x)
@@ -172,15 +187,8 @@ def unwrapped_between_error(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> Array
     row jumps by ``2 pi`` although the poses did not move (the pitfall the lesson's wrap avoids).
     Shapes as for :func:`between_error`.
     """
-    pi_, pj, pz = as_poses(xi), as_poses(xj), as_poses(z)
-    shape = _edge_shape(pi_, pj, pz)
-    # Written out entry by entry (no stacks of 2x2 rotations): the solvers call this at every
-    # iteration on every edge. u = R(theta_i)^T (t_j - t_i) is z_hat's translation.
-    ci, si = np.cos(pi_[..., 2]), np.sin(pi_[..., 2])
-    cz, sz = np.cos(pz[..., 2]), np.sin(pz[..., 2])
-    dx, dy = pj[..., 0] - pi_[..., 0], pj[..., 1] - pi_[..., 1]
-    ax = ci * dx + si * dy - pz[..., 0]  # u - [dx, dy]
-    ay = -si * dx + ci * dy - pz[..., 1]
+    shape, pi_, pj, pz, _, _, cz, sz, ux, uy = _edge(xi, xj, z)
+    ax, ay = ux - pz[..., 0], uy - pz[..., 1]  # u - [dx, dy]
     e = np.empty(shape + (3,))
     e[..., 0] = cz * ax + sz * ay  # R(dtheta)^T (u - [dx, dy])
     e[..., 1] = -sz * ax + cz * ay
@@ -203,13 +211,8 @@ def between_jacobians(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple[Array
     -------
     A, B : ndarray, shape (3, 3) or (M, 3, 3)
     """
-    pi_, pj, pz = as_poses(xi), as_poses(xj), as_poses(z)
-    shape = _edge_shape(pi_, pj, pz)
-    ci, si = np.cos(pi_[..., 2]), np.sin(pi_[..., 2])
-    cz, sz = np.cos(pz[..., 2]), np.sin(pz[..., 2])
+    shape, _, _, _, ci, si, cz, sz, ux, uy = _edge(xi, xj, z)
     c, s = cz * ci - sz * si, sz * ci + cz * si  # cos, sin of dtheta + theta_i: M = R(dtheta + theta_i)^T
-    dx, dy = pj[..., 0] - pi_[..., 0], pj[..., 1] - pi_[..., 1]
-    ux, uy = ci * dx + si * dy, -si * dx + ci * dy  # u = R(theta_i)^T dt
     A = np.zeros(shape + (3, 3))
     B = np.zeros(shape + (3, 3))
     B[..., 0, 0], B[..., 0, 1], B[..., 1, 0], B[..., 1, 1] = c, s, -s, c
@@ -423,12 +426,7 @@ def between_jacobians_local(xi: ArrayLike, xj: ArrayLike, z: ArrayLike) -> tuple
     -------
     A, B : ndarray, shape (3, 3) or (M, 3, 3)
     """
-    pi_, pj, pz = as_poses(xi), as_poses(xj), as_poses(z)
-    shape = _edge_shape(pi_, pj, pz)
-    ci, si = np.cos(pi_[..., 2]), np.sin(pi_[..., 2])
-    cz, sz = np.cos(pz[..., 2]), np.sin(pz[..., 2])
-    dx, dy = pj[..., 0] - pi_[..., 0], pj[..., 1] - pi_[..., 1]
-    ux, uy = ci * dx + si * dy, -si * dx + ci * dy
+    shape, pi_, pj, pz, _, _, cz, sz, ux, uy = _edge(xi, xj, z)
     et = pj[..., 2] - pi_[..., 2] - pz[..., 2]
     ce, se = np.cos(et), np.sin(et)
     A = np.zeros(shape + (3, 3))

@@ -53,7 +53,7 @@ def compare_line(what: str, pairs: Sequence[tuple[Array, Array]], why: str, rtol
     return Line(what, all(flags), "" if all(flags) else f"{why} ({count_failed(flags)} cases disagree)")
 
 
-def scalar_outputs(outputs: Sequence[Output], what: str) -> tuple[Line, list[float] | None]:
-    """The verdict that every case returned one finite number, and those numbers (None when it did not)."""
+def scalar_outputs(outputs: Sequence[Output], what: str) -> tuple[list[Line], list[float] | None]:
+    """The judge's first verdict, that every case returned one finite number, and the numbers (None if not)."""
     line = shape_line(outputs, [[()]] * len(outputs), what)
-    return line, ([float(o[0]) for o in outputs] if line.ok else None)
+    return [line], ([float(o[0]) for o in outputs] if line.ok else None)

@@ -11,7 +11,7 @@ import numpy as np
 from ..core.graph import PoseGraph
 from ..core.synthetic import random_graph
 from ..optimize import linearize
-from .comparisons import close, compare_line, count_failed, shape_line
+from .comparisons import close, compare_line, count_failed, scalar_outputs, shape_line
 from .hints import Mistake, recognise
 from .judging import Array, Case, Exercise, Line, Manual, Output, Task
 
@@ -84,10 +84,9 @@ def _cases_weighted(rng: np.random.Generator) -> list[Case]:
 
 
 def _judge_weighted(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    lines = [shape_line(outputs, [[()]] * len(cases), "returns one number per graph")]
-    if not lines[0].ok:
+    lines, got = scalar_outputs(outputs, "returns one number per graph")
+    if got is None:
         return lines
-    got = [float(o[0]) for o in outputs]
     ref = [linearize.cost(c.args[0], c.args[1]) for c in cases]
     ok = [close(a, b, 1e-8, 1e-9) for a, b in zip(got, ref, strict=True)]
     why = "" if all(ok) else (recognise(_WEIGHTED_MISTAKES, cases, outputs)
@@ -101,10 +100,9 @@ def _judge_weighted(cases: list[Case], outputs: list[Output]) -> list[Line]:
 
 
 def _judge_nll(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    lines = [shape_line(outputs, [[()]] * len(cases), "returns one number per graph and pose set")]
-    if not lines[0].ok:
+    lines, got = scalar_outputs(outputs, "returns one number per graph and pose set")
+    if got is None:
         return lines
-    got = [float(o[0]) for o in outputs]
     ref = [_nll_scipy(*c.args) for c in cases]
     F = [linearize.cost(*c.args) for c in cases]
     ok = [close(a, b, 1e-8, 1e-8) for a, b in zip(got, ref, strict=True)]

@@ -13,7 +13,7 @@ from ..core.graph import PoseGraph
 from ..core.synthetic import random_graph, random_information
 from ..optimize import linearize
 from .case_inputs import dense_normal_equations, random_pose, random_spd, scaled
-from .comparisons import close, count_failed, shape_line
+from .comparisons import close, count_failed, scalar_outputs, shape_line
 from .hints import Mistake, recognise
 from .judging import Array, Case, Exercise, Line, Manual, Output, Task
 
@@ -183,10 +183,9 @@ _MODEL_MISTAKES = (
 
 
 def _judge_model(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    lines = [shape_line(outputs, [[()]] * len(cases), "returns one number")]
-    if not lines[0].ok:
+    lines, got = scalar_outputs(outputs, "returns one number")
+    if got is None:
         return lines
-    got = [float(o[0]) for o in outputs]
     refs = [F + 2 * g @ dx + dx @ H @ dx for F, g, H, dx in (c.args for c in cases)]
     ok = [close(a, b, 1e-9, 1e-9) for a, b in zip(got, refs, strict=True)]
     why = "" if all(ok) else (recognise(_MODEL_MISTAKES, cases, outputs) or

@@ -13,7 +13,7 @@ from ..core.graph import PoseGraph
 from ..core.synthetic import random_graph
 from ..optimize import linearize, solvers
 from .case_inputs import random_spd
-from .comparisons import close, count_failed, shape_line
+from .comparisons import close, count_failed, scalar_outputs, shape_line
 from .hints import Mistake, recognise
 from .judging import Case, Exercise, Line, Manual, Output, Task
 
@@ -76,10 +76,9 @@ def _cases_gain(rng: np.random.Generator) -> list[Case]:
 
 
 def _judge_gain(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    lines = [shape_line(outputs, [[()]] * len(cases), "returns one number rho")]
-    if not lines[0].ok:
+    lines, got = scalar_outputs(outputs, "returns one number rho")
+    if got is None:
         return lines
-    got = [float(o[0]) for o in outputs]
     ref = [(F - Fn) / -(2 * g @ dx + dx @ H @ dx) for F, Fn, g, H, dx in (c.args for c in cases)]
     ok = [close(a, b, 1e-9, 1e-12) for a, b in zip(got, ref, strict=True)]
     why = ""
@@ -100,10 +99,9 @@ def _cases_lambda(rng: np.random.Generator) -> list[Case]:
 
 
 def _judge_lambda(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    lines = [shape_line(outputs, [[()]] * len(cases), "returns one number, the new lambda")]
-    if not lines[0].ok:
+    lines, got = scalar_outputs(outputs, "returns one number, the new lambda")
+    if got is None:
         return lines
-    got = [float(o[0]) for o in outputs]
     pos = [v > 0 for v in got]
     lines.append(Line("lambda stays positive", all(pos), "a zero or negative damping is not a trust region"))
     up = [v > c.args[0] for c, v in zip(cases, got, strict=True) if c.args[1] <= 0.0]

@@ -103,21 +103,23 @@ def _judge_exp(cases: list[Case], outputs: list[Output]) -> list[Line]:
 # --------------------------------------------------------------------------------------------------
 
 
-def _manifold_fd(xi: Array, xj: Array, z: Array, h: float = 1e-6) -> tuple[Array, Array]:
-    """Central differences of e(xi o Exp(d_i), xj o Exp(d_j)) at d = 0 (the package's Exp)."""
+def _perturbed_fd(perturb, xi: Array, xj: Array, z: Array, h: float = 1e-6) -> tuple[Array, Array]:
+    """Central differences of ``e(perturb(xi, d_i), perturb(xj, d_j))`` at ``d = 0``, one end at a time."""
     out = []
     for which in (0, 1):
         J = np.zeros((3, 3))
         for k in range(3):
             d = np.zeros(3)
             d[k] = h
-            if which == 0:
-                ep, em = se2.between_error(se2.boxplus(xi, d), xj, z), se2.between_error(se2.boxplus(xi, -d), xj, z)
-            else:
-                ep, em = se2.between_error(xi, se2.boxplus(xj, d), z), se2.between_error(xi, se2.boxplus(xj, -d), z)
-            J[:, k] = (ep - em) / (2 * h)
+            ends = [[perturb(x, s * d) if m == which else x for m, x in enumerate((xi, xj))] for s in (1.0, -1.0)]
+            J[:, k] = (se2.between_error(*ends[0], z) - se2.between_error(*ends[1], z)) / (2 * h)
         out.append(J)
     return out[0], out[1]
+
+
+def _manifold_fd(xi: Array, xj: Array, z: Array) -> tuple[Array, Array]:
+    """The local Jacobians by central differences: right perturbations ``x o Exp(d)`` (the package's Exp)."""
+    return _perturbed_fd(se2.boxplus, xi, xj, z)
 
 
 def _cases_local(rng: np.random.Generator) -> list[Case]:
@@ -139,19 +141,9 @@ def _transposed(xi: Array, xj: Array, z: Array) -> tuple[Array, Array]:
     return A @ se2.retract_jacobian(xi[2]).T, B @ se2.retract_jacobian(xj[2]).T
 
 
-def _left_fd(xi: Array, xj: Array, z: Array, h: float = 1e-6) -> tuple[Array, Array]:
+def _left_fd(xi: Array, xj: Array, z: Array) -> tuple[Array, Array]:
     """Jacobians for left perturbations Exp(d) o x (the slip), by central differences."""
-    out = []
-    for which in (0, 1):
-        J = np.zeros((3, 3))
-        for k in range(3):
-            d = np.zeros(3)
-            d[k] = h
-            p = [se2.compose(se2.exp(d), (xi, xj)[which]), se2.compose(se2.exp(-d), (xi, xj)[which])]
-            e = [se2.between_error(q, xj, z) if which == 0 else se2.between_error(xi, q, z) for q in p]
-            J[:, k] = (e[0] - e[1]) / (2 * h)
-        out.append(J)
-    return out[0], out[1]
+    return _perturbed_fd(lambda x, d: se2.compose(se2.exp(d), x), xi, xj, z)
 
 
 _LOCAL_MISTAKES = (

@@ -52,7 +52,7 @@ from distributed.scheduler import KilledWorker
 from ..exercises.catalogue import EXERCISES, max_points
 from ..exercises.plaintext import quote
 from . import sandbox
-from .grader import GradeOptions, _check_arguments, exercise_of, grade_submission, refused_result
+from .grader import GradeOptions, _check_arguments, exercise_of, grade_submission, refused_result, submitted_exercises
 from .kernel import Zygote
 from .progress import Progress
 from .report import Graded, GradeResult
@@ -279,9 +279,8 @@ class _Run:
 
 def _write_as_they_come(run: _Run, subs: Sequence[Submission], out: Path, progress: Progress | None) -> list[Graded]:
     """Write each result as it arrives (refused submissions first); the results in submission order."""
-    exercises = {exercise_of(s.copy.read_bytes(), run.options.max_notebook_bytes) for s in subs if s.copy}
     results: dict[int, Graded] = {}
-    with ResultsWriter(out, exercises - {None}) as writer:
+    with ResultsWriter(out, submitted_exercises(subs, run.options.max_notebook_bytes)) as writer:
 
         def done(k: int, graded: Graded) -> None:
             writer.add(graded)

@@ -28,7 +28,7 @@ import shutil
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -105,6 +105,11 @@ def exercise_of(data: bytes, max_bytes: int = MAX_NOTEBOOK_BYTES) -> str | None:
     """The exercise a submission's bytes would be graded as (None: invalid or unknown)."""
     nb, _ = read_notebook(data, max_bytes)
     return _identified(GradeResult(""), nb) if nb is not None else None
+
+
+def submitted_exercises(subs: Sequence[Submission], max_bytes: int = MAX_NOTEBOOK_BYTES) -> set[str]:
+    """The exercises the submissions will be graded as (the results file's columns), the invalid ones left out."""
+    return {exercise_of(s.copy.read_bytes(), max_bytes) for s in subs if s.copy} - {None}
 
 
 def _grade_tasks(result: GradeResult, session: Session, exercise: str) -> None:
@@ -257,9 +262,8 @@ def grade_folder(folder: str | Path, out_csv: str | Path, *, timeout: float = 30
     zygote = Zygote() if fork and hasattr(os, "fork") else None
     try:
         subs = find_submissions(root, work / "submissions", options.max_notebook_bytes)
-        exercises = {exercise_of(s.copy.read_bytes(), options.max_notebook_bytes) for s in subs if s.copy}
         results: dict[int, Graded] = {}
-        with ResultsWriter(out, exercises - {None}) as writer:
+        with ResultsWriter(out, submitted_exercises(subs, options.max_notebook_bytes)) as writer:
 
             def done(k: int, g: Graded) -> None:
                 writer.add(g)

@@ -152,6 +152,18 @@ def _axes(ax: Axes | None, figsize: tuple[float, float] | None = None) -> Axes:
     return ax
 
 
+def _map_axes(ax: Axes, title: str | None = None, *, legend: bool = False, adjustable: str = "datalim") -> Axes:
+    """A map's axes: equal scales, x and y labelled in metres, the title and the legend if asked for."""
+    ax.set_aspect("equal", adjustable=adjustable)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    if title:
+        ax.set_title(title)
+    if legend:
+        ax.legend(loc="best")
+    return ax
+
+
 def plot_trajectory(
     poses: ArrayLike,
     ax: Axes | None = None,
@@ -176,10 +188,7 @@ def plot_trajectory(
             x[s, 0], x[s, 1], scale * np.cos(x[s, 2]), scale * np.sin(x[s, 2]), color=color,
             angles="xy", scale_units="xy", scale=1.0, width=0.004,
         )
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    return ax
+    return _map_axes(ax)
 
 
 def plot_graph(
@@ -348,13 +357,7 @@ def plot_pose_frames(poses: ArrayLike, ax: Axes | None = None, *, labels: Sequen
     pad = 1.5 * length
     ax.set_xlim(x[:, 0].min() - pad, x[:, 0].max() + pad)
     ax.set_ylim(x[:, 1].min() - pad, x[:, 1].max() + pad)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    if title:
-        ax.set_title(title)
-    ax.legend(loc="best")
-    return ax
+    return _map_axes(ax, title, legend=True, adjustable="box")
 
 
 def covariance_ellipse(mean_xy: ArrayLike, cov_xy: ArrayLike, confidence: float = 0.95,
@@ -392,10 +395,7 @@ def plot_covariance_ellipses(poses: ArrayLike, covariances: ArrayLike, ax: Axes 
     for n, k in enumerate(range(0, len(x), max(1, every))):
         pts = covariance_ellipse(x[k, :2], C[k, :2, :2], confidence)
         ax.plot(pts[:, 0], pts[:, 1], "-", color=color, lw=0.8, label=label if n == 0 else None)
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    return ax
+    return _map_axes(ax)
 
 
 def plot_edge_chi2(graph: PoseGraph, poses: ArrayLike | None, chi2: ArrayLike, ax: Axes | None = None, *,
@@ -433,10 +433,4 @@ def plot_edge_chi2(graph: PoseGraph, poses: ArrayLike | None, chi2: ArrayLike, a
                                      label=f"chi2 > {threshold:.3g} ({int(flagged.sum())} edges)"))
     ax.figure.colorbar(lines, ax=ax, label="edge chi2 = e' Omega e")
     ax.autoscale()
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    if title:
-        ax.set_title(title)
-    ax.legend(loc="best")
-    return ax
+    return _map_axes(ax, title, legend=True)

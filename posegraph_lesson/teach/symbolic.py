@@ -148,20 +148,25 @@ def lambdify_jacobians() -> JacobianFn:
 # --------------------------------------------------------------------------------------------------
 
 
-class alpha(sp.Function):  # lower case: SymPy prints the class name as \alpha
+class _KnownAtZero(sp.Function):
+    """A one-argument SymPy function whose closed form is ``0/0`` at 0 but whose value there is known."""
+
+    nargs = 1
+    at_zero: sp.Expr
+
+    @classmethod
+    def eval(cls, arg: sp.Expr) -> sp.Expr | None:
+        return cls.at_zero if arg.is_zero else None
+
+
+class alpha(_KnownAtZero):  # lower case: SymPy prints the class name as \alpha
     r"""``alpha(phi) = (phi/2) cot(phi/2) = phi sin(phi) / (2 (1 - cos(phi)))``, with ``alpha(0) = 1``.
 
     The diagonal of ``V(phi)^{-1}``. An opaque SymPy function so that differentiation gives
     :class:`alpha_prime` instead of a ``0/0`` expression; :func:`explicit` substitutes the closed form.
     """
 
-    nargs = 1
-
-    @classmethod
-    def eval(cls, arg: sp.Expr) -> sp.Expr | None:
-        if arg.is_zero:
-            return sp.S.One
-        return None
+    at_zero = sp.S.One
 
     def fdiff(self, argindex: int = 1) -> sp.Expr:
         return alpha_prime(self.args[0])
@@ -171,16 +176,10 @@ class alpha(sp.Function):  # lower case: SymPy prints the class name as \alpha
         return arg * sp.sin(arg) / (2 * (1 - sp.cos(arg)))
 
 
-class alpha_prime(sp.Function):
+class alpha_prime(_KnownAtZero):
     r"""``alpha'(phi) = (sin(phi) - phi) / (2 (1 - cos(phi)))``, with ``alpha'(0) = 0``."""
 
-    nargs = 1
-
-    @classmethod
-    def eval(cls, arg: sp.Expr) -> sp.Expr | None:
-        if arg.is_zero:
-            return sp.S.Zero
-        return None
+    at_zero = sp.S.Zero
 
     def fdiff(self, argindex: int = 1) -> sp.Expr:
         return sp.diff(self.closed_form(self.args[0]), self.args[0])
