@@ -18,6 +18,14 @@ def random_trajectory(seed: int, n: int = 40) -> np.ndarray:
     return np.c_[rng.uniform(-10, 10, (n, 2)), rng.uniform(-np.pi, np.pi, n)]
 
 
+def test_heading_rms_by_hand_wraps_the_difference():
+    truth = np.array([[0.0, 0.0, 3.0], [5.0, 1.0, 0.0]])
+    est = np.array([[9.0, 9.0, 3.0 + 0.3 - 2 * np.pi], [5.0, 1.0, -0.4]])  # errors 0.3 (a turn apart) and -0.4
+    assert metrics.heading_rms(est, truth) == pytest.approx(np.sqrt((0.09 + 0.16) / 2))
+    with pytest.raises(ValueError, match="shape"):
+        metrics.heading_rms(est, truth[:1])
+
+
 def test_position_rms_by_hand():
     truth = np.zeros((2, 3))
     est = np.array([[3.0, 4.0, 1.0], [0.0, 0.0, -2.0]])  # errors 5 and 0; headings do not count

@@ -28,6 +28,12 @@ def position_rms(poses: ArrayLike, truth: ArrayLike) -> float:
     return float(np.sqrt(np.mean(np.sum((x[:, :2] - t[:, :2]) ** 2, axis=1))))
 
 
+def heading_rms(poses: ArrayLike, truth: ArrayLike) -> float:
+    """Root-mean-square heading error ``sqrt(mean_k wrap(theta_k - theta_k^true)^2)`` of poses (N, 3), in radians."""
+    x, t = _pair(poses, truth)
+    return float(np.sqrt(np.mean(se2.wrap(x[:, 2] - t[:, 2]) ** 2)))
+
+
 def best_alignment(poses: ArrayLike, truth: ArrayLike) -> Array:
     """The rigid motion ``T = [tx, ty, phi]`` minimising ``sum_k |R(phi) t_k + [tx, ty] - t_k^true|^2``.
 

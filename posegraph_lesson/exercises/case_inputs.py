@@ -10,7 +10,7 @@ from ..core.graph import PoseGraph
 from ..optimize import linearize
 from .judging import Array
 
-__all__ = ["dense_normal_equations", "random_pose", "random_spd", "scaled"]
+__all__ = ["dense_normal_equations", "random_pose", "random_spd", "random_system", "scaled"]
 
 
 def random_pose(rng: np.random.Generator, n: int | None = None, spread: float = 3.0) -> Array:
@@ -25,6 +25,12 @@ def random_spd(rng: np.random.Generator, n: int) -> Array:
     """A well-conditioned random symmetric positive definite (n, n) matrix."""
     M = rng.normal(size=(n, n))
     return M @ M.T + n * np.eye(n)
+
+
+def random_system(rng: np.random.Generator, max_size: int = 9) -> tuple[Array, Array]:
+    """A random ``(H, g)``: H from :func:`random_spd` of a size drawn in ``3 .. max_size - 1``, g standard normal."""
+    n = int(rng.integers(3, max_size))
+    return random_spd(rng, n), rng.normal(size=n)
 
 
 def dense_normal_equations(graph: PoseGraph, poses: Array, fixed: Sequence[int]) -> tuple[Array, Array]:

@@ -12,7 +12,7 @@ from ..core import se2
 from ..core.graph import PoseGraph
 from ..core.synthetic import random_graph, random_information
 from ..optimize import linearize
-from .case_inputs import dense_normal_equations, random_pose, random_spd, scaled
+from .case_inputs import dense_normal_equations, random_pose, random_system, scaled
 from .comparisons import close, count_failed, scalar_outputs, shape_line
 from .hints import Mistake, recognise
 from .judging import Array, Case, Exercise, Line, Manual, Output, Task
@@ -162,8 +162,8 @@ def _property_lines(by: dict[str, tuple[Case, Output]]) -> list[Line]:
 def _cases_model(rng: np.random.Generator) -> list[Case]:
     cases = []
     for k in range(5):
-        n = int(rng.integers(3, 9))
-        H, g = random_spd(rng, n), rng.normal(size=n)
+        H, g = random_system(rng)
+        n = len(g)
         F = float(rng.uniform(1.0, 50.0))
         cases.append(Case((F, g, H, rng.normal(size=n)), "random", {"group": k}))
         star = -np.linalg.solve(H, g)

@@ -12,7 +12,7 @@ from ..core import se2
 from ..core.graph import PoseGraph
 from ..core.synthetic import random_graph
 from ..optimize import linearize, solvers
-from .case_inputs import random_spd
+from .case_inputs import random_system
 from .comparisons import close, count_failed, scalar_outputs, shape_line
 from .hints import Mistake, recognise
 from .judging import Case, Exercise, Line, Manual, Output, Task
@@ -21,8 +21,7 @@ from .judging import Case, Exercise, Line, Manual, Output, Task
 def _cases_lm_step(rng: np.random.Generator) -> list[Case]:
     cases = []
     for lam in (1e-9, 1.0, 10.0, 1e8):
-        n = int(rng.integers(3, 9))
-        cases.append(Case((random_spd(rng, n), rng.normal(size=n), lam), "spd", {"lam": lam}))
+        cases.append(Case((*random_system(rng), lam), "spd", {"lam": lam}))
     n = 6  # a singular (gauge-like) H: only the damping makes the system solvable
     M = rng.normal(size=(n, n - 3))
     cases.append(Case((M @ M.T, rng.normal(size=n), 0.1), "singular", {"lam": 0.1}))
@@ -66,8 +65,8 @@ def _judge_lm_step(cases: list[Case], outputs: list[Output]) -> list[Line]:
 def _cases_gain(rng: np.random.Generator) -> list[Case]:
     cases = []
     for _ in range(6):
-        n = int(rng.integers(3, 8))
-        H, g = random_spd(rng, n), rng.normal(size=n)
+        H, g = random_system(rng, 8)
+        n = len(g)
         dx = -np.linalg.solve(H + rng.uniform(0.1, 5.0) * np.eye(n), g)
         F = float(rng.uniform(5.0, 50.0))
         F_new = F + float(rng.uniform(-2.0, 1.0))

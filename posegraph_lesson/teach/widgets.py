@@ -24,7 +24,7 @@ from ipywidgets import FloatSlider, IntSlider, fixed, interactive
 from matplotlib.axes import Axes
 from numpy.typing import NDArray
 
-from ..core import metrics, se2, synthetic
+from ..core import metrics, synthetic
 from ..core.graph import PoseGraph
 from ..optimize import solvers
 from ..optimize.linearize import NormalEquations, apply_increment, cost
@@ -43,6 +43,13 @@ __all__ = [
     "noise_demo",
     "noise_widget",
 ]
+
+
+def _truth_axes(ax: Axes | None, truth: Array, figsize: tuple[float, float] = (6.4, 5.0), **style: Any) -> Axes:
+    """The demo's axes (a new figure when None) with the ground truth drawn, thick, under what follows."""
+    ax = ax if ax is not None else plt.subplots(figsize=figsize)[1]
+    plotting.plot_trajectory(truth, ax, label="truth", color=plotting.COLORS["truth"], lw=2.5, **style)
+    return ax
 
 
 def _angle_deg(a: Array, b: Array) -> float:
@@ -75,8 +82,7 @@ def noise_demo(noise_xy: float = 0.02, noise_theta: float = 0.01, *, n: int = 30
         "cost": float(res.cost),
         "iterations": float(res.iterations),
     }
-    ax = ax if ax is not None else plt.subplots(figsize=(6.4, 4.4))[1]
-    plotting.plot_trajectory(truth, ax, label="truth", color=plotting.COLORS["truth"], lw=2.5)
+    ax = _truth_axes(ax, truth, (6.4, 4.4))
     plotting.plot_trajectory(graph.poses, ax, label=f"odometry guess (RMS {out['initial_rms']:.3f} m)",
                              color=plotting.COLORS["initial"])
     plotting.plot_trajectory(res.poses, ax, label=f"Gauss-Newton optimum (RMS {out['final_rms']:.3f} m)",
@@ -124,8 +130,7 @@ def loop_closures_demo(n_loops: int = 1, *, ax: Axes | None = None) -> dict[str,
         "max_error": float(err.max()),
         "cost": float(res.cost),
     }
-    ax = ax if ax is not None else plt.subplots(figsize=(6.4, 5.0))[1]
-    plotting.plot_trajectory(truth, ax, label="truth", color=plotting.COLORS["truth"], lw=2.5)
+    ax = _truth_axes(ax, truth)
     plotting.plot_trajectory(graph.poses, ax, label=f"odometry (RMS {out['initial_rms']:.2f} m)",
                              color=plotting.COLORS["initial"])
     plotting.plot_graph(graph, res.poses, ax, label=f"optimized (RMS {out['final_rms']:.2f} m)",
@@ -251,11 +256,10 @@ def gn_step_demo(iteration: int = 0, *, ax: Axes | None = None) -> dict[str, flo
         "iteration": float(k),
         "cost": float(res.cost),
         "rms": metrics.position_rms(res.poses, truth),
-        "heading_rms": float(np.sqrt(np.mean(se2.wrap(res.poses[:, 2] - truth[:, 2]) ** 2))),
+        "heading_rms": metrics.heading_rms(res.poses, truth),
         "step_norm": float(res.history[-1].step_norm) if res.history else 0.0,
     }
-    ax = ax if ax is not None else plt.subplots(figsize=(6.4, 5.0))[1]
-    plotting.plot_trajectory(truth, ax, label="truth", color=plotting.COLORS["truth"], lw=2.5, alpha=0.5)
+    ax = _truth_axes(ax, truth, alpha=0.5)
     plotting.plot_graph(graph, res.poses, ax, label=f"after {k} GN iterations", color=plotting.COLORS["optimized"])
     ax.set_title(f"Gauss-Newton iteration {k}: F = {out['cost']:.4g}, RMS error {out['rms']:.3f} m")
     print(f"iteration {k}: F = {out['cost']:.6g}, RMS position error {out['rms']:.4f} m, "
