@@ -24,7 +24,7 @@ export PYDEVD_DISABLE_FILE_VALIDATION := 1
 
 NBVAL := --nbval-current-env --nbval-sanitize-with tests/nbval_sanitize.cfg --nbval-cell-timeout=600 -p no:cacheprovider
 
-.PHONY: lab test instructor pytest nbval nbval-other-cpu notebooks exercises bench lint clean venv book book-pdf screenshots
+.PHONY: lab test check instructor pytest nbval nbval-other-cpu notebooks exercises bench lint clean venv book book-pdf screenshots
 
 venv: $(STAMP)
 instructor: $(STAMP)
@@ -64,6 +64,11 @@ test: $(STAMP) $(CLUSTER_STAMP)
 
 pytest: $(STAMP) $(CLUSTER_STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope tests
+
+# The inner loop: the package's unit tests, without notebooks, kernels, real maps or browsers (markers set in
+# tests/conftest.py). `make test` still runs everything.
+check: $(STAMP)
+	$(BIN)/python -m pytest -q -n 2 -m "not slow and not browser and not integration and not realmap" tests
 
 nbval: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadscope --nbval $(NBVAL) notebooks solutions

@@ -43,3 +43,23 @@ def judged(exercise):
 def assert_not_written(r) -> None:
     """An untouched placeholder scores 0 with the one line "not written yet"."""
     assert r.points == 0 and len(r.lines) == 1 and r.lines[0].why.startswith("not written yet")
+
+
+# --------------------------------------------------------------------------------------------------
+# `make check`: the inner-loop suite. Two markers are set here rather than in each module, so a new test
+# lands in the right group by where it lives and what it reads:
+#   integration  the module starts kernels, the grader, nbgrader, a Dask cluster, a book build or a browser;
+#   realmap      the test reads a real map (it carries `needs_data`).
+INTEGRATION_MODULES = frozenset({
+    "test_blas_kernel", "test_book", "test_book_reader", "test_browser", "test_cluster", "test_feedback",
+    "test_grading", "test_kernelspec", "test_nbgrader", "test_readme_commands", "test_sandbox",
+    "test_student_setup", "test_notebook_structure", "test_notebook_outputs", "test_exercises",
+})
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.module is not None and item.module.__name__.rsplit(".", 1)[-1] in INTEGRATION_MODULES:
+            item.add_marker(pytest.mark.integration)
+        if any(mark.kwargs.get("reason") == needs_data.kwargs["reason"] for mark in item.iter_markers("skipif")):
+            item.add_marker(pytest.mark.realmap)
