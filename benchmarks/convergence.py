@@ -89,14 +89,14 @@ def matrix_for_map(name: str, have_gtsam: bool) -> tuple[list[str], dict]:
     start_F = {}
     for init in INITS:
         problem = Problem.build(graph, init=init)
-        start_F[init] = linearize.cost(graph, problem.initial)
+        start_F[init] = linearize.cost(graph, problem.initial_poses)
         for label, fn in OURS.items():
             t0 = time.perf_counter()
             r = fn(problem=problem, max_iterations=200 if label == "GN" else 1000)
             cells[init, label] = (r.cost, r.solves, time.perf_counter() - t0)
         if have_gtsam:
             for label, method in (("GTSAM LM", "lm"), ("GTSAM Dogleg", "dogleg")):
-                cells[init, label] = _gtsam(graph, problem.initial, method)
+                cells[init, label] = _gtsam(graph, problem.initial_poses, method)
     t0 = time.perf_counter()
     best_run = auto.solve(graph)
     auto_cell = (best_run.cost, best_run.solves, time.perf_counter() - t0)
@@ -109,10 +109,10 @@ def matrix_for_map(name: str, have_gtsam: bool) -> tuple[list[str], dict]:
         row = [_cell(*cells[init, lab], best) for lab in labels]
         out.append(f"| {init} | {start_F[init]:.6g} | " + " | ".join(row) + " |")
     out.append("")
-    out.append(f"`solve` (init auto, LM; from {best_run.init}): {_cell(*auto_cell, best)}")
+    out.append(f"`solve` (init auto, LM; from {best_run.init_name}): {_cell(*auto_cell, best)}")
     gn_file, lm_file, dl_file = (cells["file", k] for k in ("GN", "LM", "dogleg"))
     summary = {"name": name, "best": best, "auto": auto_cell[0], "auto_solves": auto_cell[1],
-               "auto_init": best_run.init, "gn": gn_file, "lm": lm_file, "dogleg": dl_file}
+               "auto_init": best_run.init_name, "gn": gn_file, "lm": lm_file, "dogleg": dl_file}
     return out, summary
 
 

@@ -173,7 +173,7 @@ def per_iteration(name: str, args) -> list[str]:
     go, _ = synthetic.add_outliers(graph, 100, kind="random", seed=0)
     problem = Problem.build(go, init="odometry")
     objs = {lab: Objective(problem, kernel=None if lab == "LS" else lab) for lab in ("LS", *KERNELS)}
-    x = problem.initial
+    x = problem.initial_poses
 
     def one(obj):
         H, g, _ = obj.assemble(x)

@@ -36,8 +36,8 @@ __version__ = "0.1.0"
 #: Each module's short name -> the sub-package holding it.
 _MODULES = {
     **dict.fromkeys(("se2", "graph", "io", "datasets", "synthetic", "outliers", "metrics"), "core"),
-    **dict.fromkeys(("problem", "linearize", "linalg", "gauge", "objective", "stopping", "solvers",
-                     "trust_region", "robust", "gnc", "initial", "auto"), "optimize"),
+    **dict.fromkeys(("problem", "linearize", "linalg", "gauge", "objective", "stopping", "result", "engine",
+                     "solvers", "trust_region", "robust", "gnc", "initial", "auto"), "optimize"),
     **dict.fromkeys(("covariance", "diagnostics", "consistency", "rejection", "sqrt_information",
                      "marginalization", "incremental", "factor_tree", "tree_rebuild", "constrained_ordering",
                      "peers"), "analysis"),
@@ -56,8 +56,8 @@ _NAMES = {
     "PoseGraph": "core.graph",
     "cost": "optimize.linearize",
     "initial_guess": "optimize.initial",
-    "IterationRecord": "optimize.solvers",
-    "SolverResult": "optimize.solvers",
+    "IterationRecord": "optimize.result",
+    "SolverResult": "optimize.result",
     "gauss_newton": "optimize.solvers",
     "levenberg_marquardt": "optimize.solvers",
     "dogleg": "optimize.trust_region",
@@ -96,5 +96,6 @@ if TYPE_CHECKING:  # what static checkers and editors see; at run time __getattr
     from .optimize.auto import solve  # noqa: F401
     from .optimize.initial import initial_guess  # noqa: F401
     from .optimize.linearize import cost  # noqa: F401
-    from .optimize.solvers import IterationRecord, SolverResult, gauss_newton, levenberg_marquardt  # noqa: F401
+    from .optimize.result import IterationRecord, SolverResult  # noqa: F401
+    from .optimize.solvers import gauss_newton, levenberg_marquardt  # noqa: F401
     from .optimize.trust_region import dogleg  # noqa: F401

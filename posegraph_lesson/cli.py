@@ -15,13 +15,16 @@ from collections.abc import Sequence
 #: The names of posegraph_lesson.optimize.initial.INITS and "auto" (spelled out: importing the package is slow
 #: for --help).
 INIT_CHOICES = ("auto", "file", "odometry", "spanning_tree", "orientation_first", "chordal")
-#: --method choices and how the first line names them.
-METHOD_NAMES = {"gn": "Gauss-Newton", "lm": "Levenberg-Marquardt", "dogleg": "Powell's dogleg"}
+#: --method choices (posegraph_lesson.optimize.result.METHODS, spelled out for the same reason) and how the first
+#: line names them.
+METHOD_NAMES = {"gauss_newton": "Gauss-Newton", "levenberg_marquardt": "Levenberg-Marquardt",
+                "dogleg": "Powell's dogleg"}
 
 
 def _solve(args: argparse.Namespace) -> int:
     from .core import io
-    from .optimize import auto, solvers
+    from .optimize import auto
+    from .optimize import result as results
 
     try:
         graph = io.read_graph(args.file, skip_unknown=args.skip_unknown)
@@ -32,22 +35,24 @@ def _solve(args: argparse.Namespace) -> int:
           f"initial guess: {args.init}")
     t0 = time.perf_counter()
     try:
+        cap = {} if args.max_iterations is None else {"max_iterations": args.max_iterations}  # else the solver's
         runs = auto.solve_from_each(graph, init=args.init, method=args.method, error=args.error,
-                                    max_iterations=args.max_iterations, linear_solver=args.linear_solver)
+                                    linear_solver=args.linear_solver, **cap)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     elapsed = time.perf_counter() - t0
     for r in runs:
-        print(f"initial guess {r.init}: F = {r.initial_cost:.6f}" + (
+        print(f"initial guess {r.init_name}: F = {r.initial_cost:.6f}" + (
             f" -> {r.cost:.6f} in {r.iterations} iterations ({r.stop_reason})" if len(runs) > 1 else ""))
-    result = min(runs, key=lambda r: r.cost if r.cost == r.cost else float("inf"))
+    result = results.best_run(runs)
     if len(runs) > 1:
-        print(f"kept: the run from {result.init} (lowest final F); its iterations:")
-    print("\n".join(solvers.history_lines(result)))
+        print(f"kept: the run from {result.init_name} (lowest final F); its iterations:")
+    print("\n".join(results.history_lines(result)))
     print(
-        f"summary: poses {graph.n_poses}, edges {graph.n_edges}, init {result.init}, "
+        f"summary: poses {graph.n_poses}, edges {graph.n_edges}, init {result.init_name}, "
         f"initial F {result.initial_cost:.6f}, final F {result.cost:.6f}, iterations {result.iterations}, "
+        f"linear solves {result.solves}, "
         f"time {elapsed:.3f} s, stop reason {result.stop_reason}"
     )
     try:  # an unwritable output path is the user's input too: one line, status 2
@@ -60,7 +65,7 @@ def _solve(args: argparse.Namespace) -> int:
             matplotlib.use("Agg")
             from .teach import plotting
 
-            fig = plotting.plot_before_after(graph, result.problem.initial, result)
+            fig = plotting.plot_before_after(graph, result.problem.initial_poses, result)
             fig.savefig(args.plot, dpi=120)
             print(f"wrote {args.plot}")
     except (OSError, ValueError) as exc:
@@ -80,13 +85,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("solve", help="optimize a g2o/TORO pose graph file")
     s.add_argument("file")
-    s.add_argument("--method", choices=tuple(METHOD_NAMES), default="lm")
+    s.add_argument("--method", choices=tuple(METHOD_NAMES), default="levenberg_marquardt")
     s.add_argument("--init", choices=INIT_CHOICES, default="auto",
                    help="initial guess (default auto: the best of the chordal and orientation-first guesses, "
                         "and the file's poses when they start lower; 'file': the poses as read)")
     s.add_argument("--error", choices=("lesson", "logmap"), default="lesson")
     s.add_argument("--linear-solver", default="auto")
-    s.add_argument("--max-iterations", type=int, default=None)
+    s.add_argument("--max-iterations", type=int, default=None,
+                   help="cap on the iterations (default: the solver's, 50 for Gauss-Newton, 1000 otherwise)")
     s.add_argument("--skip-unknown", action="store_true", help="skip unknown line tags with a warning")
     s.add_argument("--out", help="write the optimized graph as g2o")
     s.add_argument("--plot", help="save a PNG of the initial and optimized trajectories")
@@ -112,8 +118,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if getattr(args, "max_iterations", 0) is None:
-        args.max_iterations = 50 if args.method == "gn" else 1000
     return int(args.func(args))
 
 

@@ -172,8 +172,8 @@ def test_dogleg_reuses_the_factorization_after_a_rejected_step():
     bad = truth + np.random.default_rng(2).normal(0, 1.5, truth.shape)
     r = dogleg(graph, poses=bad, lookahead=0)
     rejected = sum(not h.accepted for h in r.history)
-    assert rejected >= 1 and r.solves == r.iterations - rejected
-    radii = [h.lam for h in r.history]
+    assert rejected >= 1 and r.solves == len(r.history) - rejected and r.iterations == len(r.history) - rejected
+    radii = [h.radius for h in r.history]
     for a, b, h in zip(radii, radii[1:], r.history, strict=False):
         if not h.accepted:
             assert b < a  # a rejected step only shrinks the radius
@@ -192,7 +192,7 @@ def test_dogleg_refuses_no_gauge():
 @needs_data
 def test_auto_solve_reaches_912_on_m3500a_and_the_best_on_the_variants():
     r = auto.solve(datasets.load("m3500a"))
-    assert r.cost <= 912.2 and r.init in auto.AUTO_INITS
+    assert r.cost <= 912.2 and r.init_name in auto.AUTO_INITS
     for name in ("m3500_h010", "m3500_h020"):
         graph = load_variant(name)
         best = auto.solve(graph)
@@ -205,14 +205,15 @@ def test_auto_solve_reaches_912_on_m3500a_and_the_best_on_the_variants():
 def test_auto_runs_each_start_and_keeps_the_lowest():
     graph, _ = synthetic.manhattan_world(300, seed=3, noise_xy=0.05, noise_theta=0.05)
     runs = auto.solve_from_each(graph)
-    assert [r.init for r in runs][:2] == list(auto.AUTO_INITS)
+    assert [r.init_name for r in runs][:2] == list(auto.AUTO_INITS)
     best = auto.solve(graph)
     assert best.cost == min(r.cost for r in runs)
     assert best.solves == sum(r.solves for r in runs)
-    one = auto.solve(graph, init="file", method="gn")
-    assert one.init == "file" and one.method == "gauss_newton"
-    with pytest.raises(ValueError, match="unknown method"):
-        auto.solve(graph, method="newton")
+    one = auto.solve(graph, init="file", method="gauss_newton")
+    assert one.init_name == "file" and one.method == "gauss_newton"
+    for other in ("newton", "gn", "lm"):  # one vocabulary: result.method's
+        with pytest.raises(ValueError, match="unknown method"):
+            auto.solve(graph, method=other)
 
 
 @pytest.mark.parametrize("method", sorted(DESCENT))

@@ -198,7 +198,7 @@ def test_gauge_fix_from_a_problem_equals_the_keyword_form(arc, mode, anchor):
     start = arc.poses + 0.1  # priors are centred on the problem's initial guess, or on the poses given
     for poses in (None, start):
         f1, p1 = gauge.gauge_fix(problem, poses, require=False)
-        centre = problem.initial if poses is None else start
+        centre = problem.initial_poses if poses is None else start
         f2, p2 = gauge.gauge_fix(arc, centre, mode, anchor, info, require=False)
         np.testing.assert_array_equal(f1, f2)
         assert len(p1) == len(p2)

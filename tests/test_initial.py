@@ -237,7 +237,7 @@ def test_unwrapping_with_noise_matches_the_optimum():
     best = solvers.gauss_newton(g).cost
     for init in ("orientation_first", "spanning_tree"):
         r = solvers.gauss_newton(g, init=init)
-        assert r.init == init
+        assert r.init_name == init
         assert r.cost <= best * (1 + 1e-9)
 
 
@@ -284,7 +284,7 @@ def _run(name: str, init: str, method: str) -> solvers.SolverResult:
 @needs_data
 def test_lm_from_orientation_first_on_m3500a_reaches_912():
     r = _run("m3500a", "orientation_first", "lm")
-    assert r.init == "orientation_first" and r.converged
+    assert r.init_name == "orientation_first" and r.converged
     assert r.cost <= 912.2
 
 

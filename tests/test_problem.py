@@ -10,8 +10,8 @@ from posegraph_lesson.optimize.problem import Problem, default_anchors
 def test_build_resolves_defaults():
     g, _ = synthetic.lesson_arc()
     p = Problem.build(g)
-    assert p.anchors.tolist() == [0] and p.init == "file" and p.error == "lesson"
-    np.testing.assert_array_equal(p.initial, g.poses)
+    assert p.anchors.tolist() == [0] and p.init_name == "file" and p.error == "lesson"
+    np.testing.assert_array_equal(p.initial_poses, g.poses)
     q = p.with_options(error="logmap")
     assert q.error == "logmap" and p.error == "lesson"
     assert q.options() == {"error": "logmap", "gauge": "anchor", "anchor": 0, "prior_info": None,
@@ -23,7 +23,7 @@ def test_build_resolves_defaults():
 def test_given_poses_and_bad_options():
     g, _ = synthetic.lesson_arc()
     p = Problem.build(g, poses=g.poses + 0.1)
-    assert p.init == "given"
+    assert p.init_name == "given"
     with pytest.raises(ValueError, match="unknown error"):
         Problem.build(g, error="wrong")
     with pytest.raises(ValueError, match="outside"):

@@ -60,7 +60,11 @@ def assert_valid_result(result: SolverResult, graph: PoseGraph) -> None:
     assert np.all(np.isfinite(result.poses))
     assert np.all((result.poses[:, 2] > -np.pi) & (result.poses[:, 2] <= np.pi))
     assert result.stop_reason in STOP_REASONS
-    assert result.iterations == len(result.history)
+    # Each iteration holds the steps it tried: the records' iterations run 0, 1, ... without a gap.
+    its = [h.iteration for h in result.history]
+    assert sorted(set(its)) == list(range(result.iterations)) and its == sorted(its)
+    if result.method != "dogleg":  # one linear solve per step tried (dogleg reuses its factorization)
+        assert result.solves == len(result.history)
     assert abs(result.cost - L.cost(graph, result.poses)) <= 1e-12 * max(result.cost, 1.0)
     assert abs(result.initial_cost - L.cost(graph)) <= 1e-12 * result.initial_cost
     assert result.costs().shape == (result.iterations + 1,)
@@ -422,9 +426,9 @@ def test_result_carries_the_problem_it_solved(arc, method):
     result = SOLVERS[method](graph, poses=truth, error="logmap", gauge="prior", prior_info=4 * np.eye(3), anchor=2)
     p = result.problem
     assert p.graph is graph and p.error == "logmap" and p.gauge == "prior" and p.anchors.tolist() == [2]
-    np.testing.assert_array_equal(p.initial, truth)
+    np.testing.assert_array_equal(p.initial_poses, truth)
     np.testing.assert_array_equal(p.prior_info, 4 * np.eye(3))
-    assert result.init == "given"
+    assert result.init_name == "given"
     # The same problem passed back in gives the same run.
     again = SOLVERS[method](problem=p)
     np.testing.assert_array_equal(again.poses, result.poses)

@@ -18,17 +18,18 @@ from ..core.graph import PoseGraph
 from .gauge import gauge_fix
 from .linearize import cost
 from .problem import Problem
-from .solvers import SolverResult, gauss_newton, levenberg_marquardt
+from .result import METHODS, SolverResult, best_run
+from .solvers import gauss_newton, levenberg_marquardt
 from .trust_region import dogleg
 
-__all__ = ["AUTO_INITS", "METHODS", "auto_initial_guesses", "solve", "solve_from_each"]
+__all__ = ["AUTO_INITS", "SOLVERS", "auto_initial_guesses", "solve", "solve_from_each"]
 
 #: The guesses ``init="auto"`` always starts from.
 AUTO_INITS = ("chordal", "orientation_first")
-#: Solvers by name, for :func:`solve` and the command line.
-METHODS: dict[str, Callable[..., SolverResult]] = {
-    "gn": gauss_newton, "lm": levenberg_marquardt, "dogleg": dogleg,
-}
+#: Solvers by name (:data:`posegraph_lesson.optimize.result.METHODS`, what ``result.method`` says), for
+#: :func:`solve` and the command line.
+SOLVERS: dict[str, Callable[..., SolverResult]] = dict(zip(METHODS, (gauss_newton, levenberg_marquardt, dogleg),
+                                                           strict=True))
 
 
 def auto_initial_guesses(graph: PoseGraph, error: str = "lesson", **options) -> list[Problem]:
@@ -38,15 +39,15 @@ def auto_initial_guesses(graph: PoseGraph, error: str = "lesson", **options) -> 
     """
     file = Problem.build(graph, init="file", error=error, **options)
     # A graph the solvers would refuse (a piece without anchor) is refused before any guess is built.
-    gauge_fix(graph, file.initial, file.gauge, file.anchors, file.prior_info, require=file.gauge != "none")
+    gauge_fix(graph, file.initial_poses, file.gauge, file.anchors, file.prior_info, require=file.gauge != "none")
     problems = [Problem.build(graph, init=name, error=error, **options) for name in AUTO_INITS]
-    start = [cost(graph, p.initial, error=error) for p in problems]
+    start = [cost(graph, p.initial_poses, error=error) for p in problems]
     if cost(graph, graph.poses, error=error) < min(start):
         problems.append(file)
     return problems
 
 
-def solve(graph: PoseGraph, *, init: str = "auto", method: str = "lm", error: str = "lesson",
+def solve(graph: PoseGraph, *, init: str = "auto", method: str = "levenberg_marquardt", error: str = "lesson",
           **options) -> SolverResult:
     """Solve ``graph`` with ``method`` from ``init``; ``init="auto"`` keeps the best of several starts.
 
@@ -55,7 +56,7 @@ def solve(graph: PoseGraph, *, init: str = "auto", method: str = "lm", error: st
     graph : PoseGraph
     init : str
         ``"auto"`` (see the module docstring) or one name of :data:`posegraph_lesson.optimize.initial.INITS`.
-    method : {"gn", "lm", "dogleg"}
+    method : {"gauss_newton", "levenberg_marquardt", "dogleg"}
     error : {"lesson", "logmap"}
     **options
         Further keywords of the solver (``gauge``, ``anchor``, ``max_iterations``, ...).
@@ -63,22 +64,22 @@ def solve(graph: PoseGraph, *, init: str = "auto", method: str = "lm", error: st
     Returns
     -------
     SolverResult
-        The run with the lowest final F (``result.init`` names its start); ``time`` and ``solves``
+        The run with the lowest final F (``result.init_name`` names its start); ``time`` and ``solves``
         add up all the runs made.
     """
     runs = solve_from_each(graph, init=init, method=method, error=error, **options)
-    best = min(runs, key=lambda r: r.cost if r.cost == r.cost else float("inf"))  # NaN last
+    best = best_run(runs)
     best.time = sum(r.time for r in runs)
     best.solves = sum(r.solves for r in runs)
     return best
 
 
-def solve_from_each(graph: PoseGraph, *, init: str = "auto", method: str = "lm", error: str = "lesson",
+def solve_from_each(graph: PoseGraph, *, init: str = "auto", method: str = "levenberg_marquardt", error: str = "lesson",
                     **options) -> list[SolverResult]:
     """The runs :func:`solve` makes, one per start (one run unless ``init="auto"``), in the order made."""
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    fn = METHODS[method]
+    if method not in SOLVERS:
+        raise ValueError(f"unknown method {method!r}; choose from {', '.join(SOLVERS)}")
+    fn = SOLVERS[method]
     objective = {k: options.pop(k) for k in ("gauge", "anchor", "prior_info", "update") if k in options}
     if init != "auto":
         return [fn(graph, init=init, error=error, **objective, **options)]

@@ -48,7 +48,7 @@ def gauge_fix(
     ----------
     graph : PoseGraph or Problem
     poses : array_like, shape (N, 3), optional
-        Where a prior is centred (the initial guess; default ``graph.poses`` or ``problem.initial``).
+        Where a prior is centred (the initial guess; default ``graph.poses`` or ``problem.initial_poses``).
     gauge : {"anchor", "prior", "none"}, optional
         With a graph (default "anchor"). ``"anchor"`` holds poses fixed (left out of the state vector);
         ``"prior"`` adds a Gaussian prior with information ``prior_info`` (default the identity) on
@@ -77,7 +77,7 @@ def gauge_fix(
         if gauge is not None or anchor is not None or prior_info is not None:
             raise ValueError("gauge_fix(problem): the gauge, anchor and prior_info come from the problem")
         problem = graph
-        x = problem.graph.checked_poses(problem.initial if poses is None else poses)
+        x = problem.graph.checked_poses(problem.initial_poses if poses is None else poses)
         return _gauge_fix(problem.graph, x, problem.gauge, problem.anchors, problem.prior_info, require)
     x = graph.checked_poses(poses)
     return _gauge_fix(graph, x, gauge or "anchor", default_anchors(graph, anchor), prior_info, require)

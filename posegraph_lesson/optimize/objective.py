@@ -1,6 +1,6 @@
 """A problem's objective as the solvers evaluate it: H, g and F at a point, a linear solve, a step.
 
-Every solver (:mod:`posegraph_lesson.optimize.solvers`, :mod:`posegraph_lesson.optimize.trust_region`) builds one
+The iteration loop (:mod:`posegraph_lesson.optimize.engine`) builds one
 :class:`Objective` per run from its :class:`~posegraph_lesson.optimize.problem.Problem` and goes through it
 for everything it evaluates, so a change of what is minimised (per-edge weights: in
 :meth:`Objective.assemble` and :meth:`Objective.cost`) or of how a step moves the poses (an update
@@ -8,6 +8,8 @@ on the manifold: :meth:`Objective.retract`) is made here alone.
 """
 
 from __future__ import annotations
+
+import inspect
 
 import numpy as np
 import scipy.sparse as sp
@@ -21,30 +23,38 @@ from .problem import Problem
 
 Array = NDArray[np.float64]
 
-__all__ = ["Objective", "resolve_problem"]
+__all__ = ["PROBLEM_OPTIONS", "Objective", "resolve_problem"]
 
 
-def resolve_problem(
-    graph: PoseGraph | None,
-    problem: Problem | None,
-    **options,
-) -> Problem:
+def _build_defaults() -> dict:
+    """The keyword options of :meth:`Problem.build` and their defaults."""
+    params = inspect.signature(Problem.build).parameters
+    return {k: p.default for k, p in params.items() if p.kind is inspect.Parameter.KEYWORD_ONLY}
+
+
+#: The problem options the solvers take as keywords, with their defaults.
+PROBLEM_OPTIONS = _build_defaults()
+
+
+def resolve_problem(graph: PoseGraph | None, problem: Problem | None, **options) -> Problem:
     """The problem a solver works on: ``problem`` itself, or ``Problem.build(graph, **options)``.
 
-    ``options`` are the solvers' keywords ``poses, init, error, gauge, anchor, prior_info, update, kernel,
-    kernel_scale, robust_edges``; with ``problem`` given they must keep their defaults (the problem already
-    says them).
+    ``options`` are the problem options (:data:`PROBLEM_OPTIONS`: ``poses, init, error, gauge, anchor,
+    prior_info, update, kernel, kernel_scale, robust_edges``); with ``problem`` given they must keep their
+    defaults (the problem already says them). Any other keyword is refused.
     """
+    unknown = sorted(set(options) - set(PROBLEM_OPTIONS))
+    if unknown:
+        raise TypeError(f"unknown option {', '.join(map(repr, unknown))}; the problem options are "
+                        f"{', '.join(PROBLEM_OPTIONS)}")
     if problem is None:
         if graph is None:
             raise ValueError("give a pose graph (or problem=)")
         return Problem.build(graph, **options)
     if graph is not None and graph is not problem.graph:
         raise ValueError("problem= already holds a graph; pass one or the other")
-    defaults = {"init": "file", "error": "lesson", "gauge": "anchor", "update": "additive",
-                "robust_edges": "loop_closures"}  # others: None
     changed = [k for k, v in options.items()
-               if (not (isinstance(v, str) and v == defaults[k]) if k in defaults else v is not None)]
+               if not (v is PROBLEM_OPTIONS[k] or (isinstance(v, str) and v == PROBLEM_OPTIONS[k]))]
     if changed:
         raise ValueError(f"problem= already sets the objective; do not pass {', '.join(changed)} as well")
     return problem
@@ -72,7 +82,7 @@ class Objective:
 
     def __init__(self, problem: Problem, linear_solver: str = "auto", require_gauge: bool = True) -> None:
         self.problem = problem
-        self.fixed, priors = gauge_fix(problem.graph, problem.initial, problem.gauge, problem.anchors,
+        self.fixed, priors = gauge_fix(problem.graph, problem.initial_poses, problem.gauge, problem.anchors,
                                        problem.prior_info, require=require_gauge)
         self.has_priors = bool(priors)
         self.equations = robust.robustify(

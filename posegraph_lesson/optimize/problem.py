@@ -48,9 +48,9 @@ class Problem:
         ``anchor`` option (default: the file's FIX poses, else pose 0).
     prior_info : ndarray, shape (3, 3) or None
         Information of each prior (``gauge="prior"``; None means the identity).
-    init : str
+    init_name : str
         Name of the initial guess (``"file"``, ``"odometry"``, ...; ``"given"`` when poses were passed).
-    initial : ndarray, shape (N, 3)
+    initial_poses : ndarray, shape (N, 3)
         The initial guess itself (priors are centred on it).
     update : {"additive", "manifold"}
         How a step is applied to the poses.
@@ -64,12 +64,12 @@ class Problem:
     """
 
     graph: PoseGraph
-    initial: Array
+    initial_poses: Array
     error: str = "lesson"
     gauge: str = "anchor"
     anchors: NDArray[np.int64] = field(default_factory=lambda: np.zeros(1, np.int64))
     prior_info: Array | None = None
-    init: str = "file"
+    init_name: str = "file"
     update: str = "additive"
     kernel: object = None
     kernel_scale: float | None = None
@@ -80,7 +80,7 @@ class Problem:
                                      ("update", self.update, UPDATES)):
             if value not in allowed:
                 raise ValueError(f"unknown {name} {value!r}; use one of {', '.join(map(repr, allowed))}")
-        self.graph.checked_poses(self.initial)  # the one pose check: shape (N, 3), finite
+        self.graph.checked_poses(self.initial_poses)  # the one pose check: shape (N, 3), finite
 
     @classmethod
     def build(
@@ -100,7 +100,7 @@ class Problem:
     ) -> Problem:
         """The problem of ``graph`` with the solvers' keyword options.
 
-        ``poses`` (N, 3), when given, is the initial guess (``init`` is then recorded as ``"given"``);
+        ``poses`` (N, 3), when given, is the initial guess (``init_name`` is then ``"given"``);
         otherwise ``init`` names one of :func:`posegraph_lesson.optimize.initial.initial_guess`'s guesses.
         """
         if poses is not None:
@@ -112,8 +112,8 @@ class Problem:
 
             x = initial_guess(graph, init)
         info = None if prior_info is None else np.array(prior_info, dtype=float)
-        return cls(graph=graph, initial=x, error=error, gauge=gauge, anchors=default_anchors(graph, anchor),
-                   prior_info=info, init=init, update=update, kernel=kernel, kernel_scale=kernel_scale,
+        return cls(graph=graph, initial_poses=x, error=error, gauge=gauge, anchors=default_anchors(graph, anchor),
+                   prior_info=info, init_name=init, update=update, kernel=kernel, kernel_scale=kernel_scale,
                    robust_edges=robust_edges)
 
     def with_options(self, **changes) -> Problem:

@@ -14,21 +14,21 @@ the next trial needs no new factorization.
 
 from __future__ import annotations
 
-import time
-from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+import scipy.sparse as sp
+from numpy.typing import NDArray
 
 from ..core.graph import PoseGraph
+from .engine import GaussNewtonTrials, Proposal, Tolerances, run
 from .objective import Objective, resolve_problem
 from .problem import Problem
-from .solvers import GaussNewtonTrials, IterationRecord, SolverResult, _log, _result, gauss_newton_lookahead
-from .stopping import StoppingTest
+from .result import SolverResult
 
 Array = NDArray[np.float64]
 
-__all__ = ["cauchy_point", "dogleg", "dogleg_step"]
+__all__ = ["DoglegStep", "cauchy_point", "dogleg", "dogleg_step"]
 
 
 def cauchy_point(g: Array, Hg: Array) -> Array:
@@ -70,107 +70,104 @@ def dogleg_step(h_gn: Array, h_sd: Array, radius: float) -> tuple[Array, str]:
     return h_sd + beta * d, "dogleg"
 
 
+@dataclass
+class DoglegStep:
+    """Dogleg's step rule: the step inside the trust radius, the radius steered by the gain ratio.
+
+    One factorization per point gives both ends of the path (:attr:`h_gn`, :attr:`h_sd`); a rejected
+    step halves the radius and reuses them. The Gauss-Newton step is taken whenever it fits the radius;
+    :attr:`excursions` schedules the lookahead after one that raised F.
+    """
+
+    radius: float | None = None
+    radius_min: float = 1e-12
+    lookahead: int = 2
+    excursions: GaussNewtonTrials = field(default_factory=GaussNewtonTrials)
+    h_gn: Array | None = None
+    h_sd: Array | None = None
+    method: str = "dogleg"
+    keeps_every_step: bool = False
+
+    def needs_gauge(self, problem: Problem) -> bool:
+        return True
+
+    def propose(self, obj: Objective, H: sp.csc_matrix, g: Array) -> Proposal:
+        solves = 0
+        if self.h_gn is None:  # a new point: one factorization gives both ends of the path
+            self.h_gn, self.h_sd = obj.solve(H, g, "H"), cauchy_point(g, obj.matvec(H, g))
+            solves = 1
+            if self.radius is None:  # the first: the Gauss-Newton step's length
+                self.radius = float(np.linalg.norm(self.h_gn))
+        h, kind = dogleg_step(self.h_gn, self.h_sd, self.radius)
+        gn = kind == "gauss_newton"
+        # F - L(h) = -(2 g^T h + h^T H h); for the Gauss-Newton step H h = -g makes it -g^T h.
+        predicted = -float(g @ h) if gn else -(2.0 * float(g @ h) + float(h @ obj.matvec(H, h)))
+        return Proposal(h, predicted, undamped=gn, lam=0.0 if gn else float("nan"), radius=self.radius,
+                        solves=solves)
+
+    def lookahead_due(self) -> bool:
+        return self.lookahead > 0 and self.excursions.due()
+
+    def after_lookahead(self, found: bool) -> None:
+        self.excursions.succeeded() if found else self.excursions.failed()
+
+    def accepted(self, p: Proposal, rho: float, step: float, by_lookahead: bool) -> None:
+        if not by_lookahead:
+            self.excursions.succeeded() if p.undamped else self.excursions.own_step_accepted()
+        self.h_gn = None
+        if rho > 0.75:
+            self.radius = max(self.radius, 3.0 * step)
+        elif rho < 0.25:
+            self.radius *= 0.5
+
+    def rejected(self, p: Proposal, step: float) -> str | None:
+        self.radius = 0.5 * min(self.radius, step)
+        return "lambda" if self.radius < self.radius_min else None
+
+
 def dogleg(
     graph: PoseGraph | None = None,
     *,
-    poses: ArrayLike | None = None,
-    init: str = "file",
-    gauge: str = "anchor",
-    anchor: int | Sequence[int] | None = None,
-    prior_info: ArrayLike | None = None,
-    error: str = "lesson",
-    update: str = "additive",
     radius_init: float | None = None,
+    radius_min: float = 1e-12,
+    lookahead: int = 2,
     max_iterations: int = 1000,
     step_tol: float = 1e-8,
     cost_tol: float = 1e-12,
     rate_tol: float = 1e-10,
-    lookahead: int = 2,
     linear_solver: str = "auto",
     verbose: bool = False,
     problem: Problem | None = None,
-    kernel: str | None = None,
-    kernel_scale: float | None = None,
-    robust_edges: str | ArrayLike = "loop_closures",
+    **problem_options,
 ) -> SolverResult:
     """Powell's dogleg (see the module docstring): keep a step only if F decreases.
+
+    An iteration tries radii at one point (one factorization) until a step is kept.
 
     Parameters
     ----------
     radius_init : float, optional
         The first trust radius; default: the length of the first Gauss-Newton step, so the
-        first trial is the Gauss-Newton step (GTSAM starts at 1, Ceres at 1e4).
-    max_iterations : int
-        Cap on the number of trial steps (history records).
+        first try is the Gauss-Newton step (GTSAM starts at 1, Ceres at 1e4).
+    radius_min : float
+        Give up (stop reason ``"lambda"``) when the radius shrinks below this.
     lookahead : int
-        When a Gauss-Newton step that fits the radius raises F, up to this many further
+        When a Gauss-Newton step (taken whenever it fits the radius) raises F, up to this many further
         Gauss-Newton steps are tried from there and the first point below the current F is kept
-        (:func:`posegraph_lesson.optimize.solvers.gauss_newton_lookahead`); trials that fail wait 1, 2, 4, ...
-        accepted steps before the next. ``0`` turns it off.
+        (:func:`posegraph_lesson.optimize.engine.lookahead`); a lookahead that fails waits 1, 2, 4, ...
+        accepted steps before the next. ``0`` turns the lookahead off (not the Gauss-Newton steps).
+    max_iterations : int
+        Cap on the iterations; ``result.solves`` counts the factorizations (lookahead steps included).
 
-    The other parameters (the robust ``kernel`` options included) are as for
+    The other parameters (the problem options included) are as for
     :func:`posegraph_lesson.optimize.solvers.gauss_newton`; ``gauge="none"``
     is refused (the Gauss-Newton point needs H to be regular).
 
     Returns
     -------
     SolverResult
-        ``history[k].lam`` is the trust radius of trial k; ``solves`` counts the factorizations.
+        ``history[k].radius`` is the trust radius of step k.
     """
-    t0 = time.perf_counter()
-    problem = resolve_problem(graph, problem, poses=poses, init=init, error=error, gauge=gauge, anchor=anchor,
-                              prior_info=prior_info, update=update, kernel=kernel, kernel_scale=kernel_scale,
-                              robust_edges=robust_edges)
-    obj = Objective(problem, linear_solver, require_gauge=True)
-    stop = StoppingTest(step_tol, cost_tol, rate_tol)
-    trials = GaussNewtonTrials(enabled=lookahead > 0)
-    x = problem.initial.copy()
-    H, g, F = obj.assemble(x)
-    F0 = obj.edge_cost(x)
-    radius = np.inf if radius_init is None else float(radius_init)
-    history: list[IterationRecord] = []
-    reason, solves, h_gn, fresh = "max_iterations", 0, None, True  # fresh: g is the gradient at x
-    while len(history) < max_iterations:
-        if h_gn is None:  # a new point: one factorization gives both ends of the path
-            h_gn, h_sd = obj.solve(H, g, "H"), cauchy_point(g, obj.matvec(H, g))
-            solves += 1
-            if not history and radius_init is None:
-                radius = float(np.linalg.norm(h_gn))
-        h, kind = dogleg_step(h_gn, h_sd, radius)
-        step = float(np.linalg.norm(h))
-        _log(verbose, len(history), F, step, radius, "radius")
-        x_new = obj.retract(x, h)
-        e_new = obj.residuals(x_new)
-        F_new = obj.cost(x_new, e_new)
-        predicted = -float(g @ h) if kind == "gauss_newton" else -(2.0 * float(g @ h) + float(h @ obj.matvec(H, h)))
-        rho = (F - F_new) / predicted if predicted > 0 else -np.inf
-        accepted = bool(np.isfinite(F_new) and F_new < F)
-        history.append(IterationRecord(iteration=len(history), cost=F, step_norm=step, new_cost=F_new,
-                                       gain_ratio=float(rho), lam=radius, accepted=accepted))
-        undamped = kind == "gauss_newton"
-        if undamped and not accepted and trials.due() and np.isfinite(F_new):
-            n0 = len(history)
-            found = gauss_newton_lookahead(obj, x_new, F, lookahead, history, max_iterations, verbose, e_new)
-            solves += len(history) - n0
-            if found is None:
-                trials.failed()
-            else:
-                (x_new, F_new, step, rho, e_new), accepted, undamped = found, True, False
-                trials.succeeded()
-        elif accepted:
-            trials.succeeded() if undamped else trials.own_step_accepted()
-        if accepted:
-            found_reason = stop.after_accepted(step, F, F_new, float(rho), undamped=undamped)
-            x, F = x_new, F_new
-            if found_reason:
-                reason, fresh = found_reason, False
-                break
-            H, g, _ = obj.assemble(x, e_new)
-            h_gn = None
-            radius = max(radius, 3.0 * step) if rho > 0.75 else (0.5 * radius if rho < 0.25 else radius)
-        else:
-            if stop.small_step(step):
-                reason = "step"
-                break
-            radius = 0.5 * min(radius, step)
-    return _result(obj, x, F, F0, reason, history, "dogleg", solves, g if fresh else None, t0)
+    problem = resolve_problem(graph, problem, **problem_options)
+    rule = DoglegStep(radius_init, radius_min, lookahead)
+    return run(problem, rule, Tolerances(max_iterations, step_tol, cost_tol, rate_tol), linear_solver, verbose)
