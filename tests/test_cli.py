@@ -18,7 +18,7 @@ ITER_LINE = re.compile(r"^iter=\d\d chi2=\S+ \|dx\|=\S+")
 SUMMARY = re.compile(
     r"^summary: poses (?P<poses>\d+), edges (?P<edges>\d+), init (?P<init>\w+), "
     r"initial F (?P<initial>\S+), final F (?P<final>\S+), iterations (?P<iterations>\d+), "
-    r"time \S+ s, stop reason (?P<reason>\w+)$"
+    r"linear solves (?P<solves>\d+), time \S+ s, stop reason (?P<reason>\w+)$"
 )
 FILES = {"ring": "ring.g2o", "csail": "csail.graph"}
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -46,11 +46,11 @@ def solved(tmp_path_factory):
     out = tmp_path_factory.mktemp("cli")
     runs = {}
     for name in FILES:
-        for method in ("gn", "lm"):
+        for method in ("gauss_newton", "levenberg_marquardt"):
             extra: list[str] = []
-            if (name, method) in (("ring", "gn"), ("csail", "lm")):
+            if (name, method) in (("ring", "gauss_newton"), ("csail", "levenberg_marquardt")):
                 extra = ["--out", str(out / f"{name}_{method}.g2o")]
-            if (name, method) == ("ring", "gn"):
+            if (name, method) == ("ring", "gauss_newton"):
                 extra += ["--plot", str(out / "ring.png")]
             runs[name, method] = run_cli("solve", str(Path(DATA) / FILES[name]), "--init", "file", "--method", method,
                                          *extra)
@@ -58,7 +58,7 @@ def solved(tmp_path_factory):
 
 
 @needs_data
-@pytest.mark.parametrize("method", ["gn", "lm"])
+@pytest.mark.parametrize("method", ["gauss_newton", "levenberg_marquardt"])
 @pytest.mark.parametrize("name", sorted(FILES))
 def test_solve_prints_iterations_and_summary(solved, name, method):
     proc = solved[0][name, method]
@@ -67,7 +67,7 @@ def test_solve_prints_iterations_and_summary(solved, name, method):
     assert "Traceback" not in proc.stderr and "error:" not in proc.stderr
     lines = proc.stdout.splitlines()
     assert lines[0].startswith(str(Path(DATA) / FILES[name]))
-    assert ("Gauss-Newton" if method == "gn" else "Levenberg-Marquardt") in lines[0]
+    assert ("Gauss-Newton" if method == "gauss_newton" else "Levenberg-Marquardt") in lines[0]
     iters = [line for line in lines if ITER_LINE.match(line)]
     summary = [m for m in map(SUMMARY.match, lines) if m]
     assert len(summary) == 1, proc.stdout
@@ -75,16 +75,17 @@ def test_solve_prints_iterations_and_summary(solved, name, method):
     graph = read_graph(Path(DATA) / FILES[name])
     assert int(s["poses"]) == graph.n_poses and int(s["edges"]) == graph.n_edges
     assert s["init"] == "file"
-    assert len(iters) == int(s["iterations"]) >= 1
+    assert len(iters) == int(s["solves"]) >= int(s["iterations"]) >= 1  # a line per step tried, one solve each
+    assert sorted({int(line[5:7]) for line in iters}) == list(range(int(s["iterations"])))
     assert abs(float(s["initial"]) - cost(graph)) <= 1e-6 * cost(graph)
     assert abs(float(s["final"]) - OPTIMA[name]) <= 1e-6 * OPTIMA[name]
     assert s["reason"] in ("step", "cost", "rate")
-    if method == "lm":
+    if method == "levenberg_marquardt":
         assert all("lambda=" in line for line in iters)
 
 
 @needs_data
-@pytest.mark.parametrize("key", [("ring", "gn"), ("csail", "lm")])
+@pytest.mark.parametrize("key", [("ring", "gauss_newton"), ("csail", "levenberg_marquardt")])
 def test_out_writes_a_g2o_with_the_same_cost(solved, key):
     runs, out = solved
     name, method = key
@@ -104,7 +105,7 @@ def test_plot_writes_a_png(solved):
     png = out / "ring.png"
     assert png.is_file() and png.stat().st_size > 5000
     assert png.read_bytes()[:8] == PNG_MAGIC
-    assert f"wrote {png}" in runs["ring", "gn"].stdout
+    assert f"wrote {png}" in runs["ring", "gauss_newton"].stdout
 
 
 def test_bad_file_one_line_error(tmp_path):
@@ -118,7 +119,7 @@ def test_bad_file_one_line_error(tmp_path):
 def test_unknown_tag_one_line_error(tmp_path):
     bad = tmp_path / "tag.g2o"
     bad.write_text("VERTEX_SE2 0 0 0 0\nVERTEX_XYZ 1 1 0 0\n")
-    assert_one_line_error(run_cli("solve", str(bad), "--method", "gn"), rf"^error: {re.escape(str(bad))}:2: ")
+    assert_one_line_error(run_cli("solve", str(bad), "--method", "gauss_newton"), rf"^error: {re.escape(str(bad))}:2: ")
 
 
 def test_missing_file_exits_2(tmp_path):
@@ -132,14 +133,15 @@ def test_disconnected_graph_one_line_error(tmp_path):
         "VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 0 0\nVERTEX_SE2 2 5 0 0\n"
         "EDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\n"
     )
-    assert_one_line_error(run_cli("solve", str(f), "--method", "gn"), r"^error: .*2 disconnected pieces")
+    assert_one_line_error(run_cli("solve", str(f), "--method", "gauss_newton"), r"^error: .*2 disconnected pieces")
 
 
 def test_usage_errors_exit_2(capsys):
     """argparse's usage errors (in process: the same parser as the subprocess uses)."""
     from posegraph_lesson import cli
 
-    for argv, message in ((["solve"], "usage:"), (["solve", "x.g2o", "--method", "newton"], "invalid choice")):
+    for argv, message in ((["solve"], "usage:"), (["solve", "x.g2o", "--method", "newton"], "invalid choice"),
+                          (["solve", "x.g2o", "--method", "gn"], "invalid choice")):  # one vocabulary: result.method's
         with pytest.raises(SystemExit) as exc:
             cli.main(argv)
         assert exc.value.code == 2
@@ -152,7 +154,7 @@ def test_main_in_process(tmp_path, capsys):
 
     graph, _ = synthetic.lesson_arc()
     f = write_g2o(graph, tmp_path / "arc.g2o")
-    assert cli.main(["solve", str(f), "--method", "gn", "--max-iterations", "2"]) == 0
+    assert cli.main(["solve", str(f), "--method", "gauss_newton", "--max-iterations", "2"]) == 0
     out = capsys.readouterr().out
     assert sum(bool(ITER_LINE.match(line)) for line in out.splitlines()) == 2
     assert "stop reason max_iterations" in out
@@ -163,16 +165,17 @@ def test_unwritable_output_one_line_error(tmp_path):
 
     f = write_g2o(synthetic.lesson_arc()[0], tmp_path / "arc.g2o")
     target = tmp_path / "no_such_dir" / "out.g2o"
-    proc = run_cli("solve", str(f), "--method", "gn", "--out", str(target))
+    proc = run_cli("solve", str(f), "--method", "gauss_newton", "--out", str(target))
     assert_one_line_error(proc, r"^error: cannot write the output: .*no_such_dir")
     assert "summary:" in proc.stdout  # the solve itself ran
 
 
 @needs_data
-@pytest.mark.parametrize("method", ["lm", "dogleg"])
+@pytest.mark.parametrize("method", ["levenberg_marquardt", "dogleg"])
 def test_default_solve_keeps_the_best_start(method):
     """No options: LM (or --method dogleg) from the auto starts, each reported, the lowest final F kept."""
-    proc = run_cli("solve", str(Path(DATA) / "m3500a.g2o"), *(["--method", method] if method != "lm" else []))
+    default = method == "levenberg_marquardt"
+    proc = run_cli("solve", str(Path(DATA) / "m3500a.g2o"), *([] if default else ["--method", method]))
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
     assert lines[0].endswith("initial guess: auto")
@@ -182,6 +185,8 @@ def test_default_solve_keeps_the_best_start(method):
     s = next(m for m in map(SUMMARY.match, lines) if m)
     assert float(s["final"]) == min(float(v) for v in starts.values())
     assert float(s["final"]) <= 912.2 and s["init"] in starts
-    assert len([x for x in lines if ITER_LINE.match(x)]) == int(s["iterations"])
+    iters = [x for x in lines if ITER_LINE.match(x)]
+    assert len(iters) >= int(s["solves"]) >= int(s["iterations"])  # dogleg tries steps without a new solve
+    assert sorted({int(line[5:7]) for line in iters}) == list(range(int(s["iterations"])))
     if method == "dogleg":
         assert all("radius=" in x for x in lines if ITER_LINE.match(x))

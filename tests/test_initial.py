@@ -360,7 +360,7 @@ def test_cli_solve_each_init_on_ring_csail_and_a_file_without_vertices(init, tmp
         final = _check_cli_output(_cli(str(datasets.path(name)), "--init", init), init)
         assert final == pytest.approx(OPTIMA[name], rel=1e-6)
     no_vertices = _edges_only(datasets.path("ring"), tmp_path / "ring_edges_only.g2o")
-    final = _check_cli_output(_cli(str(no_vertices), "--init", init, "--method", "gn"), init)
+    final = _check_cli_output(_cli(str(no_vertices), "--init", init, "--method", "gauss_newton"), init)
     assert final == pytest.approx(OPTIMA["ring"], rel=1e-6)
 
 
