@@ -139,7 +139,7 @@ def convergence(args, out: list[str]) -> list[dict]:
     out.append("\n## Convergence: every solver from every initial guess\n")
     out.append("Cell: final F (the lesson's) (linear solves for ours, GTSAM's iteration count for GTSAM; wall time of "
                "one run). Bold: within 1e-9 of the best F on that map. GN capped at 200 iterations, LM and dogleg at "
-               "1000 solves; GTSAM with its default parameters (100 iterations).")
+               "1000 iterations; GTSAM with its default parameters (100 iterations).")
     summaries = []
     for name in (args.matrix_maps.split(",") if args.matrix_maps else MAPS):
         lines, s = matrix_for_map(name, have_gtsam)

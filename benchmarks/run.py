@@ -170,7 +170,7 @@ def bench_map(name: str, args, out: list[str]) -> dict:
             continue
         res = last[label]
         ours[label] = (med[label], res)
-        rows.append((label, res.cost, res.iterations, med[label], f"stop: {res.stop_reason}"))
+        rows.append((label, res.cost, res.iterations, med[label], f"stop: {res.stop_reason}; {res.solves} solves"))
     if ref is None:  # synthetic world: the best cost found stands in for the optimum
         ref = min(r[1] for r in rows if np.isfinite(r[1]))
 

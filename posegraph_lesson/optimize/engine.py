@@ -86,6 +86,8 @@ class StepRule(Protocol):
     method: str
     #: Keep every step (Gauss-Newton) instead of only those that lower F.
     keeps_every_step: bool
+    #: Gauss-Newton steps the lookahead may take beyond a rejected Gauss-Newton step (0: none).
+    lookahead: int
 
     def needs_gauge(self, problem: Problem) -> bool:
         """Whether H must be regular (a gauge fixed)."""

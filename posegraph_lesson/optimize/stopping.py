@@ -1,7 +1,7 @@
 """When an iterative least-squares solver stops: the lesson's criteria and a rate rule, in one place.
 
-Every solver of :mod:`posegraph_lesson.optimize.solvers` asks one :class:`StoppingTest` after each step it
-keeps (and, for a rejected damped step, only whether the step was already negligible):
+The iteration loop of every solver (:mod:`posegraph_lesson.optimize.engine`) asks one :class:`StoppingTest`
+after each step it keeps (and, for a rejected step, only whether the step was already negligible):
 
 * ``"step"``: ``||dx|| < step_tol`` (the lesson's small-step test);
 * ``"cost"``: ``|F_k - F_k+1| / F_k < cost_tol`` (the lesson's small-decrease test);
