@@ -155,14 +155,14 @@ class SolverResult:
     def summary(self) -> str:
         """One line: method, F at the start and the end (6 significant digits), iterations, solves, stop reason.
 
-        A count is exact up to 20 (or at the cap); a longer run says "more than 20", since its exact
-        length moves with rounding.
+        A count is exact up to 20; a longer run says "more than 20", since its exact length moves with
+        rounding. At the cap the iterations are exact (the solves within them still move).
         """
-        def count(n: int) -> str:
-            return str(n) if n <= 20 or self.stop_reason == "max_iterations" else "more than 20"
-
-        return (f"{self.method}: F {self.initial_cost:.6g} -> {self.cost:.6g} in {count(self.iterations)} "
-                f"iterations, {count(self.solves)} linear solves (stopped: {self.stop_reason})")
+        capped = self.stop_reason == "max_iterations"
+        its = str(self.iterations) if self.iterations <= 20 or capped else "more than 20"
+        solves = str(self.solves) if self.solves <= 20 else "more than 20"
+        return (f"{self.method}: F {self.initial_cost:.6g} -> {self.cost:.6g} in {its} iterations, "
+                f"{solves} linear solves (stopped: {self.stop_reason})")
 
 
 def log_line(record: IterationRecord, method: str) -> str:
