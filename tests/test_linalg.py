@@ -15,6 +15,7 @@ import scipy.sparse as sp
 from conftest import needs_data
 
 from posegraph_lesson import datasets, linalg, linearize, solvers, synthetic
+from posegraph_lesson.optimize import nested_dissection
 
 HAVE_QDLDL = linalg._import_qdldl() is not None
 HAVE_CHOLMOD = linalg._import_cholmod() is not None
@@ -83,7 +84,7 @@ def test_real_maps_agree_with_a_dense_solve(map_name):
     graph = datasets.load(map_name)
     ne = linearize.NormalEquations(graph, (0,))
     U, g, _ = ne.assemble_upper(graph.poses)
-    H = ne.full_from_upper(U)
+    H = linalg.symmetric_from_upper(U)
     ref = dense_solution(H, -g)
     for name in ALL:
         for upper in (False, True):
@@ -232,7 +233,7 @@ needs_metis = pytest.mark.skipif(not HAVE_METIS, reason="pymetis is not installe
 def test_block_nested_dissection_keeps_each_poses_unknowns_together():
     graph, _ = synthetic.manhattan_world(500, seed=4)
     U, _, _ = linearize.NormalEquations(graph, (0,)).assemble_upper(graph.poses)
-    p = linalg.block_nested_dissection(U)
+    p = nested_dissection.block_nested_dissection(U)
     n = U.shape[0]
     assert p.shape == (n,) and np.array_equal(np.sort(p), np.arange(n))
     blocks = p.reshape(-1, 3)
@@ -242,11 +243,11 @@ def test_block_nested_dissection_keeps_each_poses_unknowns_together():
 
 def test_block_nested_dissection_declines_what_it_cannot_order(monkeypatch):
     H = random_spd(60, 0.05, 0)  # not made of 3x3 blocks
-    assert linalg.block_nested_dissection(sp.triu(H, format="csc")) is None
+    assert nested_dissection.block_nested_dissection(sp.triu(H, format="csc")) is None
     monkeypatch.setitem(sys.modules, "pymetis", None)
     graph, _ = synthetic.manhattan_world(100, seed=0)
     U, _, _ = linearize.NormalEquations(graph, (0,)).assemble_upper(graph.poses)
-    assert linalg.block_nested_dissection(U) is None
+    assert nested_dissection.block_nested_dissection(U) is None
 
 
 @needs_cholmod
@@ -260,7 +261,7 @@ def test_cholmod_orders_large_systems_with_metis_when_it_can(monkeypatch, metis)
     graph, _ = synthetic.manhattan_world(600, seed=5)
     ne = linearize.NormalEquations(graph, (0,))
     U, g, _ = ne.assemble_upper(graph.poses)
-    ref = dense_solution(ne.full_from_upper(U), g)
+    ref = dense_solution(linalg.symmetric_from_upper(U), g)
     for threshold, expected in ((U.shape[0] + 1, "amd"), (10, "metis" if metis else "amd")):
         monkeypatch.setattr(linalg, "METIS_MIN_UNKNOWNS", threshold)
         s = linalg.make_solver("cholmod")
@@ -276,7 +277,7 @@ def test_cholmod_ordering_can_be_chosen():
     graph, _ = synthetic.manhattan_world(300, seed=6)
     ne = linearize.NormalEquations(graph, (0,))
     U, g, _ = ne.assemble_upper(graph.poses)
-    ref = dense_solution(ne.full_from_upper(U), g)
+    ref = dense_solution(linalg.symmetric_from_upper(U), g)
     choices = ["amd"] + (["metis"] if HAVE_METIS else [])
     for ordering in choices:
         s = linalg.CholmodSolver(ordering=ordering)
