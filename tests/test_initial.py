@@ -237,7 +237,7 @@ def test_unwrapping_with_noise_matches_the_optimum():
     best = solvers.gauss_newton(g).cost
     for init in ("orientation_first", "spanning_tree"):
         r = solvers.gauss_newton(g, init=init)
-        assert r.init == init
+        assert r.init_name == init
         assert r.cost <= best * (1 + 1e-9)
 
 
@@ -284,7 +284,7 @@ def _run(name: str, init: str, method: str) -> solvers.SolverResult:
 @needs_data
 def test_lm_from_orientation_first_on_m3500a_reaches_912():
     r = _run("m3500a", "orientation_first", "lm")
-    assert r.init == "orientation_first" and r.converged
+    assert r.init_name == "orientation_first" and r.converged
     assert r.cost <= 912.2
 
 
@@ -360,7 +360,7 @@ def test_cli_solve_each_init_on_ring_csail_and_a_file_without_vertices(init, tmp
         final = _check_cli_output(_cli(str(datasets.path(name)), "--init", init), init)
         assert final == pytest.approx(OPTIMA[name], rel=1e-6)
     no_vertices = _edges_only(datasets.path("ring"), tmp_path / "ring_edges_only.g2o")
-    final = _check_cli_output(_cli(str(no_vertices), "--init", init, "--method", "gn"), init)
+    final = _check_cli_output(_cli(str(no_vertices), "--init", init, "--method", "gauss_newton"), init)
     assert final == pytest.approx(OPTIMA["ring"], rel=1e-6)
 
 

@@ -127,7 +127,7 @@ class IncrementalSmoother:
         self._starts = np.searchsorted(self._arrival[self._by_step], np.arange(g.n_poses + 1))
         self._fixed = np.zeros(g.n_poses, bool)
         self._fixed[fixed] = True
-        self.theta = p.initial.copy()  # linearization point (rows of arrived poses are meaningful)
+        self.theta = p.initial_poses.copy()  # linearization point (rows of arrived poses are meaningful)
         self.tree = FactorTree(g.n_poses, n_factors)
         self.edges: list[int] = []  # factors in the problem, in arrival order (priors numbered after the edges)
         self._edges_of: list[list[int]] = [[] for _ in range(g.n_poses)]
@@ -205,7 +205,7 @@ class IncrementalSmoother:
             previous = self.theta[t - 1]
             if tree.rank[t - 1] >= 0:
                 previous = self._retract(previous[None], tree.delta[t - 1][None])[0]
-            self.theta[t] = chained_pose(previous, self.problem.initial, t)
+            self.theta[t] = chained_pose(previous, self.problem.initial_poses, t)
         self._linearize(arriving)
         for k, ends_k in zip(arriving.tolist(), tree.ends[arriving].tolist(), strict=True):
             self.edges.append(k)
