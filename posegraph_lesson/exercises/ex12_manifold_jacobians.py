@@ -49,9 +49,9 @@ def _cases_exp(rng: np.random.Generator) -> list[Case]:
 def _exp_variants(v: Array) -> dict[str, Array]:
     """Exp with the classic slips, for the hints."""
     w = v[2]
-    a, b = (np.sin(w) / w, (1.0 - np.cos(w)) / w) if abs(w) > 1e-12 else (1.0, 0.0)
-    V = np.array([[a, -b], [b, a]])
-    return {"chart": np.array(v, float), "transpose": np.r_[V.T @ v[:2], w],
+    # V(w)^T = V(-w) (its diagonal is even in w, its off-diagonal odd): the transposed slip is Exp's arc of -w.
+    transposed = se2.exp(np.r_[v[:2], -w])[:2]
+    return {"chart": np.array(v, float), "transpose": np.r_[transposed, w],
             "rotate": np.r_[se2.rot(w) @ v[:2], w], "halfway": np.r_[se2.rot(0.5 * w) @ v[:2], w]}
 
 

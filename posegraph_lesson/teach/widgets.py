@@ -141,13 +141,15 @@ def loop_closures_demo(n_loops: int = 1, *, ax: Axes | None = None) -> dict[str,
     return out
 
 
+def _counter_widget(demo, name: str, description: str, value: int, most: int):
+    """``interactive(demo)`` with one integer slider for the argument ``name``, from 0 to ``most``."""
+    slider = IntSlider(value=value, min=0, max=most, step=1, description=description, continuous_update=False)
+    return interactive(demo, **{name: slider}, ax=fixed(None))
+
+
 def loop_closures_widget():
     """``interactive(loop_closures_demo)`` with an integer slider "loop closures"."""
-    return interactive(
-        loop_closures_demo,
-        n_loops=IntSlider(value=1, min=0, max=40, step=1, description="loop closures", continuous_update=False),
-        ax=fixed(None),
-    )
+    return _counter_widget(loop_closures_demo, "n_loops", "loop closures", 1, 40)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -269,8 +271,4 @@ def gn_step_demo(iteration: int = 0, *, ax: Axes | None = None) -> dict[str, flo
 
 def gn_step_widget():
     """``interactive(gn_step_demo)`` with an integer slider "GN iteration" from 0 to 10."""
-    return interactive(
-        gn_step_demo,
-        iteration=IntSlider(value=0, min=0, max=10, step=1, description="GN iteration", continuous_update=False),
-        ax=fixed(None),
-    )
+    return _counter_widget(gn_step_demo, "iteration", "GN iteration", 0, 10)
