@@ -104,20 +104,21 @@ def have_g2o() -> bool:
     return _g2o()[0] is not None
 
 
-def gtsam_module() -> ModuleType:
-    """The ``gtsam`` module, or :class:`PeerUnavailable` saying what to install."""
-    mod, why = _gtsam()
+def _required(found: tuple[ModuleType | None, str]) -> ModuleType:
+    mod, why = found
     if mod is None:
         raise PeerUnavailable(why)
     return mod
+
+
+def gtsam_module() -> ModuleType:
+    """The ``gtsam`` module, or :class:`PeerUnavailable` saying what to install."""
+    return _required(_gtsam())
 
 
 def g2o_module() -> ModuleType:
     """The usable g2o bindings (``g2opy``, else a working ``g2o``), or :class:`PeerUnavailable`."""
-    mod, why = _g2o()
-    if mod is None:
-        raise PeerUnavailable(why)
-    return mod
+    return _required(_g2o())
 
 
 @dataclass

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import os
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -81,6 +82,16 @@ def _read_lines(path: PathLike) -> list[str]:
 
 
 
+def _data_lines(lines: list[str]) -> Iterator[tuple[int, str, list[str]]]:
+    """``(line number, text before any # comment, its fields)`` of each line that holds fields."""
+    for lineno, raw in enumerate(lines, 1):
+        if "#" in raw:  # a comment runs to the end of the line
+            raw = raw[: raw.index("#")]
+        toks = raw.split()
+        if toks:
+            yield lineno, raw, toks
+
+
 def read_graph(path: PathLike, *, skip_unknown: bool = False) -> PoseGraph:
     """Read a g2o or TORO SE(2) pose-graph file.
 
@@ -125,12 +136,7 @@ def read_graph(path: PathLike, *, skip_unknown: bool = False) -> PoseGraph:
     unknown: dict[str, list[int]] = {}  # tag -> [count, first line]
     lineno = 0
     try:
-        for lineno, raw in enumerate(lines, 1):
-            if "#" in raw:  # a comment runs to the end of the line
-                raw = raw[: raw.index("#")]
-            toks = raw.split()
-            if not toks:
-                continue
+        for lineno, raw, toks in _data_lines(lines):
             tag = toks[0]
             # Python's float() also takes '1_000' and non-ASCII digits; such lines take the strict path.
             strict = not raw.isascii() or raw.count("_") != tag.count("_")
@@ -226,12 +232,7 @@ def read_poses(path: PathLike) -> Array:
     vals: list[float] = []
     lineno = 0
     try:
-        for lineno, raw in enumerate(_read_lines(path), 1):  # noqa: B007 (used by the except)
-            if "#" in raw:
-                raw = raw[: raw.index("#")]
-            toks = raw.split()
-            if not toks:
-                continue
+        for lineno, _, toks in _data_lines(_read_lines(path)):  # noqa: B007 (used by the except)
             if len(toks) != 3:
                 raise LineProblem(f"a pose line needs 3 fields (x y theta), got {len(toks)}")
             names = ("x", "y", "theta")

@@ -90,11 +90,16 @@ def _common_lines(cases: list[Case], outs: list[Array], as_covariance: bool) -> 
     return lines
 
 
+def _kept_matrices(cases: list[Case], outputs: list[Output]) -> tuple[list[Line], list[Array] | None]:
+    """The shape verdict on (3K, 3K) results for the K kept poses, and the matrices (None if it fails)."""
+    line = shape_line(outputs, [[(_kept(c), _kept(c))] for c in cases], "returns a (3K, 3K) matrix for K kept poses")
+    return [line], ([o[0] for o in outputs] if line.ok else None)
+
+
 def _judge_information(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    lines = [shape_line(outputs, [[(_kept(c), _kept(c))] for c in cases], "returns a (3K, 3K) matrix for K kept poses")]
-    if not lines[0].ok:
+    lines, outs = _kept_matrices(cases, outputs)
+    if outs is None:
         return lines
-    outs = [o[0] for o in outputs]
     lines += _common_lines(cases, outs, as_covariance=False)
     full = [(o, _permute_poses(c.args[0], c.args[1])) for c, o in zip(cases, outs, strict=True) if c.kind == "keep_all"]
     ok = [close(a, b, 1e-9, 1e-12) for a, b in full]
@@ -109,10 +114,9 @@ def _judge_information(cases: list[Case], outputs: list[Output]) -> list[Line]:
 
 
 def _judge_covariance(cases: list[Case], outputs: list[Output]) -> list[Line]:
-    lines = [shape_line(outputs, [[(_kept(c), _kept(c))] for c in cases], "returns a (3K, 3K) matrix for K kept poses")]
-    if not lines[0].ok:
+    lines, outs = _kept_matrices(cases, outputs)
+    if outs is None:
         return lines
-    outs = [o[0] for o in outputs]
     conditional = [close(o, np.linalg.inv(_permute_poses(c.args[0], c.args[1])), 1e-6, 1e-12)
                    for c, o in zip(cases, outs, strict=True) if c.kind != "keep_all"]
     not_conditional = not any(conditional)

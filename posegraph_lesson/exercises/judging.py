@@ -230,7 +230,12 @@ class Task:
     @property
     def column(self) -> str:
         """CSV column name, e.g. ``ex02.wrap``."""
-        return f"{self.exercise.split('_')[0]}.{self.name}"
+        return column_name(self.exercise, self.name)
+
+
+def column_name(exercise: str, name: str) -> str:
+    """The results file's column of a task or question: the exercise's number and the name, ``ex02.wrap``."""
+    return f"{exercise.split('_')[0]}.{name}"
 
 
 @dataclass(frozen=True)
@@ -254,7 +259,7 @@ class Manual:
 
     @property
     def column(self) -> str:
-        return f"{self.exercise.split('_')[0]}.{self.name}"
+        return column_name(self.exercise, self.name)
 
 
 @dataclass(frozen=True)
