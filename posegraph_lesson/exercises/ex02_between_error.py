@@ -98,6 +98,18 @@ _RELATIVE_MISTAKES = (
 )
 
 
+def _wrapped_line(outputs: list[Output], what: str, why: str) -> Line:
+    """The verdict that the angle (the third entry) of every result lies in (-pi, pi]."""
+    return Line(what, all(-np.pi < float(o[0][2]) <= np.pi for o in outputs), why)
+
+
+def _agree(cases: list[Case], outputs: list[Output], reference) -> tuple[list[bool], list[bool]]:
+    """Per case: does the translation part equal the reference's, and the angle up to whole turns?"""
+    refs = [reference(*c.args) for c in cases]
+    return ([close(o[0][:2], r[:2]) for o, r in zip(outputs, refs, strict=True)],
+            [angle_close(o[0][2], r[2]) for o, r in zip(outputs, refs, strict=True)])
+
+
 def _judge_relative(cases: list[Case], outputs: list[Output]) -> list[Line]:
     lines = [shape_line(outputs, [[(3,)]] * len(cases), "returns a 3-vector [dx, dy, dtheta]")]
     if not lines[0].ok:
@@ -105,12 +117,9 @@ def _judge_relative(cases: list[Case], outputs: list[Output]) -> list[Line]:
     same = [o[0] for c, o in zip(cases, outputs, strict=True) if c.kind == "same"]
     lines.append(Line("a pose relative to itself is [0, 0, 0]", all(close(s, np.zeros(3)) for s in same),
                       "inverse(x) (+) x must be the identity"))
-    heading = [float(o[0][2]) for o in outputs]
-    lines.append(Line("the heading difference is wrapped to (-pi, pi]", all(-np.pi < h <= np.pi for h in heading),
-                      "the heading difference must be wrapped"))
-    refs = [se2.relative_pose(*c.args) for c in cases]
-    ok_t = [close(o[0][:2], r[:2]) for o, r in zip(outputs, refs, strict=True)]
-    ok_a = [angle_close(o[0][2], r[2]) for o, r in zip(outputs, refs, strict=True)]
+    lines.append(_wrapped_line(outputs, "the heading difference is wrapped to (-pi, pi]",
+                               "the heading difference must be wrapped"))
+    ok_t, ok_a = _agree(cases, outputs, se2.relative_pose)
     why_t = "" if all(ok_t) else (recognise(_RELATIVE_MISTAKES, cases, outputs, compare=with_angle)
                                   or f"the translation part is wrong ({count_failed(ok_t)} cases)")
     lines.append(Line("the translation is t_j - t_i expressed in the frame of pose i", all(ok_t), why_t))
@@ -175,16 +184,13 @@ def _judge_between(cases: list[Case], outputs: list[Output]) -> list[Line]:
     lines.append(Line("theta and theta + 2 pi (in x_i, x_j or z) give the same residual", all(ok),
                       "" if all(ok) else
                       "adding full turns to the headings changed the residual: wrap the angle error"))
-    ang = [float(o[0][2]) for o in outputs]
-    lines.append(Line("the angle error is wrapped to (-pi, pi]", all(-np.pi < v <= np.pi for v in ang),
-                      "some angle errors lie outside (-pi, pi]"))
-    refs = [se2.between_error(*c.args) for c in cases]
-    ok_t = [close(o[0][:2], r[:2]) for o, r in zip(outputs, refs, strict=True)]
+    lines.append(_wrapped_line(outputs, "the angle error is wrapped to (-pi, pi]",
+                               "some angle errors lie outside (-pi, pi]"))
+    ok_t, ok_a = _agree(cases, outputs, se2.between_error)
     hint = recognise(_BETWEEN_MISTAKES, cases, outputs, compare=with_angle) if not all(ok_t) else ""
     why = hint or ("" if all(ok_t) else
                    f"the translation part differs from the lesson's e_ij ({count_failed(ok_t)} edges)")
     lines.append(Line("the translation part matches the lesson's e_ij at random edges", all(ok_t), why))
-    ok_a = [angle_close(o[0][2], r[2]) for o, r in zip(outputs, refs, strict=True)]
     lines.append(Line("the angle part matches the lesson's e_ij, also next to the +-pi seam", all(ok_a),
                       "" if all(ok_a) else hint or f"the angle part is wrong ({count_failed(ok_a)} edges)"))
     return lines
