@@ -206,14 +206,14 @@ class _Run:
 
 
 def lookahead(run_: _Run, k: int, y: Array, e_y: Array) -> tuple[Array, float, float, float, Array] | None:
-    """Continue Gauss-Newton from a rejected Gauss-Newton point ``y`` for up to ``depth`` steps (a watchdog).
+    """Continue Gauss-Newton from a rejected Gauss-Newton point ``y`` for up to ``rule.lookahead`` steps (a watchdog).
 
     A Gauss-Newton step that raises F is often the first of a few that end far below where they
     started (a rotation of a whole trajectory, linearized, overshoots its positions; the next step
     puts them back). The solver holds its iterate meanwhile and accepts the first point below the F
     it holds, so its accepted iterates still decrease monotonically; if none is found the excursion is
-    dropped. Each step is one record of iteration ``k`` (accepted only for the point that is taken).
-    The depth is the rule's ``lookahead``.
+    dropped. Each step is one record of iteration ``k`` (accepted only for the point that is taken) and
+    one linear solve.
 
     Returns
     -------
