@@ -276,8 +276,11 @@ def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | N
         ok = np.flatnonzero(np.isfinite(base) & (base > 0))
         if ok.size:
             n0, y0 = n[ok[0]], base[ok[0]]
-            for p in reference_slopes:
-                ax.plot(n, y0 * (n / n0) ** p, "--", color="0.6", lw=0.8, label=f"slope {p:g}")
+            # one dash pattern per guide line, so the legend tells them apart
+            dashes = [(6, 3), (1.5, 2), (8, 2, 1.5, 2), (3, 3)]
+            for k, p in enumerate(reference_slopes):
+                ax.plot(n, y0 * (n / n0) ** p, color="0.45", lw=1.0, dashes=dashes[k % len(dashes)],
+                        label=f"slope {p:g} (reference)")
             ax.legend(loc="best")
     return ax
 
