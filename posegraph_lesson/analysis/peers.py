@@ -135,6 +135,9 @@ class PeerResult:
     library : str
     error : str
         Which residual the library minimizes: ``"logmap"`` (GTSAM) or ``"lesson"`` (g2o).
+    final_lambda : float
+        GTSAM Levenberg-Marquardt's damping when it stopped (its upper bound, 1e5 by default, when it gave
+        up); NaN for the other solvers.
     """
 
     poses: Array
@@ -142,6 +145,7 @@ class PeerResult:
     iterations: int
     library: str
     error: str
+    final_lambda: float = float("nan")
 
 
 def _anchor(graph: PoseGraph, anchor: int | None) -> int:
@@ -276,7 +280,7 @@ def gtsam_optimize(
     result = opt.optimize()
     return PeerResult(
         gtsam_poses(result, graph.n_poses), gtsam_edge_cost(fg, result, graph.n_edges), int(opt.iterations()),
-        "gtsam", "logmap",
+        "gtsam", "logmap", float(opt.lambda_()),
     )
 
 
