@@ -30,8 +30,9 @@ def main() -> None:
     opt = gtsam.LevenbergMarquardtOptimizer(fg, values, params)
     result = opt.optimize()
     poses = peers.gtsam_poses(result, graph.n_poses)
+    f_log = peers.gtsam_edge_cost(fg, result, graph.n_edges)
     print(f"GTSAM LM (defaults): {opt.iterations()} iterations, final lambda {opt.lambda_():.0e}, "
-          f"log-map F {peers.gtsam_edge_cost(fg, result, graph.n_edges):.9g}, lesson's F {linearize.cost(graph, poses):.9g}")
+          f"log-map F {f_log:.9g}, lesson's F {linearize.cost(graph, poses):.9g}")
     ours_log = solvers.levenberg_marquardt(graph, error="logmap")
     dpos, dth = peers.pose_difference(poses, ours_log.poses)
     print(f"ours, LM error='logmap': log-map F {ours_log.cost:.9g} (stop: {ours_log.stop_reason}), lesson's F "
