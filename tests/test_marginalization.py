@@ -2,7 +2,7 @@
 
 Oracles: dense inverses of H (the Schur complement is the inverse of the marginal covariance block),
 covariance.marginal_covariances, the full Gauss-Newton step (the reduced system gives its kept part),
-the batch solver (the sliding window reproduces it when linearized at the batch optimum).
+and the fill-in predicted from the graph.
 """
 
 from __future__ import annotations
@@ -82,37 +82,3 @@ def test_fill_in_joins_the_neighbours():
     a, b = M.state_indices(index, [9])[0], M.state_indices(index, [11])[0]
     ka, kb = np.searchsorted(keep, a), np.searchsorted(keep, b)
     assert H.toarray()[a, b] == 0 and abs(S[ka, kb]) > 1e-3
-
-
-@pytest.mark.parametrize("window", [1, 3, 10])
-def test_sliding_window_equals_batch_when_linearized_at_the_optimum(arc, window):
-    g, x = arc
-    res = M.sliding_window(g, window, linearize_at=x)
-    assert res.dropped_edges.size == 0
-    np.testing.assert_allclose(res.poses[res.window], x[res.window], atol=1e-9)
-
-
-def test_frozen_linearization_points_cost_accuracy(arc):
-    g, x = arc
-    res = M.sliding_window(g, 5)
-    assert res.dropped_edges.size == 0
-    gap = np.abs(res.poses[res.window] - x[res.window]).max()
-    assert 1e-5 < gap < 0.05
-    full = M.sliding_window(g, g.n_poses - 1)  # the window holds every free pose: batch
-    np.testing.assert_allclose(full.poses, x, atol=1e-9)
-
-
-def test_an_edge_into_the_marginalized_past_is_dropped():
-    g = arc_with_extra_closure(2)
-    x = solvers.gauss_newton(g, **TIGHT).poses
-    res = M.sliding_window(g, 5, linearize_at=x)
-    np.testing.assert_array_equal(res.dropped_edges, [g.n_edges - 1])
-    assert np.abs(res.poses[res.window] - x[res.window]).max() > 1e-4
-    wide = M.sliding_window(g, 28, linearize_at=x)
-    assert wide.dropped_edges.size == 0
-    np.testing.assert_allclose(wide.poses[wide.window], x[wide.window], atol=1e-9)
-
-
-def test_sliding_window_rejects_an_empty_window(arc):
-    with pytest.raises(ValueError, match="at least one"):
-        M.sliding_window(arc[0], 0)

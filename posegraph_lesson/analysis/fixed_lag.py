@@ -30,6 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..core import se2
 from ..core.graph import PoseGraph
 from ..optimize.linearize import error_model
+from .arrivals import arrival_steps, chained_pose
 from .marginalization import schur_complement, state_indices
 
 Array = NDArray[np.float64]
@@ -204,14 +205,6 @@ class _Window:
         self.prior = LinearPrior(kept, np.asarray(x_res, dtype=float)[kept].copy(), S, g_s)
 
 
-def _arrival(graph: PoseGraph, anchor: int | None) -> IntArray:
-    """The step at which each edge arrives: with its later end; an edge to the anchor with its other end."""
-    later = np.maximum(graph.i, graph.j)
-    if anchor is None:
-        return later
-    return np.where(graph.i == anchor, graph.j, np.where(graph.j == anchor, graph.i, later))
-
-
 def sliding_window(
     graph: PoseGraph,
     window: int,
@@ -263,19 +256,21 @@ def sliding_window(
         raise ValueError(f"jacobians must be 'current' or 'first', got {jacobians!r}")
     if prior_info is not None and anchor is not None:
         raise ValueError("prior_info is a prior on pose 0 for anchor=None; with an anchor pose 0 is known exactly")
+    if linearize_at is not None and jacobians == "first":
+        raise ValueError("linearize_at fixes every linearization point already; it takes no jacobians='first'")
     N, lin = graph.n_poses, None if linearize_at is None else np.asarray(linearize_at, dtype=float)
     w = _Window(graph, graph.poses.copy(), anchor, np.zeros((N, 3)), np.zeros(N, bool), None, error_model(error))
     if prior_info is not None:
         w.prior = LinearPrior(np.array([0]), graph.poses[:1].copy(), np.asarray(prior_info, float), np.zeros(3))
         w.first[0], w.frozen[0] = graph.poses[0], jacobians == "first"
-    arrival, eliminated = _arrival(graph, anchor), np.zeros(N, bool)
+    arrival, eliminated = arrival_steps(graph, [] if anchor is None else anchor), np.zeros(N, bool)
     dropped: list[int] = []
     steps: list[WindowStep] = []
     for t in range(N):
         if t == anchor:
             continue
         if t >= 1:  # chain the file's relative guess onto the current estimate of t-1
-            w.x[t] = se2.compose(w.x[t - 1], se2.relative_pose(graph.poses[t - 1], graph.poses[t]))
+            w.x[t] = chained_pose(w.x[t - 1], graph.poses, t)
         w.active.append(t)
         for k in np.flatnonzero(arrival == t).tolist():
             (dropped if eliminated[graph.i[k]] or eliminated[graph.j[k]] else w.live).append(k)

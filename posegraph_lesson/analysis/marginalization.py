@@ -125,7 +125,8 @@ def conditional_covariance(cov: ArrayLike, given: ArrayLike) -> Array:
     Returns
     -------
     ndarray, shape (n - len(given),) * 2
-        Equals the inverse of the ``a`` block of the joint information: conditioning reads H, marginalizing reads H^-1.
+        Equals the inverse of the ``a`` block of the joint information: conditioning reads the information,
+        marginalizing the covariance.
     """
     C = np.asarray(cov, dtype=float)
     b = np.asarray(given, dtype=np.int64).reshape(-1)
