@@ -40,7 +40,7 @@ _MODULES = {
     **dict.fromkeys(("problem", "linearize", "hessian_layout", "linalg", "nested_dissection", "gauge", "objective",
                      "stopping", "solvers", "trust_region", "robust", "gnc", "initial", "auto"), "optimize"),
     **dict.fromkeys(("covariance", "diagnostics", "consistency", "rejection", "sqrt_information",
-                     "marginalization", "arrivals", "incremental", "factor_tree", "tree_rebuild",
+                     "marginalization", "fixed_lag", "arrivals", "incremental", "factor_tree", "tree_rebuild",
                      "constrained_ordering", "peers"), "analysis"),
     **dict.fromkeys(("plotting", "widgets", "claims", "symbolic", "lambdified", "robust_demo"), "teach"),
     **dict.fromkeys(("catalogue", "judging", "comparisons", "case_inputs", "checks"), "exercises"),
