@@ -150,16 +150,21 @@ def plot_graph(
     label: str = "poses",
     color: str | None = None,
     show_loops: bool = True,
+    loop_width: float = 0.5,
     title: str | None = None,
+    **kwargs,
 ) -> Axes:
-    """Draw the pose chain and, in another colour, the loop-closure edges."""
+    """Draw the pose chain and, in another colour, the loop-closure edges (``loop_width`` points wide; thin and
+    half transparent by default, so that a map with hundreds of closures stays readable); ``kwargs`` style the chain
+    (:func:`plot_trajectory`)."""
     x = graph.poses if poses is None else np.asarray(poses, dtype=float)
-    ax = plot_trajectory(x, ax, label=label, color=color or COLORS["optimized"])
+    ax = plot_trajectory(x, ax, label=label, color=color or COLORS["optimized"], **kwargs)
     if show_loops:
         loops = graph.is_loop_closure
         if loops.any():
             segs = np.stack([x[graph.i[loops], :2], x[graph.j[loops], :2]], axis=1)
-            ax.add_collection(LineCollection(segs, colors=COLORS["loop"], linewidths=0.5, alpha=0.5,
+            ax.add_collection(LineCollection(segs, colors=COLORS["loop"], linewidths=loop_width,
+                                             alpha=0.5 if loop_width <= 0.5 else 1.0,
                                              label=f"loop closures ({int(loops.sum())})"))
     if title:
         ax.set_title(title)

@@ -134,14 +134,16 @@ def loop_closures_demo(n_loops: int = 1, *, ax: Axes | None = None) -> dict[str,
         "cost": float(res.cost),
     }
     ax = ax if ax is not None else plt.subplots(figsize=(6.4, 5.0))[1]
+    closures = f"{int(n_loops)} loop closure{'' if int(n_loops) == 1 else 's'}"
     plotting.plot_trajectory(truth, ax, label="truth", color=plotting.COLORS["truth"], lw=2.5)
-    plotting.plot_trajectory(graph.poses, ax, label=f"odometry (RMS {out['initial_rms']:.2f} m)",
-                             color=plotting.COLORS["initial"])
-    plotting.plot_graph(graph, res.poses, ax, label=f"optimized (RMS {out['final_rms']:.2f} m)",
-                        color=plotting.COLORS["optimized"])
-    ax.set_title(f"{int(n_loops)} loop closures: RMS position error {out['final_rms']:.3f} m")
-    print(f"{int(n_loops)} loop closures: RMS error {out['initial_rms']:.3f} m (odometry) -> "
-          f"{out['final_rms']:.3f} m (optimized)")
+    plotting.plot_trajectory(res.poses, ax, label=f"optimized (RMS {out['final_rms']:.2f} m)",
+                             color=plotting.COLORS["optimized"])
+    # The odometry dashed and on top (with no closure the optimum is the odometry, and both stay visible), with
+    # its closures drawn where they pull: from a pose of lap 2 back to the pose of lap 1 it measures.
+    plotting.plot_graph(graph, graph.poses, ax, label=f"odometry (RMS {out['initial_rms']:.2f} m)",
+                        color=plotting.COLORS["initial"], loop_width=1.5, ls="--", zorder=3)
+    ax.set_title(f"{closures}: RMS position error {out['final_rms']:.3f} m")
+    print(f"{closures}: RMS error {out['initial_rms']:.3f} m (odometry) -> {out['final_rms']:.3f} m (optimized)")
     return out
 
 
