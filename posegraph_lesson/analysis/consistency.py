@@ -31,6 +31,7 @@ from ..core import se2
 from ..core.graph import PoseGraph
 from ..core.outliers import odometry_steps
 from ..core.synthetic import odometry_chain
+from .diagnostics import chi2_threshold
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -176,11 +177,6 @@ def _unique_pairs(p: IntArray, q: IntArray, c: int) -> tuple[IntArray, IntArray]
     return key // c, key % c
 
 
-def chi2_gate(confidence: float) -> float:
-    """The chi-square quantile (3 degrees of freedom) a right pair stays below with ``confidence``."""
-    return float(stats.chi2.ppf(confidence, 3))
-
-
 def noise_scale(unary: Array, quantile: float = 0.1) -> float:
     """How far the covariances are from the noise the data show: ``q(unary) / q(chi2_3)`` at ``quantile``.
 
@@ -192,7 +188,7 @@ def noise_scale(unary: Array, quantile: float = 0.1) -> float:
     u = np.asarray(unary, dtype=float)
     if u.size == 0:
         return 1.0
-    return max(float(np.quantile(u, quantile)) / float(stats.chi2.ppf(quantile, 3)), 1e-12)
+    return max(float(np.quantile(u, quantile)) / chi2_threshold(quantile), 1e-12)
 
 
 def evidence(unary: Array, scale: float, gate: float) -> Array:

@@ -28,14 +28,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import stats
 
 from ..core.graph import PoseGraph
 from ..optimize.linearize import edge_costs
 from ..optimize.robust import loop_closure_mask
 from ..optimize.solvers import SolverResult, levenberg_marquardt
 from .consistency import ClosureSet, evidence, heaviest_consistent_set, noise_scale
-from .diagnostics import degrees_of_freedom, standardized_chi2
+from .diagnostics import chi2_threshold, degrees_of_freedom, standardized_chi2
 
 #: A closure whose final weight is below this counts as rejected.
 REJECTED_WEIGHT = 0.1
@@ -62,7 +61,7 @@ def consistent_closures(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5) -> 
     closures = np.flatnonzero(loop_closure_mask(graph))
     cs = ClosureSet.from_graph(graph, closures)
     unary = cs.unary_chi2()
-    quantile = float(stats.chi2.ppf(confidence, 3))
+    quantile = chi2_threshold(confidence)
     # A first scale from the lowest few statistics (right even when most candidates are wrong), then the
     # scale of the set that first vote kept: the pairs are tested once, down to a hundredth of the gate.
     scale = noise_scale(unary, min(0.1, max(0.02, 3.0 / max(len(unary), 1))))
@@ -128,7 +127,7 @@ def robust_solve(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5,
     stage1 = consistent_closures(graph, confidence=confidence)
     kept, first, noise = _initial_estimate(graph, stage1["kept"], confidence, max_iterations, linear_solver)
     stage1["kept_after_check"] = kept
-    phi = noise * float(stats.chi2.ppf(confidence, 3))
+    phi = noise * chi2_threshold(confidence)
     final = levenberg_marquardt(graph, poses=first.poses, kernel="dcs", kernel_scale=phi,
                                 max_iterations=max_iterations, linear_solver=linear_solver)
     final.rejected = _rejected(graph, final.weights)
@@ -157,7 +156,7 @@ def _initial_estimate(graph: PoseGraph, kept: NDArray[np.bool_], confidence: flo
     """
     kept = kept.copy()
     closure = loop_closure_mask(graph)
-    quantile = float(stats.chi2.ppf(confidence, 3))
+    quantile = chi2_threshold(confidence)
     res = None
     for _ in range(rounds):
         sub = np.flatnonzero(kept)
@@ -184,7 +183,7 @@ def _suspect_chi2(res: SolverResult, graph: PoseGraph, sub: NDArray[np.int64], c
     even without the deflation (at most ``most``, the largest): only those need the correction's solves.
     """
     plain = edge_costs(graph, res.poses)[sub]
-    cand = np.flatnonzero(closure & (plain > noise * float(stats.chi2.ppf(0.9, 3))))
+    cand = np.flatnonzero(closure & (plain > noise * chi2_threshold(0.9)))
     cand = cand[np.argsort(plain[cand])[::-1][:most]]
     out = np.zeros(len(sub))
     if cand.size:
