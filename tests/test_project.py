@@ -283,12 +283,12 @@ def body_lengths(source: str) -> list[tuple[str, int, int]]:
     return out
 
 
-MAX_MODULE_LINES = 600
-MAX_BODY_LINES = 80
+MAX_MODULE_LINES = 450
+MAX_BODY_LINES = 60
 
 
 def test_modules_and_functions_stay_short():
-    """No module of the package over 600 lines, no function body over 80 (docstring aside)."""
+    """No module of the package over 450 lines, no function body over 60 (docstring aside)."""
     long = []
     for path in sorted((ROOT / "posegraph_lesson").rglob("*.py")):
         source = path.read_text()
