@@ -104,6 +104,7 @@ class FactorTree:
         self.snapshot = None  # the last rebuild's factor, for update matrices computed on demand
         self._mark = np.zeros(N, bool)
         self._where = np.zeros(N, np.int64)
+        self._slot = np.zeros(N + 1, np.int64)  # a front's block of each pose; slot[-1] (anchored end) is 0
 
     @property
     def nodes(self) -> IntArray:
@@ -191,55 +192,61 @@ class FactorTree:
         for k, v in zip(edges.tolist(), first.tolist(), strict=True):
             self.assigned[v].append(k)
 
-    def _frontal(self, v: int) -> tuple[IntArray, Array, Array]:
-        """The poses of v's front (v first), its frontal matrix F and vector f."""
-        ek = self.assigned[v]
-        kids = self.children[v]
-        parts = [self.ends[ek].reshape(-1)] + [self.struct[c][1:] for c in kids]
-        idx = np.unique(np.concatenate(parts))
-        idx = np.concatenate([[v], idx[(idx >= 0) & (idx != v)]]).astype(np.int64)
-        w3 = 3 * len(idx)
-        where = self._where
-        where[idx] = np.arange(len(idx))
-        F, f = np.zeros((w3, w3)), np.zeros(w3)
-        for k in ek:
-            e = self.ends[k]
-            if e[1] >= 0 and e[0] >= 0:
-                s = (3 * where[e][:, None] + _A3).reshape(-1)
-                F[s[:, None], s] += self.H[k]
-                f[s] += self.b[k]
-            else:
-                j = 0 if e[0] >= 0 else 1
-                s = 3 * where[e[j]] + _A3
-                F[s[:, None], s] += self.H[k, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3]
-                f[s] += self.b[k, 3 * j : 3 * j + 3]
+    def _frontal(self, v: int) -> tuple[IntArray, list[int], Array]:
+        """The poses of v's front (v first), its separator and its frontal matrix with the vector, ``[F | f]``.
+
+        All contributions (each assigned measurement's block, each child's update matrix) are scattered by one
+        ``np.bincount`` into a ``(3n + 4)``-square array: rows and columns ``0 .. 2`` take an anchored end's
+        entries (then dropped), ``3 .. 3n+2`` are the front's and column ``3n + 3`` holds f. Returns the front's
+        poses (n,), the separator (the others, as a list) and ``[F | f]`` (3n, 3n + 1), a view.
+        """
+        ek, kids = self.assigned[v], self.children[v]
+        ends = self.ends[ek] if ek else None
+        members = set(ends.reshape(-1).tolist()) if ek else set()
         for c in kids:
-            s = (3 * where[self.struct[c][1:]][:, None] + _A3).reshape(-1)
-            F[s[:, None], s] += self.U[c]
-            f[s] += self.u[c]
-        return idx, F, f
+            members.update(self.struct[c][1:].tolist())
+        members.discard(v)
+        members.discard(-1)
+        sep = sorted(members)
+        idx = np.array([v, *sep], np.int64)
+        n3 = 3 * len(idx)
+        W = n3 + 4
+        slot = self._slot
+        slot[idx] = np.arange(3, n3 + 3, 3)
+        flat, values = [np.zeros(0, np.int64)], [np.zeros(0)]
+        if ek:
+            rows = (slot[ends][:, :, None] + _A3).reshape(-1, 6)
+            flat += [(rows[:, :, None] * W + rows[:, None, :]).reshape(-1), (rows * W + (n3 + 3)).reshape(-1)]
+            values += [self.H[ek].reshape(-1), self.b[ek].reshape(-1)]
+        for c in kids:
+            rows = (slot[self.struct[c][1:]][:, None] + _A3).reshape(-1)
+            flat += [(rows[:, None] * W + rows).reshape(-1), rows * W + (n3 + 3)]
+            values += [self.U[c].reshape(-1), self.u[c]]
+        Ff = np.bincount(np.concatenate(flat), np.concatenate(values), W * W).reshape(W, W)
+        return idx, sep, Ff[3 : n3 + 3, 3:]
 
     def _eliminate(self, v: int) -> None:
         """Eliminate pose v from its frontal matrix: its block row of R, ``c_v`` and its update matrix."""
-        idx, F, f = self._frontal(v)
-        L, Linv = _cholesky3(F[:3, :3], v)
-        RvA = Linv @ F[:3, 3:]
-        cv = Linv @ f[:3]
-        self.U[v] = F[3:, 3:] - RvA.T @ RvA
-        self.u[v] = f[3:] - RvA.T @ cv
-        row = self.R[v] = np.empty((3, 3 + RvA.shape[1]))
-        row[:, :3], row[:, 3:] = L.T, RvA
-        self.c[v] = cv
-        self.K[v], self.k[v] = Linv.T @ RvA, Linv.T @ cv  # delta_v = k_v - K_v delta_A
+        idx, sep, Ff = self._frontal(v)
+        L, Linv = _cholesky3(Ff[:3, :3], v)
+        X = Linv @ Ff[:3, 3:]  # [R_vA | c_v]
+        Uu = Ff[3:, 3:] - X[:, :-1].T @ X  # [U_v | u_v]: the Schur complement passed up
+        self.U[v], self.u[v] = Uu[:, :-1], Uu[:, -1]
+        row = self.R[v] = np.empty((3, X.shape[1] + 2))
+        row[:, :3], row[:, 3:] = L.T, X[:, :-1]
+        self.c[v] = X[:, -1]
+        Kk = Linv.T @ X  # delta_v = k_v - K_v delta_A
+        self.K[v], self.k[v] = Kk[:, :-1], Kk[:, -1]
         old = self.struct[v]
+        users = self.users
         if old is not None:
             for a in old[1:].tolist():
-                self.users[a].discard(v)
-        sep = idx[1:]
-        for a in sep.tolist():
-            self.users[a].add(v)
+                users[a].discard(v)
+        for a in sep:
+            users[a].add(v)
         self.struct[v] = idx
-        p = int(sep[np.argmin(self.rank[sep])]) if len(sep) else -1
+        rank = self.rank
+        p = min(sep, key=rank.__getitem__) if sep else -1  # the first of the separator to be eliminated
         self.parent[v] = p
         if p >= 0:
             self.children[p].add(v)
@@ -249,8 +256,8 @@ class FactorTree:
     # ------------------------------------------------------------------------------------------
 
     def _solve_row(self, v: int) -> Array:
-        sep = self.struct[v][1:]
-        return self.k[v] - self.K[v] @ self.delta[sep].reshape(-1) if len(sep) else self.k[v]
+        struct = self.struct[v]
+        return self.k[v] - self.K[v] @ self.delta[struct[1:]].reshape(-1) if len(struct) > 1 else self.k[v]
 
     def back_substitute(self, order: IntArray, orphans: list[int], tol: float) -> int:
         """``delta`` of the re-eliminated rows (root first), then down the orphans' subtrees while it changes.
@@ -258,17 +265,19 @@ class FactorTree:
         Descends into a row's children only when its ``delta`` moved by more than ``tol`` (iSAM2's partial,
         "wildfire" back-substitution). Returns the number of block rows solved.
         """
+        delta, K, k, struct, children = self.delta, self.K, self.k, self.struct, self.children
         for v in np.asarray(order)[::-1].tolist():
-            self.delta[v] = self._solve_row(v)
-        stack, solved, delta = list(orphans), len(order), self.delta
+            delta[v] = self._solve_row(v)
+        stack, solved = list(orphans), len(order)
         while stack:
             o = stack.pop()
-            new = self._solve_row(o)
+            sep = struct[o][1:]
+            new = k[o] - K[o] @ delta[sep].reshape(-1) if len(sep) else k[o]
             a, b, c = (new - delta[o]).tolist()
             delta[o] = new
             solved += 1
             if max(abs(a), abs(b), abs(c)) > tol:
-                stack.extend(self.children[o])
+                stack.extend(children[o])
         return solved
 
     def solve_all(self) -> Array:
