@@ -113,23 +113,29 @@ def report(name: str, graph, batch_F: float, args) -> dict:
     rel = lambda F: f"{(F - batch_F) / batch_F:+.1e}"  # noqa: E731
     cost = lambda x: linearize.cost(graph, x)  # noqa: E731
     thr = args.matched_threshold
-    rows, saved = [], {}
-    for label, opts in (("defaults: threshold 0.1 m / 0.1 rad, check every 10", {}),
-                        (f"threshold {thr} m / {thr} rad, check every arrival",
-                         {"relinearize_threshold": thr, "relinearize_skip": 1})):
+    rows, saved, totals = [], {}, {}
+    matched = args.matched_maps is None or name.split(" ")[0] in args.matched_maps
+    ours = [("defaults: threshold 0.1 m / 0.1 rad, check every 10", {})]
+    theirs = [("defaults: relinearizeThreshold 0.1, relinearizeSkip 10", (0.1, 10))]
+    if matched:
+        ours.append((f"threshold {thr} m / {thr} rad, check every arrival",
+                     {"relinearize_threshold": thr, "relinearize_skip": 1}))
+        theirs.append((f"relinearizeThreshold {thr}, relinearizeSkip 1", (thr, 1)))
+    for label, opts in ours:
         r = run_incremental(graph, **opts)
+        totals.setdefault("ours", (r["total"], float(np.median(r["steps"]))))
         saved[f"ours {label}"] = r["steps"]
         touched = f"{int(np.median(r['touched']))} / {int(np.percentile(r['touched'], 99))}"
         rows.append(f"| posegraph_lesson incremental ({label}; {r['rebuilds']} whole-factor rebuilds, "
                     f"path {'/'.join(r['paths'])}) | {r['total']:.1f} | {_ms(r['steps'], 50)} | "
                     f"{_ms(r['steps'], 99)} | {touched} | {rel(cost(r['x_run']))} |")
         rows.append(f"| ... then finish() | +{r['finish']:.1f} | | | | {rel(cost(r['x']))} |")
-    for label, (t, k) in (("defaults: relinearizeThreshold 0.1, relinearizeSkip 10", (0.1, 10)),
-                          (f"relinearizeThreshold {thr}, relinearizeSkip 1", (thr, 1))):
+    for label, (t, k) in theirs:
         g = run_isam2(graph, t, k)
         if g is None:
             rows.append("| GTSAM ISAM2 | not installed (the peers extra) | | | | |")
             break
+        totals.setdefault("isam2", (g["total"], float(np.median(g["steps"]))))
         saved[f"isam2 {label}"] = g["steps"]
         rows.append(f"| GTSAM ISAM2 ({label}) | {g['total']:.1f} | {_ms(g['steps'], 50)} | {_ms(g['steps'], 99)} | | "
                     f"{rel(cost(g['x']))} |")
@@ -144,6 +150,10 @@ def report(name: str, graph, batch_F: float, args) -> dict:
           "block rows re-eliminated, median / p99 | final F rel. to batch |")
     print("|---|---:|---:|---:|---:|---:|")
     print("\n".join(rows) + "\n", flush=True)
+    if "isam2" in totals:
+        (ours_total, ours_median), (isam_total, isam_median) = totals["ours"], totals["isam2"]
+        print(f"defaults, ours / ISAM2: total {ours_total / isam_total:.2f}x, median step "
+              f"{ours_median / isam_median:.2f}x\n", flush=True)
     return saved
 
 
@@ -154,6 +164,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="poses of each map's stream to run (0: all); one number for all maps or one per map")
     ap.add_argument("--matched-threshold", type=float, default=0.05)
     ap.add_argument("--batch-every", type=int, default=0, help="sample the batch re-solve every n arrivals (0: skip)")
+    ap.add_argument("--matched-maps", nargs="*", default=None,
+                    help="maps on which to run the matched-threshold configurations as well (default: all)")
     ap.add_argument("--out", default="")
     args = ap.parse_args(argv)
     prefixes = args.prefix * len(args.maps) if len(args.prefix) == 1 else args.prefix

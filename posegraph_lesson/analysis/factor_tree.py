@@ -132,9 +132,11 @@ class FactorTree:
 
         The top's graph: its measurements (with ``new_edges``) and a clique on each orphan's separator.
         """
-        top_arr = np.asarray(top, np.int64)
         if len(top) - len(last) <= 1:  # nothing to choose: the one free pose (if any), then ``last``
-            return np.concatenate([np.setdiff1d(top_arr, last), np.asarray(last, np.int64)])
+            last_list = np.asarray(last).tolist()
+            chosen = set(last_list)
+            return np.array([v for v in top if v not in chosen] + last_list, np.int64)
+        top_arr = np.asarray(top, np.int64)
         where = self._where
         where[top_arr] = np.arange(len(top_arr))
         edges = [k for v in top for k in self.assigned[v]] + list(new_edges)

@@ -213,7 +213,7 @@ class IncrementalSmoother:
                 if p >= 0:
                     self._edges_of[p].append(k)
         ends = tree.ends[arriving].reshape(-1)
-        new_vars = [v for v in np.unique(ends[ends >= 0]).tolist() if v != t] + ([t] if free else [])
+        new_vars = sorted(set(ends.tolist()) - {-1, t}) + ([t] if free else [])
         seeds = list(new_vars)
         moved = np.zeros(0, np.int64)
         if (len(self.history) + 1) % self.relinearize_skip == 0:
