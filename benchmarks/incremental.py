@@ -12,8 +12,9 @@ one after the other in one process so that their times share the machine's load:
 * optionally (``--batch-every``) a batch re-solve: Gauss-Newton on the graph that has arrived, warm-started,
   timed every n-th arrival; the total over the stream is the trapezoid sum of those samples.
 
-It prints Markdown tables (totals, median and 99th-percentile step) and, with ``--out``, saves the per-step
-times (``.npz``). Nothing here asserts on time; the final costs are the lesson's F of each estimate.
+It prints Markdown tables (totals, median and 99th-percentile step, each as wall-clock and as the process's CPU
+time, which a loaded machine inflates less) and, with ``--out``, saves the per-step wall times (``.npz``).
+Nothing here asserts on time; the final costs are the lesson's F of each estimate.
 """
 
 from __future__ import annotations
@@ -38,12 +39,18 @@ from posegraph_lesson.analysis.tree_rebuild import cholesky_method  # noqa: E402
 def run_incremental(graph, **options) -> dict:
     """Our smoother over the stream: estimate after the last arrival and after finish(), step seconds, counts."""
     s = IncrementalSmoother(graph, **options)
-    t0 = time.perf_counter()
-    x_run = s.run()
-    t1 = time.perf_counter()
+    cpu = []
+    t0, c0 = time.perf_counter(), time.process_time()
+    for _ in range(graph.n_poses):
+        c = time.process_time()
+        s.step()
+        cpu.append(time.process_time() - c)
+    x_run = s.estimate()
+    t1, c1 = time.perf_counter(), time.process_time()
     x = s.finish()
     paths = sorted({h.rebuilt for h in s.history if h.rebuilt})
     return {"x_run": x_run, "x": x, "steps": s.step_times(), "total": t1 - t0, "finish": time.perf_counter() - t1,
+            "cpu_steps": np.array(cpu), "cpu": c1 - c0, "cpu_finish": time.process_time() - c1,
             "rebuilds": sum(bool(h.rebuilt) for h in s.history), "paths": paths or ["none"],
             "touched": np.array([h.touched for h in s.history])}
 
@@ -82,10 +89,10 @@ def run_isam2(graph, threshold: float = 0.1, skip: int = 10) -> dict | None:
     order = np.argsort(steps, kind="stable")
     starts = np.searchsorted(steps[order], np.arange(graph.n_poses + 1))
     est = graph.poses.copy()
-    times = []
-    t_all = time.perf_counter()
+    times, cpu = [], []
+    t_all, c_all = time.perf_counter(), time.process_time()
     for t in range(graph.n_poses):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         if t == 0:
             prior = gtsam.noiseModel.Isotropic.Sigma(3, 1e-3)
@@ -100,60 +107,72 @@ def run_isam2(graph, threshold: float = 0.1, skip: int = 10) -> dict | None:
         p = isam.calculateEstimatePose2(t)
         est[t] = (p.x(), p.y(), p.theta())
         times.append(time.perf_counter() - t0)
-    total = time.perf_counter() - t_all
-    return {"x": peers.gtsam_poses(isam.calculateEstimate(), graph.n_poses), "steps": np.array(times), "total": total}
+        cpu.append(time.process_time() - c0)
+    total, cpu_total = time.perf_counter() - t_all, time.process_time() - c_all
+    return {"x": peers.gtsam_poses(isam.calculateEstimate(), graph.n_poses), "steps": np.array(times), "total": total,
+            "cpu_steps": np.array(cpu), "cpu": cpu_total}
 
 
 def _ms(steps: np.ndarray, q: float) -> str:
     return f"{1e3 * np.percentile(steps, q):.2f}"
 
 
+def _times(r: dict) -> str:
+    """Total wall / CPU seconds, median wall / CPU step and p99 wall / CPU step (ms): the table's time columns."""
+    return (f"{r['total']:.1f} / {r['cpu']:.1f} | {_ms(r['steps'], 50)} / {_ms(r['cpu_steps'], 50)} | "
+            f"{_ms(r['steps'], 99)} / {_ms(r['cpu_steps'], 99)}")
+
+
+def _configurations(name: str, args) -> tuple[list, list]:
+    """Our and ISAM2's relinearization settings on this map: the defaults, and the matched threshold if asked."""
+    thr = args.matched_threshold
+    ours = [("defaults: threshold 0.1 m / 0.1 rad, check every 10", {})]
+    theirs = [("defaults: relinearizeThreshold 0.1, relinearizeSkip 10", (0.1, 10))]
+    if args.matched_maps is None or name.split(" ")[0] in args.matched_maps:
+        ours.append((f"threshold {thr} m / {thr} rad, check every arrival",
+                     {"relinearize_threshold": thr, "relinearize_skip": 1}))
+        theirs.append((f"relinearizeThreshold {thr}, relinearizeSkip 1", (thr, 1)))
+    return ours, theirs
+
+
 def report(name: str, graph, batch_F: float, args) -> dict:
     """Run every method on ``graph`` one after the other and print the Markdown table; returns the step times."""
     rel = lambda F: f"{(F - batch_F) / batch_F:+.1e}"  # noqa: E731
     cost = lambda x: linearize.cost(graph, x)  # noqa: E731
-    thr = args.matched_threshold
-    rows, saved, totals = [], {}, {}
-    matched = args.matched_maps is None or name.split(" ")[0] in args.matched_maps
-    ours = [("defaults: threshold 0.1 m / 0.1 rad, check every 10", {})]
-    theirs = [("defaults: relinearizeThreshold 0.1, relinearizeSkip 10", (0.1, 10))]
-    if matched:
-        ours.append((f"threshold {thr} m / {thr} rad, check every arrival",
-                     {"relinearize_threshold": thr, "relinearize_skip": 1}))
-        theirs.append((f"relinearizeThreshold {thr}, relinearizeSkip 1", (thr, 1)))
+    rows, saved, first = [], {}, {}
+    ours, theirs = _configurations(name, args)
     for label, opts in ours:
         r = run_incremental(graph, **opts)
-        totals.setdefault("ours", (r["total"], float(np.median(r["steps"]))))
+        first.setdefault("ours", r)
         saved[f"ours {label}"] = r["steps"]
         touched = f"{int(np.median(r['touched']))} / {int(np.percentile(r['touched'], 99))}"
         rows.append(f"| posegraph_lesson incremental ({label}; {r['rebuilds']} whole-factor rebuilds, "
-                    f"path {'/'.join(r['paths'])}) | {r['total']:.1f} | {_ms(r['steps'], 50)} | "
-                    f"{_ms(r['steps'], 99)} | {touched} | {rel(cost(r['x_run']))} |")
-        rows.append(f"| ... then finish() | +{r['finish']:.1f} | | | | {rel(cost(r['x']))} |")
+                    f"path {'/'.join(r['paths'])}) | {_times(r)} | {touched} | {rel(cost(r['x_run']))} |")
+        rows.append(f"| ... then finish() | +{r['finish']:.1f} / +{r['cpu_finish']:.1f} | | | | {rel(cost(r['x']))} |")
     for label, (t, k) in theirs:
         g = run_isam2(graph, t, k)
         if g is None:
             rows.append("| GTSAM ISAM2 | not installed (the peers extra) | | | | |")
             break
-        totals.setdefault("isam2", (g["total"], float(np.median(g["steps"]))))
+        first.setdefault("isam2", g)
         saved[f"isam2 {label}"] = g["steps"]
-        rows.append(f"| GTSAM ISAM2 ({label}) | {g['total']:.1f} | {_ms(g['steps'], 50)} | {_ms(g['steps'], 99)} | | "
-                    f"{rel(cost(g['x']))} |")
+        rows.append(f"| GTSAM ISAM2 ({label}) | {_times(g)} | | {rel(cost(g['x']))} |")
     if args.batch_every:
         sizes, sec = batch_samples(graph, args.batch_every)
         grid = np.arange(1, graph.n_poses + 1)
         total = float(np.trapezoid(np.interp(grid, sizes, sec), grid))
         rows.append(f"| batch re-solve after every arrival (GN, warm start; sampled every {args.batch_every}, "
-                    f"trapezoid sum) | {total:.0f} (est.) | {1e3 * sec[-1]:.0f} (at {sizes[-1]} poses) | | | 0 |")
+                    f"trapezoid sum) | {total:.0f} (est., wall) | {1e3 * sec[-1]:.0f} (at {sizes[-1]} poses) | | | 0 |")
     print(f"### {name}: {graph.n_poses} poses, {graph.n_edges} edges, file order (batch optimum F = {batch_F:.6f})\n")
-    print("| method | total for the stream [s] | median step [ms] | 99th percentile step [ms] | "
-          "block rows re-eliminated, median / p99 | final F rel. to batch |")
+    print("| method | total for the stream, wall / CPU [s] | median step, wall / CPU [ms] | "
+          "99th percentile step, wall / CPU [ms] | block rows re-eliminated, median / p99 | final F rel. to batch |")
     print("|---|---:|---:|---:|---:|---:|")
     print("\n".join(rows) + "\n", flush=True)
-    if "isam2" in totals:
-        (ours_total, ours_median), (isam_total, isam_median) = totals["ours"], totals["isam2"]
-        print(f"defaults, ours / ISAM2: total {ours_total / isam_total:.2f}x, median step "
-              f"{ours_median / isam_median:.2f}x\n", flush=True)
+    if "isam2" in first:
+        a, b = first["ours"], first["isam2"]
+        print(f"defaults, ours / ISAM2: total {a['total'] / b['total']:.2f}x wall, {a['cpu'] / b['cpu']:.2f}x CPU; "
+              f"median step {np.median(a['steps']) / np.median(b['steps']):.2f}x wall, "
+              f"{np.median(a['cpu_steps']) / np.median(b['cpu_steps']):.2f}x CPU\n", flush=True)
     return saved
 
 
