@@ -24,7 +24,7 @@ from ipywidgets import FloatSlider, IntSlider, fixed, interactive
 from matplotlib.axes import Axes
 from numpy.typing import NDArray
 
-from ..core import metrics, se2, synthetic
+from ..core import metrics, synthetic
 from ..core.graph import PoseGraph
 from ..optimize import solvers
 from ..optimize.linearize import NormalEquations, apply_increment, cost
@@ -34,24 +34,22 @@ from . import plotting
 Array = NDArray[np.float64]
 
 __all__ = [
-    "damped_step",
     "gn_step_demo",
     "gn_step_widget",
     "lambda_demo",
     "lambda_widget",
     "loop_closures_demo",
     "loop_closures_widget",
-    "loop_world",
     "noise_demo",
     "noise_widget",
-    "position_rms",
 ]
 
 
-#: Helpers that live elsewhere, kept under their old names for the notebooks.
-position_rms = metrics.position_rms
-loop_world = synthetic.loop_world
-damped_step = solvers.damped_step  # the LM step lives with the solvers; this name is kept for the notebooks
+def _truth_axes(ax: Axes | None, truth: Array, figsize: tuple[float, float] = (6.4, 5.0), **style: Any) -> Axes:
+    """The demo's axes (a new figure when None) with the ground truth drawn, thick, under what follows."""
+    ax = ax if ax is not None else plt.subplots(figsize=figsize)[1]
+    plotting.plot_trajectory(truth, ax, label="truth", color=plotting.COLORS["truth"], lw=2.5, **style)
+    return ax
 
 
 def _angle_deg(a: Array, b: Array) -> float:
@@ -84,8 +82,7 @@ def noise_demo(noise_xy: float = 0.02, noise_theta: float = 0.01, *, n: int = 30
         "cost": float(res.cost),
         "iterations": float(res.iterations),
     }
-    ax = ax if ax is not None else plt.subplots(figsize=(6.4, 4.4))[1]
-    plotting.plot_trajectory(truth, ax, label="truth", color=plotting.COLORS["truth"], lw=2.5)
+    ax = _truth_axes(ax, truth, (6.4, 4.4))
     plotting.plot_trajectory(graph.poses, ax, label=f"odometry guess (RMS {out['initial_rms']:.3f} m)",
                              color=plotting.COLORS["initial"])
     plotting.plot_trajectory(res.poses, ax, label=f"Gauss-Newton optimum (RMS {out['final_rms']:.3f} m)",
@@ -133,8 +130,7 @@ def loop_closures_demo(n_loops: int = 1, *, ax: Axes | None = None) -> dict[str,
         "max_error": float(err.max()),
         "cost": float(res.cost),
     }
-    ax = ax if ax is not None else plt.subplots(figsize=(6.4, 5.0))[1]
-    plotting.plot_trajectory(truth, ax, label="truth", color=plotting.COLORS["truth"], lw=2.5)
+    ax = _truth_axes(ax, truth)
     plotting.plot_trajectory(graph.poses, ax, label=f"odometry (RMS {out['initial_rms']:.2f} m)",
                              color=plotting.COLORS["initial"])
     plotting.plot_graph(graph, res.poses, ax, label=f"optimized (RMS {out['final_rms']:.2f} m)",
@@ -163,7 +159,7 @@ def _lambda_problem() -> tuple[PoseGraph, Array, Any, Array, Array]:
     """The lesson's arc at its odometry guess: graph, poses, H, g and the Gauss-Newton step."""
     graph, _ = synthetic.lesson_arc()
     H, g, _ = NormalEquations(graph, fixed=(0,)).assemble(graph.poses)
-    return graph, graph.poses.copy(), H, g, damped_step(H, g, 0.0)
+    return graph, graph.poses.copy(), H, g, solvers.damped_step(H, g, 0.0)
 
 
 def lambda_demo(log10_lambda: float = 0.0, *, damping: str = "identity", ax: Axes | None = None) -> dict[str, float]:
@@ -185,7 +181,7 @@ def lambda_demo(log10_lambda: float = 0.0, *, damping: str = "identity", ax: Axe
     """
     graph, x, H, g, dx_gn = _lambda_problem()
     lam = float(10.0**log10_lambda)
-    dx = damped_step(H, g, lam, damping)
+    dx = solvers.damped_step(H, g, lam, damping)
     x_new = apply_increment(x, dx, (0,))
     out = {
         "lam": lam,
@@ -207,7 +203,7 @@ def lambda_demo(log10_lambda: float = 0.0, *, damping: str = "identity", ax: Axe
     ax.legend(loc="upper left", fontsize=8)
     if ax2 is not None:
         grid = np.logspace(-4, 8, 49)
-        steps = [damped_step(H, g, lam_k, damping) for lam_k in grid]
+        steps = [solvers.damped_step(H, g, lam_k, damping) for lam_k in grid]
         ax2.semilogx(grid, [_angle_deg(s, -g) for s in steps], label="angle(dx, -g)")
         ax2.semilogx(grid, [_angle_deg(s, dx_gn) for s in steps], label="angle(dx, GN step)")
         ax2.axvline(lam, color="black", lw=0.8, ls=":", label=f"lambda = {lam:.3g}")
@@ -260,11 +256,10 @@ def gn_step_demo(iteration: int = 0, *, ax: Axes | None = None) -> dict[str, flo
         "iteration": float(k),
         "cost": float(res.cost),
         "rms": metrics.position_rms(res.poses, truth),
-        "heading_rms": float(np.sqrt(np.mean(se2.wrap(res.poses[:, 2] - truth[:, 2]) ** 2))),
+        "heading_rms": metrics.heading_rms(res.poses, truth),
         "step_norm": float(res.history[-1].step_norm) if res.history else 0.0,
     }
-    ax = ax if ax is not None else plt.subplots(figsize=(6.4, 5.0))[1]
-    plotting.plot_trajectory(truth, ax, label="truth", color=plotting.COLORS["truth"], lw=2.5, alpha=0.5)
+    ax = _truth_axes(ax, truth, alpha=0.5)
     plotting.plot_graph(graph, res.poses, ax, label=f"after {k} GN iterations", color=plotting.COLORS["optimized"])
     ax.set_title(f"Gauss-Newton iteration {k}: F = {out['cost']:.4g}, RMS error {out['rms']:.3f} m")
     print(f"iteration {k}: F = {out['cost']:.6g}, RMS position error {out['rms']:.4f} m, "
