@@ -112,6 +112,14 @@ def test_plot_scaling_reference_lines():
     np.testing.assert_allclose(ax.lines[2].get_ydata(), 36.0 * n)
 
 
+def test_plot_scaling_reference_lines_distinct_and_shifted():
+    n = np.array([10.0, 100.0, 1000.0])
+    ax = plotting.plot_scaling(n, {"a": n**2}, ylabel="y", reference_slopes=(1, 2, 3), reference_shift=0.1)
+    guides = ax.lines[1:]
+    assert len({line.get_linestyle() for line in guides}) == 3   # the legend can tell the slopes apart
+    np.testing.assert_allclose(guides[1].get_ydata(), 0.1 * n**2)  # a decade below the curve it follows
+
+
 def test_plot_scaling_anchor():
     n = np.array([10.0, 100.0])
     ax = plotting.plot_scaling(n, {"a": n, "b": 2 * n**2}, ylabel="y", reference_slopes=(2,), anchor="b")

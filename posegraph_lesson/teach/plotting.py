@@ -6,6 +6,7 @@ notebook cell stays short. Figures have a white face colour so they stay readabl
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping, Sequence
 
 import matplotlib.pyplot as plt
@@ -250,11 +251,13 @@ def plot_curves(x: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | None =
 
 def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | None = None, *,
                  xlabel: str = "number of poses N", ylabel: str, title: str | None = None,
-                 reference_slopes: Sequence[float] = (1.0, 2.0), anchor: str | None = None) -> Axes:
-    """Log-log plot of quantities against problem size, with dashed reference slopes ``x^p``.
+                 reference_slopes: Sequence[float] = (1.0, 2.0), anchor: str | None = None,
+                 reference_shift: float = 1.0) -> Axes:
+    """Log-log plot of quantities against problem size, with grey reference slopes ``x^p``.
 
     Each reference line ``c x^p`` passes through the first finite point of one curve (``anchor``,
-    default the first), so a curve parallel to it grows like ``x^p``.
+    default the first), times ``reference_shift``, so a curve parallel to it grows like ``x^p``.
+    Each slope has its own line style (dashed, dotted, dash-dotted), so the legend tells them apart.
 
     Parameters
     ----------
@@ -266,6 +269,9 @@ def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | N
         Exponents ``p`` of the dashed guide lines (empty for none).
     anchor : str, optional
         Label of the curve the guide lines pass through.
+    reference_shift : float
+        Factor applied to the guide lines (e.g. 0.1 puts them a decade below the anchor curve, where a
+        curve that follows the slope exactly would otherwise hide them).
     """
     ax = plot_curves(sizes, curves, ax, xlabel=xlabel, ylabel=ylabel, title=title, logx=True, logy=True)
     n = np.asarray(sizes, dtype=float)
@@ -275,9 +281,9 @@ def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | N
         base = np.asarray(curves[anchor] if anchor is not None else next(iter(curves.values())), dtype=float)
         ok = np.flatnonzero(np.isfinite(base) & (base > 0))
         if ok.size:
-            n0, y0 = n[ok[0]], base[ok[0]]
-            for p in reference_slopes:
-                ax.plot(n, y0 * (n / n0) ** p, "--", color="0.6", lw=0.8, label=f"slope {p:g}")
+            n0, y0 = n[ok[0]], reference_shift * base[ok[0]]
+            for p, style in zip(reference_slopes, itertools.cycle(["--", ":", "-."])):
+                ax.plot(n, y0 * (n / n0) ** p, style, color="0.45", lw=1.0, label=f"slope {p:g}")
             ax.legend(loc="best")
     return ax
 
