@@ -204,7 +204,7 @@ def lambda_demo(log10_lambda: float = 0.0, *, damping: str = "identity", ax: Axe
     plotting.plot_trajectory(x_new, ax, label=f"after the LM step, F = {out['cost_after']:.1f}",
                              color=plotting.COLORS["lm"])
     ax.set_title(f"lambda = {lam:.3g}: |dx| = {out['step_norm']:.3g}")
-    ax.legend(loc="upper left", fontsize=8)
+    ax.legend(loc="center left", fontsize=8)                 # inside the arc, clear of the poses
     if ax2 is not None:
         grid = np.logspace(-4, 8, 49)
         steps = [damped_step(H, g, lam_k, damping) for lam_k in grid]
