@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import base64
 import io
-import itertools
 from collections.abc import Mapping, Sequence
 
 import matplotlib.pyplot as plt
@@ -295,9 +294,8 @@ def plot_curves(x: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | None =
 
 
 def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | None = None, *,
-                 xlabel: str = "number of poses N", ylabel: str, title: str | None = None,
-                 reference_slopes: Sequence[float] = (1.0, 2.0), anchor: str | None = None,
-                 reference_shift: float = 1.0) -> Axes:
+                 xlabel: str = "number of poses N", ylabel: str, title: str | None = None, reference_shift: float = 1.0,
+                 reference_slopes: Sequence[float] = (1.0, 2.0), anchor: str | None = None) -> Axes:
     """Log-log plot of quantities against problem size, with grey reference slopes ``x^p``.
 
     Each reference line ``c x^p`` (its own style: dashed, dotted, dash-dotted) passes through the first
@@ -325,8 +323,8 @@ def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | N
         ok = np.flatnonzero(np.isfinite(base) & (base > 0))
         if ok.size:
             n0, y0 = n[ok[0]], reference_shift * base[ok[0]]
-            for p, style in zip(reference_slopes, itertools.cycle(["--", ":", "-."])):
-                ax.plot(n, y0 * (n / n0) ** p, style, color="0.45", lw=1.0, label=f"slope {p:g}")
+            for k, p in enumerate(reference_slopes):
+                ax.plot(n, y0 * (n / n0) ** p, ["--", ":", "-."][k % 3], color="0.45", lw=1.0, label=f"slope {p:g}")
             ax.legend(loc="best")
     return ax
 
