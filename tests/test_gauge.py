@@ -155,7 +155,7 @@ def test_gauge_fix_errors(arc):
     with pytest.raises(ValueError, match="outside"):
         gauge.gauge_fix(arc, arc.poses, anchor=-1)
     graph = two_pieces(5)
-    with pytest.raises(ValueError, match=r"falls into 2 disconnected pieces and 1 of them.*\[5\]"):
+    with pytest.raises(ValueError, match=r"falls into 2 disconnected pieces and one of them has.*\[5\]"):
         gauge.gauge_fix(graph, graph.poses)
     fixed, _ = gauge.gauge_fix(graph, graph.poses, anchor=[0, 5])
     np.testing.assert_array_equal(fixed, [0, 5])

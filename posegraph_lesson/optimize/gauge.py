@@ -115,8 +115,9 @@ def _check_every_piece_held(graph: PoseGraph, anchors: NDArray[np.int64]) -> Non
     if loose:
         first = [int(np.flatnonzero(labels == p)[0]) for p in loose[:5]]
         raise ValueError(
-            f"H is singular: the graph falls into {k} disconnected pieces and {len(loose)} of them "
-            f"have no anchor or prior (each leaves a 3-dimensional null space); pieces without one "
+            f"H is singular: the graph falls into {k} disconnected pieces and "
+            f"{'one of them has' if len(loose) == 1 else f'{len(loose)} of them have'} no anchor or prior "
+            f"(each leaves a 3-dimensional null space); pieces without one "
             f"start at pose rows {first}{' ...' if len(loose) > 5 else ''}. Join them with edges or "
             f"anchor one pose in each (anchor=[...])"
         )
