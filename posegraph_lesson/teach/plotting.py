@@ -199,16 +199,21 @@ def plot_graph(
     label: str = "poses",
     color: str | None = None,
     show_loops: bool = True,
+    loop_width: float = 0.5,
     title: str | None = None,
+    **kwargs,
 ) -> Axes:
-    """Draw the pose chain and, in another colour, the loop-closure edges."""
+    """Draw the pose chain and, in another colour, the loop-closure edges (``loop_width`` points wide; thin and
+    half transparent by default, so that a map with hundreds of closures stays readable); ``kwargs`` style the chain
+    (:func:`plot_trajectory`)."""
     x = graph.poses if poses is None else np.asarray(poses, dtype=float)
-    ax = plot_trajectory(x, ax, label=label, color=color or COLORS["optimized"])
+    ax = plot_trajectory(x, ax, label=label, color=color or COLORS["optimized"], **kwargs)
     if show_loops:
         loops = graph.is_loop_closure
         if loops.any():
             segs = np.stack([x[graph.i[loops], :2], x[graph.j[loops], :2]], axis=1)
-            ax.add_collection(LineCollection(segs, colors=COLORS["loop"], linewidths=0.5, alpha=0.5,
+            ax.add_collection(LineCollection(segs, colors=COLORS["loop"], linewidths=loop_width,
+                                             alpha=0.5 if loop_width <= 0.5 else 1.0,
                                              label=f"loop closures ({int(loops.sum())})"))
     if title:
         ax.set_title(title)
@@ -302,7 +307,7 @@ def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | N
                  reference_slopes: Sequence[float] = (1.0, 2.0), anchor: str | None = None) -> Axes:
     """Log-log plot of quantities against problem size, with grey reference slopes ``x^p``.
 
-    Each reference line ``c x^p`` (its own style: dashed, dotted, dash-dotted) passes through the first
+    Each reference line ``c x^p`` (its own dash pattern) passes through the first
     finite point of one curve (``anchor``, default the first) times ``reference_shift``.
 
     Parameters
@@ -327,8 +332,11 @@ def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | N
         ok = np.flatnonzero(np.isfinite(base) & (base > 0))
         if ok.size:
             n0, y0 = n[ok[0]], reference_shift * base[ok[0]]
+            # one dash pattern per guide line, so the legend tells them apart
+            dashes = [(6, 3), (1.5, 2), (8, 2, 1.5, 2), (3, 3)]
             for k, p in enumerate(reference_slopes):
-                ax.plot(n, y0 * (n / n0) ** p, ["--", ":", "-."][k % 3], color="0.45", lw=1.0, label=f"slope {p:g}")
+                ax.plot(n, y0 * (n / n0) ** p, color="0.45", lw=1.0, dashes=dashes[k % len(dashes)],
+                        label=f"slope {p:g} (reference)")
             ax.legend(loc="best")
     return ax
 
