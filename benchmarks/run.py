@@ -51,8 +51,8 @@ from profile_iteration import median_time  # noqa: E402
 
 from posegraph_lesson import datasets, linalg, linearize, solvers, synthetic  # noqa: E402
 
-#: The best known optima of the real maps (confirmed by GTSAM where it reaches them).
-OPTIMA = {"m3500": 137.912951, "intel": 215.830235, "city10000": 511.985164}
+#: The maps of the full-solve table with their best known optima (the one table: datasets.OPTIMA).
+OPTIMA = {name: datasets.optimum(name) for name in ("m3500", "intel", "city10000")}
 WORLD = 100_000
 WORLD_POSES = [WORLD]  # --world-poses overrides (for a quick check of the script)
 MEMORY_ITERATIONS = 3
