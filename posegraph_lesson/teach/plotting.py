@@ -77,8 +77,8 @@ def describe_figure(fig: Figure) -> str:
 #: at a lower resolution (crisp) rather than stored large and scaled down by the browser.
 MAX_FIGURE_WIDTH_PX = 960
 #: Colours kept in a shown figure. A plot uses a handful of colours plus their anti-aliased blends, so a
-#: palette of 256 keeps it visually unchanged at about a third of the bytes of full colour.
-FIGURE_PALETTE_SIZE = 128
+#: palette of 64 keeps it visually unchanged at about a quarter of the bytes of full colour.
+FIGURE_PALETTE_SIZE = 64
 
 
 def compact_png(data: bytes) -> bytes:
