@@ -104,20 +104,21 @@ def have_g2o() -> bool:
     return _g2o()[0] is not None
 
 
-def gtsam_module() -> ModuleType:
-    """The ``gtsam`` module, or :class:`PeerUnavailable` saying what to install."""
-    mod, why = _gtsam()
+def _required(found: tuple[ModuleType | None, str]) -> ModuleType:
+    mod, why = found
     if mod is None:
         raise PeerUnavailable(why)
     return mod
+
+
+def gtsam_module() -> ModuleType:
+    """The ``gtsam`` module, or :class:`PeerUnavailable` saying what to install."""
+    return _required(_gtsam())
 
 
 def g2o_module() -> ModuleType:
     """The usable g2o bindings (``g2opy``, else a working ``g2o``), or :class:`PeerUnavailable`."""
-    mod, why = _g2o()
-    if mod is None:
-        raise PeerUnavailable(why)
-    return mod
+    return _required(_g2o())
 
 
 @dataclass
@@ -135,6 +136,9 @@ class PeerResult:
     library : str
     error : str
         Which residual the library minimizes: ``"logmap"`` (GTSAM) or ``"lesson"`` (g2o).
+    final_lambda : float
+        GTSAM Levenberg-Marquardt's damping when it stopped (its upper bound, 1e5 by default, when it gave
+        up); NaN for the other solvers.
     """
 
     poses: Array
@@ -142,6 +146,7 @@ class PeerResult:
     iterations: int
     library: str
     error: str
+    final_lambda: float = float("nan")
 
 
 def _anchor(graph: PoseGraph, anchor: int | None) -> int:
@@ -276,7 +281,7 @@ def gtsam_optimize(
     result = opt.optimize()
     return PeerResult(
         gtsam_poses(result, graph.n_poses), gtsam_edge_cost(fg, result, graph.n_edges), int(opt.iterations()),
-        "gtsam", "logmap",
+        "gtsam", "logmap", float(opt.lambda_()),
     )
 
 

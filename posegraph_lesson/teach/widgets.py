@@ -131,23 +131,27 @@ def loop_closures_demo(n_loops: int = 1, *, ax: Axes | None = None) -> dict[str,
         "cost": float(res.cost),
     }
     ax = _truth_axes(ax, truth)
-    plotting.plot_trajectory(graph.poses, ax, label=f"odometry (RMS {out['initial_rms']:.2f} m)",
-                             color=plotting.COLORS["initial"])
-    plotting.plot_graph(graph, res.poses, ax, label=f"optimized (RMS {out['final_rms']:.2f} m)",
-                        color=plotting.COLORS["optimized"])
-    ax.set_title(f"{int(n_loops)} loop closures: RMS position error {out['final_rms']:.3f} m")
-    print(f"{int(n_loops)} loop closures: RMS error {out['initial_rms']:.3f} m (odometry) -> "
-          f"{out['final_rms']:.3f} m (optimized)")
+    closures = f"{int(n_loops)} loop closure{'' if int(n_loops) == 1 else 's'}"
+    plotting.plot_trajectory(res.poses, ax, label=f"optimized (RMS {out['final_rms']:.2f} m)",
+                             color=plotting.COLORS["optimized"])
+    # The odometry dashed and on top (with no closure the optimum is the odometry, and both stay visible), with
+    # its closures drawn where they pull: from a pose of lap 2 back to the pose of lap 1 it measures.
+    plotting.plot_graph(graph, graph.poses, ax, label=f"odometry (RMS {out['initial_rms']:.2f} m)",
+                        color=plotting.COLORS["initial"], loop_width=1.5, ls="--", zorder=3)
+    ax.set_title(f"{closures}: RMS position error {out['final_rms']:.3f} m")
+    print(f"{closures}: RMS error {out['initial_rms']:.3f} m (odometry) -> {out['final_rms']:.3f} m (optimized)")
     return out
+
+
+def _counter_widget(demo, name: str, description: str, value: int, most: int):
+    """``interactive(demo)`` with one integer slider for the argument ``name``, from 0 to ``most``."""
+    slider = IntSlider(value=value, min=0, max=most, step=1, description=description, continuous_update=False)
+    return interactive(demo, **{name: slider}, ax=fixed(None))
 
 
 def loop_closures_widget():
     """``interactive(loop_closures_demo)`` with an integer slider "loop closures"."""
-    return interactive(
-        loop_closures_demo,
-        n_loops=IntSlider(value=1, min=0, max=40, step=1, description="loop closures", continuous_update=False),
-        ax=fixed(None),
-    )
+    return _counter_widget(loop_closures_demo, "n_loops", "loop closures", 1, 40)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -269,8 +273,4 @@ def gn_step_demo(iteration: int = 0, *, ax: Axes | None = None) -> dict[str, flo
 
 def gn_step_widget():
     """``interactive(gn_step_demo)`` with an integer slider "GN iteration" from 0 to 10."""
-    return interactive(
-        gn_step_demo,
-        iteration=IntSlider(value=0, min=0, max=10, step=1, description="GN iteration", continuous_update=False),
-        ax=fixed(None),
-    )
+    return _counter_widget(gn_step_demo, "iteration", "GN iteration", 0, 10)
