@@ -9,16 +9,16 @@ Conventions
 -----------
 * Covariances are in the lesson's **global additive** coordinates ``[x, y, theta]`` (world frame), the
   ones its update ``x <- x + dx`` uses, unless converted with :func:`to_pose_frame`.
-* GTSAM (and g2o) perturb a pose on the right, ``x (+) xi = x * Retract(xi)``, with ``xi`` in the pose's
-  own frame. GTSAM 4.3 (PyPI) uses ``Retract = Exp`` (``Pose2.retract(v) == Pose2.Expmap(v)``); g2o uses
-  the ``(x, y, theta)`` chart. Either way the derivative at ``xi = 0`` is the same, because
-  ``dExp/dxi (0) = I``::
+* GTSAM perturbs a pose on the right, ``x (+) xi = x * Retract(xi)``, with ``xi`` in the pose's own frame
+  (GTSAM 4.3: ``Pose2.retract(v) == Pose2.Expmap(v)``). g2o's ``VertexSE2::oplusImpl`` instead adds the step
+  to the world-frame translation and heading: the lesson's additive update, whose covariances need no
+  conversion. GTSAM's right perturbation relates to the global coordinates by::
 
       d(global) = M(theta) d(xi),   M(theta) = [[R(theta), 0], [0, 1]]      (exact to first order)
 
-  (:func:`posegraph_lesson.core.se2.retract_jacobian`). The two retractions differ only at second order, which a
-  covariance (a first-order object) does not see. Hence ``Cov_pose = M^T Cov_global M``: the x, y block rotated
-  by ``R(theta)^T``, theta untouched (:func:`to_pose_frame`).
+  (:func:`posegraph_lesson.core.se2.retract_jacobian`; ``dExp/dxi (0) = I``). Retractions that share this first
+  derivative differ only at second order, which a covariance (a first-order object) does not see. Hence
+  ``Cov_pose = M^T Cov_global M``: the x, y block rotated by ``R(theta)^T``, theta untouched (:func:`to_pose_frame`).
 * An anchored pose is known exactly: its covariance is zero, and every other covariance is relative
   to it. A prior with information ``P`` on the anchor instead adds the anchor's own uncertainty,
   carried to each pose through a global rigid motion (:func:`anchor_to_prior`).
@@ -37,7 +37,7 @@ from ..core.graph import PoseGraph
 from ..optimize import linalg, robust
 from ..optimize.gauge import gauge_directions, gauge_fix
 from ..optimize.linearize import NormalEquations
-from ..optimize.problem import Problem
+from ..optimize.problem import Problem, problem_at
 from ..optimize.solvers import SolverResult, gauss_newton
 
 Array = NDArray[np.float64]
@@ -60,44 +60,6 @@ def _rows(graph: PoseGraph, poses_wanted: int | Sequence[int] | ArrayLike | None
     if bad.size:
         raise ValueError(f"poses_wanted rows {bad[:5].tolist()} are outside the {graph.n_poses} poses")
     return rows
-
-
-def problem_at(source: Source, poses: ArrayLike | None = None, **options) -> tuple[Problem, Array]:
-    """The problem whose posterior is wanted and the poses to linearize at.
-
-    Parameters
-    ----------
-    source : SolverResult, Problem or PoseGraph
-        A result carries its problem and its optimum (``result.poses``, unless ``poses`` is given). A
-        Problem needs ``poses``. A graph takes the solvers' keywords ``gauge, anchor, prior_info,
-        error`` (their defaults when None) and ``poses`` (default ``graph.poses``).
-    poses : array_like, shape (N, 3), optional
-    **options
-        ``gauge``, ``anchor``, ``prior_info``, ``error``: only with a graph; a result or a Problem
-        already holds them (change them with ``problem.with_options(...)``).
-
-    Returns
-    -------
-    problem : Problem
-    poses : ndarray, shape (N, 3)
-    """
-    given = {k: v for k, v in options.items() if v is not None}
-    if isinstance(source, PoseGraph):
-        x = source.checked_poses(poses)
-        return Problem.build(source, poses=x, **given), x
-    problem = source if isinstance(source, Problem) else getattr(source, "problem", None)
-    if not isinstance(problem, Problem):
-        raise TypeError(f"expected a SolverResult, a Problem or a PoseGraph, got {type(source).__name__}")
-    if given:
-        raise ValueError(
-            f"{', '.join(sorted(given))}: the options come from the {type(source).__name__}'s problem; "
-            "pass a problem.with_options(...) instead of repeating them"
-        )
-    if poses is None:
-        if source is problem:
-            raise ValueError("with a Problem, give the poses to linearize at (normally the optimum)")
-        poses = source.poses
-    return problem, problem.graph.checked_poses(poses)
 
 
 def _normal_equations(problem: Problem, x: Array) -> NormalEquations:

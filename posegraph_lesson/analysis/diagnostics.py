@@ -16,7 +16,6 @@ chi-square with ``dof = (number of residual components) - (number of parameters 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,7 +26,7 @@ from ..core import se2
 from ..core.graph import PoseGraph
 from ..optimize.gauge import connected_pieces
 from ..optimize.linearize import edge_costs
-from ..optimize.problem import default_anchors
+from ..optimize.problem import Problem, problem_at
 
 Array = NDArray[np.float64]
 
@@ -52,12 +51,7 @@ def flag_edges(chi2: ArrayLike, confidence: float = 0.95, dim: int = EDGE_DIM) -
     return np.asarray(chi2, dtype=float) > chi2_threshold(confidence, dim)
 
 
-def degrees_of_freedom(
-    graph: PoseGraph,
-    *,
-    gauge: str = "anchor",
-    anchor: int | Sequence[int] | None = None,
-) -> int:
+def degrees_of_freedom(source: object, **options) -> int:
     """Residual components minus the parameters the data determine.
 
     ``3 M + 3 P - (3 N_free - 3 L)``: ``M`` edges, ``P`` priors (``gauge="prior"``: one per anchor
@@ -68,14 +62,15 @@ def degrees_of_freedom(
 
     Parameters
     ----------
-    graph : PoseGraph
-    gauge : {"anchor", "prior", "none"}
-    anchor : int or sequence of int, optional
-        The anchored (or prior) rows; default the file's FIX poses, else pose 0.
+    source : SolverResult, Problem or PoseGraph
+        What was solved: a result or a Problem carries its gauge and anchors; a graph takes the solvers'
+        ``gauge`` ({"anchor", "prior", "none"}, default "anchor") and ``anchor`` keywords (default the
+        file's FIX poses, else pose 0). See :func:`~posegraph_lesson.optimize.problem.problem_at`.
     """
-    if gauge not in ("anchor", "prior", "none"):
-        raise ValueError(f"unknown gauge {gauge!r}; use 'anchor', 'prior' or 'none'")
-    rows = np.unique(default_anchors(graph, anchor)) if gauge != "none" else np.zeros(0, np.int64)
+    poses = source.initial_poses if isinstance(source, Problem) else None  # the count does not depend on them
+    problem, _ = problem_at(source, poses, **options)
+    graph, gauge = problem.graph, problem.gauge
+    rows = np.unique(problem.anchors) if gauge != "none" else np.zeros(0, np.int64)
     k, labels = connected_pieces(graph)
     loose = k - len(np.unique(labels[rows]))
     n_free = graph.n_poses - (len(rows) if gauge == "anchor" else 0)

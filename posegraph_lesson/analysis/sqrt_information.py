@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,9 +26,10 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from ..core.graph import PoseGraph
 from ..optimize.gauge import gauge_fix
 from ..optimize.linearize import error_model, variable_index
+from ..optimize.problem import problem_at
+from ..optimize.robust import irls_weights
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -80,34 +81,32 @@ class WhitenedSystem:
     index: IntArray
 
 
-def whitened_system(
-    graph: PoseGraph,
-    poses: ArrayLike | None = None,
-    *,
-    gauge: str = "anchor",
-    anchor: int | Sequence[int] | None = None,
-    prior_info: ArrayLike | None = None,
-    error: str = "lesson",
-    update: str = "additive",
-) -> WhitenedSystem:
-    """``J_w = Omega^{1/2} J`` and ``r_w = Omega^{1/2} e`` at ``poses`` (default ``graph.poses``).
+def whitened_system(source: object, poses: ArrayLike | None = None, **options) -> WhitenedSystem:
+    """``J_w = Omega^{1/2} J`` and ``r_w = Omega^{1/2} e`` at ``poses``.
 
-    The options are the solvers' (:func:`posegraph_lesson.optimize.gauge.gauge_fix`, :func:`linearize.error_model`);
-    ``J_w^T J_w`` and ``J_w^T r_w`` are the H and g of :class:`linearize.NormalEquations`.
+    ``source`` is a solver's result (its problem, at its optimum unless ``poses`` is given), a
+    :class:`~posegraph_lesson.optimize.problem.Problem` with ``poses``, or a graph with the solvers' problem
+    keywords (``gauge``, ``anchor``, ``prior_info``, ``error``, ``update``; poses default ``graph.poses``):
+    see :func:`~posegraph_lesson.optimize.problem.problem_at`. ``J_w^T J_w`` and ``J_w^T r_w`` are the H and
+    g of :class:`linearize.NormalEquations`. A robust problem's edges are whitened with their IRLS weights
+    at ``poses`` (``Omega_k`` scaled by ``rho'(s_k)``), so ``J_w^T J_w`` is the H its covariances use.
     """
-    x = graph.poses if poses is None else np.asarray(poses, dtype=float)
-    fixed, priors = gauge_fix(graph, x, gauge, anchor, prior_info, require=gauge != "none")
-    fun, jac = error_model(error, update)
+    problem, x = problem_at(source, poses, **options)
+    graph = problem.graph
+    fixed, priors = gauge_fix(problem, x, require=problem.gauge != "none")
+    fun, jac = error_model(problem.error, problem.update)
     index = variable_index(graph.n_poses, fixed)
     e = fun(x[graph.i], x[graph.j], graph.z)
     A, B = jac(x[graph.i], x[graph.j], graph.z)
     W = whiten(graph.info)
+    if problem.kernel is not None:  # sqrt(w_k) Omega_k^{1/2}: its square is the IRLS information w_k Omega_k
+        W = W * np.sqrt(irls_weights(problem, np.einsum("mi,mij,mj->m", e, graph.info, e)))[:, None, None]
     blocks = [(W @ A, graph.i), (W @ B, graph.j)]
     residuals = [np.einsum("mij,mj->mi", W, e).reshape(-1)]
     row0 = 3 * graph.n_edges
     if priors:
         Wp = whiten(np.stack([p.info for p in priors]))
-        Jp = np.stack([p.jacobian(x, update) for p in priors])
+        Jp = np.stack([p.jacobian(x, problem.update) for p in priors])
         rp = np.stack([p.residual(x) for p in priors])
         residuals.append(np.einsum("mij,mj->mi", Wp, rp).reshape(-1))
     rows, cols, vals = [], [], []

@@ -135,3 +135,42 @@ class Problem:
 def default_anchors(graph: PoseGraph, anchor: int | Sequence[int] | ArrayLike | None = None) -> NDArray[np.int64]:
     """The pose rows that fix the frame (K,): :meth:`PoseGraph.default_anchors` (``anchor``, else FIX, else 0)."""
     return graph.default_anchors(anchor)
+
+
+def problem_at(source: object, poses: ArrayLike | None = None, **options) -> tuple[Problem, Array]:
+    """The problem a consumer works on and the poses to linearize at: how the analyses (covariances, the
+    square-root system, degrees of freedom) take "a result, a problem or a graph" without re-listing options.
+
+    Parameters
+    ----------
+    source : SolverResult, Problem or PoseGraph
+        A result carries its problem and its optimum (``result.poses``, unless ``poses`` is given). A
+        Problem needs ``poses``. A graph takes the solvers' keywords ``gauge, anchor, prior_info,
+        error`` (their defaults when None) and ``poses`` (default ``graph.poses``).
+    poses : array_like, shape (N, 3), optional
+    **options
+        ``gauge``, ``anchor``, ``prior_info``, ``error``: only with a graph; a result or a Problem
+        already holds them (change them with ``problem.with_options(...)``).
+
+    Returns
+    -------
+    problem : Problem
+    poses : ndarray, shape (N, 3)
+    """
+    given = {k: v for k, v in options.items() if v is not None}
+    if isinstance(source, PoseGraph):
+        x = source.checked_poses(poses)
+        return Problem.build(source, poses=x, **given), x
+    problem = source if isinstance(source, Problem) else getattr(source, "problem", None)
+    if not isinstance(problem, Problem):
+        raise TypeError(f"expected a SolverResult, a Problem or a PoseGraph, got {type(source).__name__}")
+    if given:
+        raise ValueError(
+            f"{', '.join(sorted(given))}: the options come from the {type(source).__name__}'s problem; "
+            "pass a problem.with_options(...) instead of repeating them"
+        )
+    if poses is None:
+        if source is problem:
+            raise ValueError("with a Problem, give the poses to linearize at (normally the optimum)")
+        poses = source.poses
+    return problem, problem.graph.checked_poses(poses)

@@ -228,8 +228,13 @@ class RobustNormalEquations:
 
     def rho_and_weight(self, s: Array) -> tuple[Array, Array]:
         """Per-edge robust cost and weight (M,) of the squared errors ``s`` (M,)."""
+        return self.weights_of(self.kernel, self.mask, s)
+
+    @staticmethod
+    def weights_of(kernel: Kernel, mask: NDArray[np.bool_], s: Array) -> tuple[Array, Array]:
+        """``rho(s_k)`` and ``rho'(s_k)`` (M,) on the ``mask`` edges; ``s_k`` and 1 (quadratic) elsewhere."""
         rho, w = s.copy(), np.ones_like(s)
-        rho[self.mask], w[self.mask] = self.kernel.rho_and_weight(s[self.mask])
+        rho[mask], w[mask] = kernel.rho_and_weight(s[mask])
         return rho, w
 
     def _squared_errors(self, poses: Array, residuals: ArrayLike | None) -> tuple[Array, Array]:
@@ -285,6 +290,16 @@ def robustify(ne, kernel: str | Kernel | None, kernel_scale: float | None = None
             raise ValueError("kernel_scale was given without a kernel")
         return ne
     return RobustNormalEquations(ne, make_kernel(kernel, kernel_scale), robust_edge_mask(ne.graph, robust_edges))
+
+
+def irls_weights(problem, s: ArrayLike) -> Array:
+    """The IRLS weights ``rho'(s_k)`` (M,) of a :class:`~posegraph_lesson.optimize.problem.Problem`'s kernel at
+    the squared errors ``s`` (M,): 1 on the edges it keeps quadratic, and everywhere without a kernel."""
+    s = np.asarray(s, dtype=float)
+    if problem.kernel is None:
+        return np.ones_like(s)
+    kernel = make_kernel(problem.kernel, problem.kernel_scale)
+    return RobustNormalEquations.weights_of(kernel, robust_edge_mask(problem.graph, problem.robust_edges), s)[1]
 
 
 def final_weights(ne, poses: ArrayLike) -> Array | None:
