@@ -41,7 +41,7 @@ _MODULES = {
                      "stopping", "result", "engine", "solvers", "trust_region", "robust", "gnc", "initial", "auto"),
                     "optimize"),
     **dict.fromkeys(("covariance", "diagnostics", "consistency", "rejection", "sqrt_information",
-                     "marginalization", "arrivals", "incremental", "factor_tree", "tree_rebuild",
+                     "marginalization", "fixed_lag", "arrivals", "incremental", "factor_tree", "tree_rebuild",
                      "constrained_ordering", "peers"), "analysis"),
     **dict.fromkeys(("plotting", "widgets", "claims", "symbolic", "lambdified", "robust_demo"), "teach"),
     **dict.fromkeys(("catalogue", "judging", "comparisons", "case_inputs", "checks"), "exercises"),

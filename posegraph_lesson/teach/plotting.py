@@ -199,16 +199,21 @@ def plot_graph(
     label: str = "poses",
     color: str | None = None,
     show_loops: bool = True,
+    loop_width: float = 0.5,
     title: str | None = None,
+    **kwargs,
 ) -> Axes:
-    """Draw the pose chain and, in another colour, the loop-closure edges."""
+    """Draw the pose chain and, in another colour, the loop-closure edges (``loop_width`` points wide; thin and
+    half transparent by default, so that a map with hundreds of closures stays readable); ``kwargs`` style the chain
+    (:func:`plot_trajectory`)."""
     x = graph.poses if poses is None else np.asarray(poses, dtype=float)
-    ax = plot_trajectory(x, ax, label=label, color=color or COLORS["optimized"])
+    ax = plot_trajectory(x, ax, label=label, color=color or COLORS["optimized"], **kwargs)
     if show_loops:
         loops = graph.is_loop_closure
         if loops.any():
             segs = np.stack([x[graph.i[loops], :2], x[graph.j[loops], :2]], axis=1)
-            ax.add_collection(LineCollection(segs, colors=COLORS["loop"], linewidths=0.5, alpha=0.5,
+            ax.add_collection(LineCollection(segs, colors=COLORS["loop"], linewidths=loop_width,
+                                             alpha=0.5 if loop_width <= 0.5 else 1.0,
                                              label=f"loop closures ({int(loops.sum())})"))
     if title:
         ax.set_title(title)
@@ -298,12 +303,12 @@ def plot_curves(x: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | None =
 
 
 def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | None = None, *,
-                 xlabel: str = "number of poses N", ylabel: str, title: str | None = None,
+                 xlabel: str = "number of poses N", ylabel: str, title: str | None = None, reference_shift: float = 1.0,
                  reference_slopes: Sequence[float] = (1.0, 2.0), anchor: str | None = None) -> Axes:
-    """Log-log plot of quantities against problem size, with dashed reference slopes ``x^p``.
+    """Log-log plot of quantities against problem size, with grey reference slopes ``x^p``.
 
-    Each reference line ``c x^p`` passes through the first finite point of one curve (``anchor``,
-    default the first), so a curve parallel to it grows like ``x^p``.
+    Each reference line ``c x^p`` (its own dash pattern) passes through the first
+    finite point of one curve (``anchor``, default the first) times ``reference_shift``.
 
     Parameters
     ----------
@@ -315,6 +320,8 @@ def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | N
         Exponents ``p`` of the dashed guide lines (empty for none).
     anchor : str, optional
         Label of the curve the guide lines pass through.
+    reference_shift : float
+        Factor on the guide lines: 0.1 draws them a decade below a curve that would otherwise hide them.
     """
     ax = plot_curves(sizes, curves, ax, xlabel=xlabel, ylabel=ylabel, title=title, logx=True, logy=True)
     n = np.asarray(sizes, dtype=float)
@@ -324,7 +331,7 @@ def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | N
         base = np.asarray(curves[anchor] if anchor is not None else next(iter(curves.values())), dtype=float)
         ok = np.flatnonzero(np.isfinite(base) & (base > 0))
         if ok.size:
-            n0, y0 = n[ok[0]], base[ok[0]]
+            n0, y0 = n[ok[0]], reference_shift * base[ok[0]]
             # one dash pattern per guide line, so the legend tells them apart
             dashes = [(6, 3), (1.5, 2), (8, 2, 1.5, 2), (3, 3)]
             for k, p in enumerate(reference_slopes):

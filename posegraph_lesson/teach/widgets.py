@@ -131,13 +131,15 @@ def loop_closures_demo(n_loops: int = 1, *, ax: Axes | None = None) -> dict[str,
         "cost": float(res.cost),
     }
     ax = _truth_axes(ax, truth)
-    plotting.plot_trajectory(graph.poses, ax, label=f"odometry (RMS {out['initial_rms']:.2f} m)",
-                             color=plotting.COLORS["initial"])
-    plotting.plot_graph(graph, res.poses, ax, label=f"optimized (RMS {out['final_rms']:.2f} m)",
-                        color=plotting.COLORS["optimized"])
-    ax.set_title(f"{int(n_loops)} loop closures: RMS position error {out['final_rms']:.3f} m")
-    print(f"{int(n_loops)} loop closures: RMS error {out['initial_rms']:.3f} m (odometry) -> "
-          f"{out['final_rms']:.3f} m (optimized)")
+    closures = f"{int(n_loops)} loop closure{'' if int(n_loops) == 1 else 's'}"
+    plotting.plot_trajectory(res.poses, ax, label=f"optimized (RMS {out['final_rms']:.2f} m)",
+                             color=plotting.COLORS["optimized"])
+    # The odometry dashed and on top (with no closure the optimum is the odometry, and both stay visible), with
+    # its closures drawn where they pull: from a pose of lap 2 back to the pose of lap 1 it measures.
+    plotting.plot_graph(graph, graph.poses, ax, label=f"odometry (RMS {out['initial_rms']:.2f} m)",
+                        color=plotting.COLORS["initial"], loop_width=1.5, ls="--", zorder=3)
+    ax.set_title(f"{closures}: RMS position error {out['final_rms']:.3f} m")
+    print(f"{closures}: RMS error {out['initial_rms']:.3f} m (odometry) -> {out['final_rms']:.3f} m (optimized)")
     return out
 
 
@@ -202,7 +204,7 @@ def lambda_demo(log10_lambda: float = 0.0, *, damping: str = "identity", ax: Axe
     plotting.plot_trajectory(x_new, ax, label=f"after the LM step, F = {out['cost_after']:.1f}",
                              color=plotting.COLORS["lm"])
     ax.set_title(f"lambda = {lam:.3g}: |dx| = {out['step_norm']:.3g}")
-    ax.legend(loc="upper left", fontsize=8)
+    ax.legend(loc="center left", fontsize=8)                 # inside the arc, clear of the poses
     if ax2 is not None:
         grid = np.logspace(-4, 8, 49)
         steps = [solvers.damped_step(H, g, lam_k, damping) for lam_k in grid]
