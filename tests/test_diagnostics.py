@@ -141,3 +141,16 @@ def test_edge_chi2_plot_flags_the_outliers():
     assert f"({int(diagnostics.flag_edges(c).sum())} edges)" in ax.get_legend().get_texts()[0].get_text()
     with pytest.raises(ValueError, match="shape"):
         plotting.plot_edge_chi2(go, r.poses, c[:-1])
+
+
+def test_degrees_of_freedom_of_a_result_or_problem_use_their_gauge():
+    from posegraph_lesson import solvers
+
+    g, _ = synthetic.lesson_arc()
+    for gauge in ("anchor", "prior"):
+        result = solvers.gauss_newton(g, gauge=gauge, anchor=[0, 5])
+        counts = (diagnostics.degrees_of_freedom(result), diagnostics.degrees_of_freedom(result.problem),
+                  diagnostics.degrees_of_freedom(g, gauge=gauge, anchor=[0, 5]))
+        print(gauge, counts)
+        assert len(set(counts)) == 1
+    assert diagnostics.degrees_of_freedom(result) != diagnostics.degrees_of_freedom(g, gauge="none")

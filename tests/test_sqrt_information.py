@@ -97,3 +97,27 @@ def test_factor_nonzeros_predicts_suitesparse_qr_fill():
         f = S.qr_factor(w.J, ordering)
         big = int((np.abs(f.R.data) > 1e-10 * np.abs(f.R.data).max()).sum())
         assert abs(big - S.factor_nonzeros(H, f.perm)) <= 0.02 * big
+
+
+def test_a_result_carries_its_problem_into_the_square_root_system():
+    """``whitened_system(result)`` is the graph's with the run's options, at the run's optimum; for a robust
+    run ``J_w^T J_w`` is the information its covariances use (each edge's Omega scaled by its final weight)."""
+    from posegraph_lesson import covariance, solvers
+
+    graph = random_graph(11)
+    plain = solvers.gauss_newton(graph, gauge="prior", error="logmap")
+    by_result = S.whitened_system(plain)
+    by_graph = S.whitened_system(graph, plain.poses, gauge="prior", error="logmap")
+    gap = max(abs(by_result.J - by_graph.J).max(), np.abs(by_result.r - by_graph.r).max())
+    print(f"result vs graph with the same options: largest difference {gap:.1e}")
+    assert gap == 0.0
+    with pytest.raises(ValueError, match="problem"):
+        S.whitened_system(plain, gauge="anchor")  # the options come from the result
+
+    robust = solvers.levenberg_marquardt(graph, kernel="cauchy", robust_edges="all")
+    w = S.whitened_system(robust)
+    H, _ = covariance.posterior_information(robust)
+    err = rel_err(H, w.J.T @ w.J)
+    weights = robust.weights
+    print(f"robust: weights in [{weights.min():.3f}, {weights.max():.3f}]; J_w^T J_w vs H: {err:.1e}")
+    assert weights.min() < 0.99 and err < 1e-12
