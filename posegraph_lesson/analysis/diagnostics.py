@@ -154,11 +154,25 @@ def standardized_chi2(result, edges: ArrayLike, *, chunk: int = 300) -> Array:
     chunk : int
         Edges per block of right-hand sides (memory: ``3 chunk`` vectors of the state's size).
     """
+    return residual_chi2(result, result.problem.graph, edges, leverage=-1.0, chunk=chunk)
+
+
+def residual_chi2(result, graph: PoseGraph, edges: ArrayLike, *, leverage: float,
+                  chunk: int = 300) -> Array:
+    """``e_k^T (Sigma_k + leverage J_k H^-1 J_k^T)^-1 e_k`` (K,) of edges of ``graph`` at ``result.poses``.
+
+    H is ``result``'s information (:func:`~posegraph_lesson.analysis.covariance.posterior_information`) and
+    ``J_k`` the edge's Jacobian in its state. ``leverage=-1`` is the covariance a residual of the solved graph
+    has at its optimum (:func:`standardized_chi2`); ``+1`` that of an edge the solve did not use, its noise
+    plus its poses' uncertainty (the innovation test of :func:`posegraph_lesson.analysis.rejection.predicted_chi2`).
+    ``graph`` has ``result``'s poses (its own graph, or one with more edges). ``chunk`` edges share a block of
+    right-hand sides (memory: ``3 chunk`` vectors of the state's size).
+    """
     from ..optimize.linalg import make_solver
     from ..optimize.linearize import residuals as edge_residuals
     from .covariance import posterior_information
 
-    graph, x = result.problem.graph, result.poses
+    x = result.poses
     k = np.asarray(edges, dtype=np.int64).reshape(-1)
     H, var = posterior_information(result)
     solver = make_solver("auto")
@@ -176,6 +190,7 @@ def standardized_chi2(result, edges: ArrayLike, *, chunk: int = 300) -> Array:
         X = solver.solve(J.T) if J.size else np.zeros((H.shape[0], 0))
         for r, m in enumerate(rows):
             JHJ = J[3 * r:3 * r + 3] @ X[:, 3 * r:3 * r + 3]
-            S = np.linalg.inv(graph.info[k[m]]) - 0.5 * (JHJ + JHJ.T)
+            S = np.linalg.inv(graph.info[k[m]]) + leverage * 0.5 * (JHJ + JHJ.T)
+            # lstsq: with leverage -1 an edge that alone fixes its poses leaves S (near) singular.
             out[m] = float(e[m] @ np.linalg.lstsq(S, e[m], rcond=1e-12)[0])
     return out

@@ -39,7 +39,7 @@ from ..optimize.linearize import edge_costs
 from ..optimize.robust import loop_closure_mask
 from ..optimize.solvers import SolverResult, levenberg_marquardt
 from .consistency import ClosureSet, evidence, heaviest_consistent_set, noise_scale
-from .diagnostics import chi2_threshold, degrees_of_freedom, standardized_chi2
+from .diagnostics import chi2_threshold, degrees_of_freedom, residual_chi2, standardized_chi2
 
 #: A closure whose final weight is below this counts as rejected.
 REJECTED_WEIGHT = 0.1
@@ -172,32 +172,7 @@ def predicted_chi2(result: SolverResult, graph: PoseGraph, edges: NDArray[np.int
     chunk : int
         Edges per block of right-hand sides (memory: ``3 chunk`` vectors of the state's size).
     """
-    from ..core import se2
-    from ..optimize.linalg import make_solver
-    from ..optimize.linearize import residuals as edge_residuals
-    from .covariance import posterior_information
-
-    x = result.poses
-    k = np.asarray(edges, dtype=np.int64).reshape(-1)
-    H, var = posterior_information(result)
-    solver = make_solver("auto")
-    solver.factor(H)
-    e = edge_residuals(graph, x, error=result.problem.error)[k]
-    A, B = se2.between_jacobians(x[graph.i[k]], x[graph.j[k]], graph.z[k])
-    out = np.empty(len(k))
-    for c0 in range(0, len(k), chunk):
-        rows = np.arange(c0, min(c0 + chunk, len(k)))
-        J = np.zeros((3 * len(rows), H.shape[0]))
-        for blk, ends in ((A, graph.i[k]), (B, graph.j[k])):
-            for r, m in enumerate(rows):
-                if var[ends[m]] >= 0:
-                    J[3 * r:3 * r + 3, var[ends[m]]:var[ends[m]] + 3] = blk[m]
-        X = solver.solve(J.T)
-        for r, m in enumerate(rows):
-            JHJ = J[3 * r:3 * r + 3] @ X[:, 3 * r:3 * r + 3]
-            S = np.linalg.inv(graph.info[k[m]]) + 0.5 * (JHJ + JHJ.T)
-            out[m] = float(e[m] @ np.linalg.solve(S, e[m]))
-    return out
+    return residual_chi2(result, graph, edges, leverage=1.0, chunk=chunk)
 
 
 def _initial_estimate(graph: PoseGraph, kept: NDArray[np.bool_], confidence: float, max_iterations: int,
