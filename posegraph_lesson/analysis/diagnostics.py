@@ -16,7 +16,6 @@ chi-square with ``dof = (number of residual components) - (number of parameters 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,7 +26,7 @@ from ..core import se2
 from ..core.graph import PoseGraph
 from ..optimize.gauge import connected_pieces
 from ..optimize.linearize import edge_costs
-from ..optimize.problem import default_anchors
+from ..optimize.problem import Problem, problem_at
 
 Array = NDArray[np.float64]
 
@@ -52,12 +51,7 @@ def flag_edges(chi2: ArrayLike, confidence: float = 0.95, dim: int = EDGE_DIM) -
     return np.asarray(chi2, dtype=float) > chi2_threshold(confidence, dim)
 
 
-def degrees_of_freedom(
-    graph: PoseGraph,
-    *,
-    gauge: str = "anchor",
-    anchor: int | Sequence[int] | None = None,
-) -> int:
+def degrees_of_freedom(source: object, **options) -> int:
     """Residual components minus the parameters the data determine.
 
     ``3 M + 3 P - (3 N_free - 3 L)``: ``M`` edges, ``P`` priors (``gauge="prior"``: one per anchor
@@ -68,14 +62,15 @@ def degrees_of_freedom(
 
     Parameters
     ----------
-    graph : PoseGraph
-    gauge : {"anchor", "prior", "none"}
-    anchor : int or sequence of int, optional
-        The anchored (or prior) rows; default the file's FIX poses, else pose 0.
+    source : SolverResult, Problem or PoseGraph
+        What was solved: a result or a Problem carries its gauge and anchors; a graph takes the solvers'
+        ``gauge`` ({"anchor", "prior", "none"}, default "anchor") and ``anchor`` keywords (default the
+        file's FIX poses, else pose 0). See :func:`~posegraph_lesson.optimize.problem.problem_at`.
     """
-    if gauge not in ("anchor", "prior", "none"):
-        raise ValueError(f"unknown gauge {gauge!r}; use 'anchor', 'prior' or 'none'")
-    rows = np.unique(default_anchors(graph, anchor)) if gauge != "none" else np.zeros(0, np.int64)
+    poses = source.initial_poses if isinstance(source, Problem) else None  # the count does not depend on them
+    problem, _ = problem_at(source, poses, **options)
+    graph, gauge = problem.graph, problem.gauge
+    rows = np.unique(problem.anchors) if gauge != "none" else np.zeros(0, np.int64)
     k, labels = connected_pieces(graph)
     loose = k - len(np.unique(labels[rows]))
     n_free = graph.n_poses - (len(rows) if gauge == "anchor" else 0)
@@ -159,11 +154,25 @@ def standardized_chi2(result, edges: ArrayLike, *, chunk: int = 300) -> Array:
     chunk : int
         Edges per block of right-hand sides (memory: ``3 chunk`` vectors of the state's size).
     """
+    return residual_chi2(result, result.problem.graph, edges, leverage=-1.0, chunk=chunk)
+
+
+def residual_chi2(result, graph: PoseGraph, edges: ArrayLike, *, leverage: float,
+                  chunk: int = 300) -> Array:
+    """``e_k^T (Sigma_k + leverage J_k H^-1 J_k^T)^-1 e_k`` (K,) of edges of ``graph`` at ``result.poses``.
+
+    H is ``result``'s information (:func:`~posegraph_lesson.analysis.covariance.posterior_information`) and
+    ``J_k`` the edge's Jacobian in its state. ``leverage=-1`` is the covariance a residual of the solved graph
+    has at its optimum (:func:`standardized_chi2`); ``+1`` that of an edge the solve did not use, its noise
+    plus its poses' uncertainty (the innovation test of :func:`posegraph_lesson.analysis.rejection.predicted_chi2`).
+    ``graph`` has ``result``'s poses (its own graph, or one with more edges). ``chunk`` edges share a block of
+    right-hand sides (memory: ``3 chunk`` vectors of the state's size).
+    """
     from ..optimize.linalg import make_solver
     from ..optimize.linearize import residuals as edge_residuals
     from .covariance import posterior_information
 
-    graph, x = result.problem.graph, result.poses
+    x = result.poses
     k = np.asarray(edges, dtype=np.int64).reshape(-1)
     H, var = posterior_information(result)
     solver = make_solver("auto")
@@ -181,6 +190,7 @@ def standardized_chi2(result, edges: ArrayLike, *, chunk: int = 300) -> Array:
         X = solver.solve(J.T) if J.size else np.zeros((H.shape[0], 0))
         for r, m in enumerate(rows):
             JHJ = J[3 * r:3 * r + 3] @ X[:, 3 * r:3 * r + 3]
-            S = np.linalg.inv(graph.info[k[m]]) - 0.5 * (JHJ + JHJ.T)
+            S = np.linalg.inv(graph.info[k[m]]) + leverage * 0.5 * (JHJ + JHJ.T)
+            # lstsq: with leverage -1 an edge that alone fixes its poses leaves S (near) singular.
             out[m] = float(e[m] @ np.linalg.lstsq(S, e[m], rcond=1e-12)[0])
     return out
