@@ -1,9 +1,10 @@
 r"""A fixed-lag (sliding-window) smoother with a marginalization prior, and first-estimate Jacobians.
 
-Poses arrive in row order; the last ``window`` of them are optimized by Gauss-Newton, older ones are
-eliminated by the Schur complement (:func:`posegraph_lesson.analysis.marginalization.schur_complement`), and
-what they told the rest stays as a dense quadratic prior ``2 g^T d + d^T H d`` on their neighbours. The
-prior's ``H`` is frozen: it holds Jacobians evaluated where the eliminated factors were linearized.
+Poses arrive in row order; the last ``window`` of them stay in the window between arrivals (an arrival's
+Gauss-Newton runs on them and the new pose), older ones are eliminated by the Schur complement
+(:func:`posegraph_lesson.analysis.marginalization.schur_complement`), and what they told the rest stays as
+a dense quadratic prior ``2 g^T d + d^T H d`` on their neighbours. The prior's ``H`` is frozen: it holds
+Jacobians evaluated where the eliminated factors were linearized.
 
 **Consistency** (Huang, Mourikis and Roumeliotis 2009/2010; Leutenegger et al. 2015, OKVIS). With only
 relative measurements the objective does not change under a common rigid motion of every pose: at any point
@@ -217,7 +218,7 @@ def sliding_window(
     step_tol: float = 1e-10,
     error: str = "lesson",
 ) -> SlidingWindowResult:
-    """A fixed-lag smoother: poses arrive in row order, the last ``window`` are optimized, older ones marginalized.
+    """A fixed-lag smoother: poses arrive in row order, the last ``window`` are kept, older ones marginalized.
 
     At step t pose t arrives (initialized by chaining the file's relative guess onto pose t-1) with the
     edges whose later end is t. Gauss-Newton runs on the window with the marginalization prior; then the
@@ -230,7 +231,8 @@ def sliding_window(
     graph : PoseGraph
         Poses in arrival order (row order).
     window : int
-        Number of poses optimized at once (>= 1).
+        Number of poses kept between arrivals (>= 1): an arrival's Gauss-Newton runs on these and the new
+        pose, then the oldest leaves when there are more than ``window``.
     anchor : int or None
         The pose held fixed (known exactly; edges to it are never dropped). None: no pose is fixed, pose 0
         is a variable like the others and only ``prior_info`` (if given) holds the global frame.
