@@ -237,7 +237,6 @@ def same_up_to_row_signs(R: ArrayLike, L_T: ArrayLike) -> Array:
 
 
 def factor_nonzeros(H: sp.spmatrix, perm: ArrayLike | None = None) -> int:
-<<<<<<< ours
     """Structural nonzeros of the Cholesky factor of ``H[perm][:, perm]``: an upper bound on those of R from QR.
 
     For a Jacobian of full column rank, R's pattern is contained in the Cholesky factor's pattern of
@@ -245,15 +244,6 @@ def factor_nonzeros(H: sp.spmatrix, perm: ArrayLike | None = None) -> int:
     Edenbrandt and Gilbert). The pattern is found here by symbolic elimination along the elimination tree:
     column j of the factor holds the nonzeros of ``H[j:, j]`` and those of its children's columns. No
     arithmetic, so the count is the same on every machine.
-=======
-    """Structural nonzeros of the Cholesky factor of ``H[perm][:, perm]``, which bound those of R from QR.
-
-    For a Jacobian of full column rank, R's pattern is contained in the Cholesky factor's pattern of
-    ``P^T J^T J P`` (George and Heath), with equality when J has the strong Hall property. The pattern is
-    found here by symbolic elimination along the elimination tree: column j of the
-    factor holds the nonzeros of ``H[j:, j]`` and those of its children's columns. No arithmetic, so the
-    count is the same on every machine.
->>>>>>> theirs
 
     Parameters
     ----------
