@@ -131,7 +131,7 @@ def bench_map(name: str, args, rows: list[dict]) -> dict:
         # 1000 random closures fill the factor of H (each joins two far places): fewer seeds there.
         for seed in (args.big_seeds if big or count >= 1000 else args.seeds):
             go, out = synthetic.add_outliers(graph, count, kind=kind, seed=seed)
-            mask = robust.loop_closure_mask(go)
+            mask = go.is_loop_closure
             for kernel in (None, *KERNELS):
                 cap = args.ls_iterations if kernel is None else args.max_iterations
                 poses, w, its, dt, stop = run_ours(go, kernel, cap)

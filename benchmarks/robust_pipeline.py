@@ -72,7 +72,7 @@ def gtsam_gnc(graph, x0: np.ndarray, loss: str):
     result = opt.optimize()
     dt = time.perf_counter() - t0
     w = np.asarray(opt.getWeights())[: graph.n_edges]
-    return peers.gtsam_poses(result, graph.n_poses), robust.loop_closure_mask(graph) & (w < 0.5), dt
+    return peers.gtsam_poses(result, graph.n_poses), graph.is_loop_closure & (w < 0.5), dt
 
 
 def gtsam_ls(graph, x0: np.ndarray) -> np.ndarray:
@@ -92,7 +92,7 @@ def ours(graph, label: str):
         rej = r.rejected
     elif label == "dcs":
         r = levenberg_marquardt(graph, init="odometry", kernel="dcs", max_iterations=100)
-        rej = robust.loop_closure_mask(graph) & (r.weights < 0.1)
+        rej = graph.is_loop_closure & (r.weights < 0.1)
     else:
         r = gnc(graph, loss=label.split("_")[1])
         rej = r.rejected

@@ -95,7 +95,7 @@ def test_gnc_rejects_random_closures_on_a_calibrated_world(world_with_outliers, 
     assert recall == 1.0 and precision >= 0.6  # TLS cuts a few right closures at the 0.99 quantile
     assert rms < (0.05 if loss == "tls" else 0.3)  # GM keeps a pull on every closure: it ends near, not at
     assert res.method == f"gnc_{loss}"
-    assert np.array_equal(res.rejected, robust.loop_closure_mask(bad) & (res.weights < 0.5))
+    assert np.array_equal(res.rejected, bad.is_loop_closure & (res.weights < 0.5))
 
 
 @pytest.mark.skipif(not peers.have_gtsam(), reason="GTSAM not installed")

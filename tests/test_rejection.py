@@ -17,7 +17,7 @@ import pytest
 from conftest import needs_data
 
 import posegraph_lesson
-from posegraph_lesson import datasets, robust, se2, synthetic
+from posegraph_lesson import datasets, se2, synthetic
 from posegraph_lesson.analysis.consistency import ClosureSet, evidence, heaviest_consistent_set, noise_scale
 from posegraph_lesson.analysis.diagnostics import standardized_chi2
 from posegraph_lesson.analysis.rejection import predicted_chi2, sampled_corrected_chi2
@@ -68,7 +68,7 @@ def test_pair_covariance_matches_the_linearized_cycle():
     graph, truth = synthetic.manhattan_world(40, seed=5, loop_probability=0.8, noise_xy=0.0, noise_theta=0.0)
     rng = np.random.default_rng(0)
     graph.info = synthetic.random_information(rng, graph.n_edges)
-    lc = np.flatnonzero(robust.loop_closure_mask(graph))
+    lc = np.flatnonzero(graph.is_loop_closure)
     cs = ClosureSet.from_graph(graph, lc)
     for a, b in rng.choice(len(lc), size=(4, 2), replace=False):
         ours = cs.pair_covariance(np.array([a]), np.array([b]))[0]
@@ -79,7 +79,7 @@ def test_pair_covariance_matches_the_linearized_cycle():
 
 def test_right_pairs_follow_the_chi_square_law(world):
     """The world's information is the true noise: pair statistics of right closures are chi2 with 3 dof."""
-    lc = np.flatnonzero(robust.loop_closure_mask(world))
+    lc = np.flatnonzero(world.is_loop_closure)
     cs = ClosureSet.from_graph(world, lc)
     rng = np.random.default_rng(1)
     p, q = rng.integers(0, len(lc), (2, 4000))
@@ -92,7 +92,7 @@ def test_right_pairs_follow_the_chi_square_law(world):
 
 def test_a_wrong_closure_conflicts_with_the_right_ones(world):
     g, out = synthetic.add_outliers(world, 1, kind="random", seed=2)
-    lc = np.flatnonzero(robust.loop_closure_mask(g))
+    lc = np.flatnonzero(g.is_loop_closure)
     cs = ClosureSet.from_graph(g, lc)
     p, q, _ = cs.conflicts(16.27)
     bad = np.flatnonzero(out[lc])[0]
@@ -129,7 +129,7 @@ def _check_robust_solve(graph, reference, kind, count, group_size, seed):
     res = posegraph_lesson.robust_solve(bad)
     assert res.rejected.shape == out.shape and res.weights.shape == out.shape
     assert np.all(res.rejected[out]), f"wrong closures kept: {np.flatnonzero(out & ~res.rejected)}"
-    assert not np.any(res.rejected & ~robust.loop_closure_mask(bad))  # odometry is never rejected
+    assert not np.any(res.rejected & ~bad.is_loop_closure)  # odometry is never rejected
     assert _rms(res.poses, reference) < 0.05
 
 
@@ -198,7 +198,7 @@ def test_robust_solve_finds_a_wrong_closure_that_only_long_chains_contradict():
 def test_predicted_chi2_is_the_rise_of_the_optimal_cost(world):
     """Adding one measurement to a least-squares problem raises its optimum by the innovation statistic."""
     full = levenberg_marquardt(world, init="odometry", max_iterations=200)
-    closures = np.flatnonzero(robust.loop_closure_mask(world))
+    closures = np.flatnonzero(world.is_loop_closure)
     for k in np.random.default_rng(0).choice(closures, 4, replace=False):
         without = levenberg_marquardt(world.without_edges([k]), poses=full.poses, max_iterations=200)
         pred = predicted_chi2(without, world, np.array([k]))[0]
@@ -207,7 +207,7 @@ def test_predicted_chi2_is_the_rise_of_the_optimal_cost(world):
 
 def test_sampled_corrected_chi2_converges_to_the_exact_one(world):
     res = levenberg_marquardt(world, init="odometry")
-    closures = np.flatnonzero(robust.loop_closure_mask(world))
+    closures = np.flatnonzero(world.is_loop_closure)
     exact = standardized_chi2(res, closures)
     errors = [np.abs(sampled_corrected_chi2(res, closures, samples=s, seed=1) / exact - 1) for s in (250, 4000)]
     assert np.median(errors[1]) < 0.05 and errors[1].max() < 0.3

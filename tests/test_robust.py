@@ -103,10 +103,11 @@ def test_bad_kernel_options_are_refused():
         gauss_newton(g, kernel="l1")
 
 
-def test_loop_closure_mask_is_index_adjacency():
+def test_loop_closures_are_the_non_adjacent_edges():
     g, _ = synthetic.manhattan_world(200, seed=3)
     mask = robust.robust_edge_mask(g)
     np.testing.assert_array_equal(mask, np.abs(g.i - g.j) != 1)
+    np.testing.assert_array_equal(mask, g.is_loop_closure)
     assert mask[: g.n_poses - 1].sum() == 0 and mask[g.n_poses - 1 :].all()
     assert robust.robust_edge_mask(g, "all").all()
 
@@ -147,7 +148,7 @@ def test_prior_gauge_keeps_the_prior_quadratic():
     r = levenberg_marquardt(g, gauge="prior", kernel="dcs")
     k = robust.make_kernel("dcs")
     s = L.edge_costs(g, r.poses)
-    mask = robust.loop_closure_mask(g)
+    mask = g.is_loop_closure
     assert r.cost == pytest.approx(float(s[~mask].sum() + k.rho(s[mask]).sum()), rel=1e-10)
 
 
@@ -193,12 +194,12 @@ def test_a_planted_outlier_is_turned_off(solver):
     assert err_ls > 1.0 and err < 1e-3
     assert r.weights.shape == (go.n_edges,)
     assert np.all(r.weights[out] < 1e-2) and np.all(r.weights[~out] > 0.5)
-    np.testing.assert_array_equal(r.weights[~robust.loop_closure_mask(go)], 1.0)  # odometry stays quadratic
+    np.testing.assert_array_equal(r.weights[~go.is_loop_closure], 1.0)  # odometry stays quadratic
     assert ls.weights is None
     # The reported cost is the robust one.
     k = robust.make_kernel("dcs", 7.81)
     s = L.edge_costs(go, r.poses)
-    lc = robust.loop_closure_mask(go)
+    lc = go.is_loop_closure
     assert r.cost == pytest.approx(float(s[~lc].sum() + k.rho(s[lc]).sum()), rel=1e-10)
 
 

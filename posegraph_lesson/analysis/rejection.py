@@ -14,7 +14,7 @@ Three stages, each with a reason:
    solve repeated. From there every right closure has a small error and every wrong one a large one.
 3. **Final solve**: every closure left out is tested against that estimate (the innovation test,
    :func:`predicted_chi2`: its residual under its own covariance plus that of the estimate of its two
-   poses); those DCS would give at least half their weight there (``chi2 <= 3 Phi``) come back, and LM
+   poses); those whose DCS scale there would be at least 1/2 (weight at least 1/4, ``chi2 <= 3 Phi``) come back, and LM
    with DCS runs on the odometry, the kept and the returned closures, started from that estimate, with
    ``Phi`` the chi-square quantile times ``F*/dof`` of stage 2 (the noise level of the kept graph). A
    right closure that the vote dropped comes back; a wrong one stays out (weight 0), or near 0. Testing
@@ -36,7 +36,6 @@ from numpy.typing import NDArray
 
 from ..core.graph import PoseGraph
 from ..optimize.linearize import edge_costs
-from ..optimize.robust import loop_closure_mask
 from ..optimize.solvers import SolverResult, levenberg_marquardt
 from .consistency import ClosureSet, evidence, heaviest_consistent_set, noise_scale
 from .diagnostics import chi2_threshold, degrees_of_freedom, standardized_chi2
@@ -44,7 +43,7 @@ from .diagnostics import chi2_threshold, degrees_of_freedom, standardized_chi2
 #: A closure whose final weight is below this counts as rejected.
 REJECTED_WEIGHT = 0.1
 #: A dropped closure comes back when its predicted chi2 at the stage-2 estimate is at most this times Phi,
-#: where DCS would give it at least half its weight (``2 Phi / (Phi + chi2) >= 1/2``).
+#: where DCS's scale is at least 1/2 (``2 Phi / (Phi + chi2) >= 1/2``, a weight of at least 1/4).
 READMIT = 3.0
 
 
@@ -66,7 +65,7 @@ def consistent_closures(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5) -> 
         scale), ``gate`` (the threshold), ``conflicts`` (the conflicting pairs, two arrays of indices
         into ``closures``).
     """
-    closures = np.flatnonzero(loop_closure_mask(graph))
+    closures = np.flatnonzero(graph.is_loop_closure)
     cs = ClosureSet.from_graph(graph, closures)
     unary = cs.unary_chi2()
     quantile = chi2_threshold(confidence)
@@ -83,7 +82,7 @@ def consistent_closures(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5) -> 
             if scale * quantile < low:  # a gate below what was kept: test the pairs again
                 low = 0.01 * scale * quantile
                 p, q, v = cs.conflicts(low)
-    kept = ~loop_closure_mask(graph)
+    kept = ~graph.is_loop_closure
     kept[closures[keep]] = True
     bad = v > gate
     return {"closures": closures, "kept": kept, "unary": unary, "scale": scale, "gate": gate,
@@ -221,7 +220,7 @@ def _initial_estimate(graph: PoseGraph, kept: NDArray[np.bool_], confidence: flo
         ``F*/dof`` of the last kept graph.
     """
     kept = kept.copy()
-    closure = loop_closure_mask(graph)
+    closure = graph.is_loop_closure
     quantile = chi2_threshold(confidence)
     res = None
     for _ in range(rounds):
@@ -307,4 +306,4 @@ def sampled_corrected_chi2(result: SolverResult, edges: NDArray[np.int64], sampl
 
 def _rejected(graph: PoseGraph, weights: NDArray[np.float64] | None) -> NDArray[np.bool_]:
     w = np.ones(graph.n_edges) if weights is None else weights
-    return loop_closure_mask(graph) & (w < REJECTED_WEIGHT)
+    return graph.is_loop_closure & (w < REJECTED_WEIGHT)

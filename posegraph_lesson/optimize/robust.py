@@ -163,12 +163,6 @@ def make_kernel(kernel: str | Kernel, scale: float | None = None) -> Kernel:
     return Kernel(kernel, float(DEFAULT_SCALES[kernel] if scale is None else scale))
 
 
-def loop_closure_mask(graph: PoseGraph) -> NDArray[np.bool_]:
-    """Edges that are not odometry, shape (M,): the graph's
-    :attr:`~posegraph_lesson.core.graph.PoseGraph.is_loop_closure`."""
-    return graph.is_loop_closure
-
-
 def robust_edge_mask(graph: PoseGraph, robust_edges: str | ArrayLike = "loop_closures") -> NDArray[np.bool_]:
     """Which edges get the kernel, shape (M,).
 
@@ -180,7 +174,7 @@ def robust_edge_mask(graph: PoseGraph, robust_edges: str | ArrayLike = "loop_clo
     """
     if isinstance(robust_edges, str):
         if robust_edges == "loop_closures":
-            return loop_closure_mask(graph)
+            return graph.is_loop_closure
         if robust_edges == "all":
             return np.ones(graph.n_edges, dtype=bool)
         raise ValueError(f"unknown robust_edges {robust_edges!r}; use 'loop_closures', 'all' or a boolean mask")

@@ -77,7 +77,8 @@ def outliers_demo(n_outliers: int = 10, kernel: str = "dcs", log10_scale: float 
             segs = np.stack([res.poses[bad.i[sel], :2], res.poses[bad.j[sel], :2]], axis=1)
             ax.plot(*np.transpose(segs, (2, 1, 0)), color=colour, lw=0.8)
             ax.plot([], [], color=colour, lw=0.8, label=f"{label} ({int(sel.sum())})")
-    ax.legend(loc="best", fontsize=8)
+    # Below the axes: a map fills its panel, and a legend inside would cover part of it.
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2, fontsize=8)
     ax.set_title(f"{int(n_outliers)} {kind} wrong closures, {kernel}: RMS {shown} from the optimum")
     print(f"{int(n_outliers)} {kind} outliers, {kernel}"
           + ("" if kern is None else f" (scale {10.0 ** float(log10_scale):.3g})")
