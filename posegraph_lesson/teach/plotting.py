@@ -77,8 +77,8 @@ def describe_figure(fig: Figure) -> str:
 #: at a lower resolution (crisp) rather than stored large and scaled down by the browser.
 MAX_FIGURE_WIDTH_PX = 960
 #: Colours kept in a shown figure. A plot uses a handful of colours plus their anti-aliased blends, so a
-#: palette of 256 keeps it visually unchanged at about a third of the bytes of full colour.
-FIGURE_PALETTE_SIZE = 128
+#: palette of 64 keeps it visually unchanged at about a quarter of the bytes of full colour.
+FIGURE_PALETTE_SIZE = 64
 
 
 def compact_png(data: bytes) -> bytes:
@@ -303,12 +303,12 @@ def plot_curves(x: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | None =
 
 
 def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | None = None, *,
-                 xlabel: str = "number of poses N", ylabel: str, title: str | None = None,
+                 xlabel: str = "number of poses N", ylabel: str, title: str | None = None, reference_shift: float = 1.0,
                  reference_slopes: Sequence[float] = (1.0, 2.0), anchor: str | None = None) -> Axes:
-    """Log-log plot of quantities against problem size, with dashed reference slopes ``x^p``.
+    """Log-log plot of quantities against problem size, with grey reference slopes ``x^p``.
 
-    Each reference line ``c x^p`` passes through the first finite point of one curve (``anchor``,
-    default the first), so a curve parallel to it grows like ``x^p``.
+    Each reference line ``c x^p`` (its own dash pattern) passes through the first
+    finite point of one curve (``anchor``, default the first) times ``reference_shift``.
 
     Parameters
     ----------
@@ -320,6 +320,8 @@ def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | N
         Exponents ``p`` of the dashed guide lines (empty for none).
     anchor : str, optional
         Label of the curve the guide lines pass through.
+    reference_shift : float
+        Factor on the guide lines: 0.1 draws them a decade below a curve that would otherwise hide them.
     """
     ax = plot_curves(sizes, curves, ax, xlabel=xlabel, ylabel=ylabel, title=title, logx=True, logy=True)
     n = np.asarray(sizes, dtype=float)
@@ -329,7 +331,7 @@ def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | N
         base = np.asarray(curves[anchor] if anchor is not None else next(iter(curves.values())), dtype=float)
         ok = np.flatnonzero(np.isfinite(base) & (base > 0))
         if ok.size:
-            n0, y0 = n[ok[0]], base[ok[0]]
+            n0, y0 = n[ok[0]], reference_shift * base[ok[0]]
             # one dash pattern per guide line, so the legend tells them apart
             dashes = [(6, 3), (1.5, 2), (8, 2, 1.5, 2), (3, 3)]
             for k, p in enumerate(reference_slopes):
