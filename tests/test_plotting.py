@@ -43,6 +43,17 @@ def test_plot_trajectory(arc):
     assert len(ax.lines) == 1
 
 
+def test_plot_trajectory_heading_length(arc):
+    _, truth = arc
+    steps = np.linalg.norm(np.diff(truth[:, :2], axis=0), axis=1)
+    for length, expected in [(None, 0.3 * np.median(steps)), (0.8, 0.8)]:
+        ax = plotting.plot_trajectory(truth, headings=True, every=3, heading_length=length)
+        arrows = ax.collections[-1]
+        np.testing.assert_allclose(np.hypot(arrows.U, arrows.V), expected)
+        np.testing.assert_allclose(np.arctan2(arrows.V, arrows.U), truth[::3, 2], atol=1e-12)
+        plt.close(ax.figure)
+
+
 def test_plot_graph(arc):
     graph, _ = arc
     ax = plotting.plot_graph(graph, title="arc")
@@ -133,7 +144,10 @@ def test_plot_pose_frames():
     ax = plotting.plot_pose_frames(poses, labels=["x_i", "x_j"], title="frames")
     assert labelled(ax)
     assert [t.get_text() for t in ax.texts] == ["x_i", "x_j"]
+    assert [t.xyann for t in ax.texts] == [(-14, -12)] * 2
     assert ax.get_legend() is not None
+    ax = plotting.plot_pose_frames(poses, labels=["x_i", "x_j"], label_offset=(6, -14))
+    assert [t.xyann for t in ax.texts] == [(6, -14)] * 2
 
 
 def test_is_loop_closure(arc):

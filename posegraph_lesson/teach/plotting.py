@@ -172,9 +172,10 @@ def plot_trajectory(
     color: str | None = None,
     headings: bool = False,
     every: int = 1,
+    heading_length: float | None = None,
     **kwargs,
 ) -> Axes:
-    """Draw a trajectory (N, 3) as a line through the positions, optionally with heading arrows."""
+    """Draw a trajectory (N, 3) as a line; ``headings``: arrows ``heading_length`` m long (default 0.3 median step)."""
     x = np.asarray(poses, dtype=float)
     ax = _axes(ax)
     kwargs.setdefault("lw", 1.2)
@@ -183,7 +184,8 @@ def plot_trajectory(
     ax.plot(x[:, 0], x[:, 1], label=label, color=color, **kwargs)
     if headings:
         s = slice(None, None, max(1, every))
-        scale = 0.3 * float(np.median(np.linalg.norm(np.diff(x[:, :2], axis=0), axis=1))) if len(x) > 1 else 1.0
+        scale = heading_length or (
+            0.3 * float(np.median(np.linalg.norm(np.diff(x[:, :2], axis=0), axis=1))) if len(x) > 1 else 1.0)
         ax.quiver(
             x[s, 0], x[s, 1], scale * np.cos(x[s, 2]), scale * np.sin(x[s, 2]), color=color,
             angles="xy", scale_units="xy", scale=1.0, width=0.004,
@@ -342,7 +344,8 @@ def plot_scaling(sizes: ArrayLike, curves: Mapping[str, ArrayLike], ax: Axes | N
 
 
 def plot_pose_frames(poses: ArrayLike, ax: Axes | None = None, *, labels: Sequence[str] | None = None,
-                     length: float = 0.5, title: str | None = None) -> Axes:
+                     length: float = 0.5, title: str | None = None,
+                     label_offset: tuple[float, float] = (-14, -12)) -> Axes:
     """Draw poses (K, 3) as small coordinate frames: the body x axis (heading) and the body y axis.
 
     Parameters
@@ -350,7 +353,7 @@ def plot_pose_frames(poses: ArrayLike, ax: Axes | None = None, *, labels: Sequen
     poses : array_like, shape (K, 3) or (3,)
         ``[x, y, theta]`` in the world frame.
     labels : sequence of str, optional
-        A text label next to each pose's origin (e.g. ``"x_i"``).
+        A text label next to each pose's origin (e.g. ``"x_i"``), ``label_offset`` points from it.
     length : float
         Length of the drawn axes, in metres.
     """
@@ -363,7 +366,7 @@ def plot_pose_frames(poses: ArrayLike, ax: Axes | None = None, *, labels: Sequen
               scale=1.0, width=0.006, label="body y axis")
     ax.plot(x[:, 0], x[:, 1], "ko", ms=3)
     for k, lab in enumerate(labels or []):
-        ax.annotate(lab, (x[k, 0], x[k, 1]), textcoords="offset points", xytext=(-14, -12))
+        ax.annotate(lab, (x[k, 0], x[k, 1]), textcoords="offset points", xytext=label_offset)
     pad = 1.5 * length
     ax.set_xlim(x[:, 0].min() - pad, x[:, 0].max() + pad)
     ax.set_ylim(x[:, 1].min() - pad, x[:, 1].max() + pad)
