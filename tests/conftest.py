@@ -51,7 +51,7 @@ def assert_not_written(r) -> None:
 #   integration  the module starts kernels, the grader, nbgrader, a Dask cluster, a book build or a browser;
 #   realmap      the test reads a real map (it carries `needs_data`).
 INTEGRATION_MODULES = frozenset({
-    "test_blas_kernel", "test_book", "test_book_reader", "test_browser", "test_cluster", "test_feedback",
+    "test_blas_kernel", "test_book", "test_book_reader", "test_browser", "test_cli", "test_cluster", "test_feedback",
     "test_grading", "test_kernelspec", "test_nbgrader", "test_readme_commands", "test_sandbox",
     "test_student_setup", "test_notebook_structure", "test_notebook_outputs", "test_exercises",
 })

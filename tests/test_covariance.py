@@ -169,6 +169,7 @@ def test_anchor_to_prior_about_another_anchor(manhattan):
     assert _rel(prior, cv.anchor_to_prior(anchored, x, 12, P)) < 1e-9
 
 
+@pytest.mark.slow
 def test_monte_carlo_matches_inverse_hessian():
     """Laplace: re-measured, re-solved estimates scatter with covariance H^-1 (not 2 H^-1 or H^-1 / 2)."""
     graph, _ = synthetic.lesson_arc()

@@ -86,6 +86,7 @@ def test_an_answer_built_on_an_inverse_scores_zero(task, fn, name):
     assert f"it calls {name}, which this task rules out" in result.report()
 
 
+@pytest.mark.slow
 def test_the_grader_gives_zero_to_an_answer_inverting_all_of_h(tmp_path):
     """The same tripwire in the grader's cell, in a real kernel: the full inverse earns nothing, the rest stays."""
     import json

@@ -104,6 +104,7 @@ def test_first_estimate_jacobians_keep_the_gauge_null_and_relinearizing_does_not
     assert cur[-1, 1] > 1e-5  # the global heading gains information no measurement carries
 
 
+@pytest.mark.slow
 def test_first_estimate_jacobians_keep_the_heading_uncertainty_of_the_batch_solution():
     g = multi_hop_world(0, n=40)
     prior = np.diag([1e4, 1e4, 1e4])

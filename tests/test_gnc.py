@@ -85,6 +85,7 @@ def world_with_outliers():
     return world, bad, out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("loss", ["tls", "gm"])
 def test_gnc_rejects_random_closures_on_a_calibrated_world(world_with_outliers, loss):
     world, bad, out = world_with_outliers
@@ -98,6 +99,7 @@ def test_gnc_rejects_random_closures_on_a_calibrated_world(world_with_outliers, 
     assert np.array_equal(res.rejected, bad.is_loop_closure & (res.weights < 0.5))
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not peers.have_gtsam(), reason="GTSAM not installed")
 def test_gnc_tls_rejects_what_gtsams_gnc_rejects(world_with_outliers):
     world, bad, out = world_with_outliers

@@ -451,6 +451,7 @@ def test_chordal_is_exact_on_ring_groundtruth():
     assert_same_poses(aligned(x, g.poses), g.poses, 1e-4)  # the file's 6 printed decimals
 
 
+@pytest.mark.slow
 def test_chordal_survives_a_wrong_turn_count_that_misleads_the_tree():
     """Heading noise that drifts a long tree path past pi: the tree unwraps some closure wrong, chordal does not."""
     g, truth, _ = spiral(turns=6, per_turn=40, noise_xy=0.01, noise_theta=0.2, seed=0)

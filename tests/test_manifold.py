@@ -77,6 +77,7 @@ def test_boxplus_boxminus():
     np.testing.assert_allclose(step[:, :2] - x[:, :2], np.c_[np.cos(x[:, 2]), np.sin(x[:, 2])], atol=1e-14)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seam", [False, True])
 def test_local_jacobians_match_sympy_and_finite_differences(seam):
     xi, xj, z = random_edges(5, seam=seam)

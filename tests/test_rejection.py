@@ -63,6 +63,7 @@ def _oracle_pair_covariance(graph, p, q, h=1e-6):
     return J @ S @ J.T
 
 
+@pytest.mark.slow
 def test_pair_covariance_matches_the_linearized_cycle():
     """Noise-free measurements (every cycle the identity), information of varied size per edge."""
     graph, truth = synthetic.manhattan_world(40, seed=5, loop_probability=0.8, noise_xy=0.0, noise_theta=0.0)
@@ -205,6 +206,7 @@ def test_predicted_chi2_is_the_rise_of_the_optimal_cost(world):
         assert pred == pytest.approx(full.cost - without.cost, rel=0.02, abs=1e-6)
 
 
+@pytest.mark.slow
 def test_sampled_corrected_chi2_converges_to_the_exact_one(world):
     res = levenberg_marquardt(world, init="odometry")
     closures = np.flatnonzero(world.is_loop_closure)

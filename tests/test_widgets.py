@@ -71,6 +71,7 @@ def test_loop_world_rejects_too_many_closures():
         synthetic.loop_world(41)
 
 
+@pytest.mark.slow
 def test_larger_lambda_gives_a_shorter_step_closer_to_the_gradient():
     w = widgets.lambda_widget()
     res = [_set(w, "log10 lambda", v) for v in (-4.0, 0.0, 2.0, 4.0, 8.0)]
