@@ -53,7 +53,7 @@ def assert_not_written(r) -> None:
 INTEGRATION_MODULES = frozenset({
     "test_blas_kernel", "test_book", "test_book_reader", "test_browser", "test_cli", "test_cluster", "test_feedback",
     "test_grading", "test_kernelspec", "test_nbgrader", "test_readme_commands", "test_sandbox",
-    "test_student_setup", "test_notebook_structure", "test_notebook_outputs", "test_exercises",
+    "test_student_setup", "test_notebook_structure", "test_notebook_outputs", "test_notebook_size", "test_exercises",
 })
 
 
