@@ -141,7 +141,7 @@ def robust_solve(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5,
     candidates = kept.copy()
     dropped = np.flatnonzero(~kept)
     if dropped.size:
-        candidates[dropped[predicted_chi2(first, graph, dropped) <= READMIT * phi]] = True
+        candidates[dropped[_readmissible(graph, kept, first, dropped, quantile, max_iterations, linear_solver)]] = True
     stage1["readmitted"] = candidates & ~kept
     final = levenberg_marquardt(graph.without_edges(np.flatnonzero(~candidates)), poses=first.poses, kernel="dcs",
                                 kernel_scale=phi, max_iterations=max_iterations, linear_solver=linear_solver)
@@ -252,6 +252,16 @@ def sampled_corrected_chi2(result: SolverResult, edges: NDArray[np.int64], sampl
     ``Sigma_k - J_k H^-1 J_k^T`` is not positive definite (nearly all the information on its relative
     pose is its own) gets ``inf``. Relative error of the covariance estimate about ``sqrt(2 / samples)``.
     """
+    e, S = _sampled_residual_covariance(result, edges, samples, seed)
+    out = np.full(len(e), np.inf)
+    pd = np.all(np.linalg.eigvalsh(S) > 0, axis=1)
+    out[pd] = np.einsum("ki,ki->k", e[pd], np.linalg.solve(S[pd], e[pd][..., None])[..., 0])
+    return out
+
+
+def _sampled_residual_covariance(result: SolverResult, edges: NDArray[np.int64], samples: int,
+                                 seed: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Residuals (K, 3) and sampled ``Sigma_k - J_k H^-1 J_k^T`` (K, 3, 3) of edges of a solved graph."""
     from ..core import se2
     from ..optimize.linalg import make_solver
     from ..optimize.linearize import residuals as edge_residuals
@@ -273,11 +283,53 @@ def sampled_corrected_chi2(result: SolverResult, edges: NDArray[np.int64], sampl
     rows = np.where(var >= 0, var, H.shape[0])[:, None] + np.arange(3)  # (N, 3) rows of dx of each pose
     r = np.einsum("kij,kjs->kis", A[k], dx[rows[graph.i[k]]]) + np.einsum("kij,kjs->kis", B[k], dx[rows[graph.j[k]]])
     S = np.linalg.inv(graph.info[k]) - np.einsum("kis,kjs->kij", r, r) / samples
-    e = edge_residuals(graph, x, error=result.problem.error)[k]
-    out = np.full(len(k), np.inf)
-    pd = np.all(np.linalg.eigvalsh(S) > 0, axis=1)
-    out[pd] = np.einsum("ki,ki->k", e[pd], np.linalg.solve(S[pd], e[pd][..., None])[..., 0])
-    return out
+    return edge_residuals(graph, x, error=result.problem.error)[k], S
+
+
+def block_noise(result: SolverResult, edges: NDArray[np.int64], samples: int = 64,
+                seed: int = 0) -> tuple[float, float]:
+    """Noise levels of the translation and the rotation parts of edges of a solved graph: ``(s_t, s_r)``.
+
+    Each is the mean, over the edges, of the leverage-corrected chi2 of that block alone per degree of
+    freedom (``e_t^T S_tt^-1 e_t / 2`` and ``e_r^2 / S_rr``, with ``S = Sigma_k - J_k H^-1 J_k^T`` estimated
+    by sampling as in :func:`sampled_corrected_chi2`), 1 for a block whose information is right. A file
+    can be conservative by different factors on the two: intel's translation information is about ten
+    times more conservative than its rotation information, so one level for both (``F*/dof``) judges a
+    wrong closure whose heading happens to be right ten times too leniently. ``nan`` where fewer than ten
+    edges give a positive block.
+    """
+    e, S = _sampled_residual_covariance(result, edges, samples, seed)
+    out = []
+    for blk in (slice(0, 2), slice(2, 3)):
+        Sb, eb = S[:, blk, blk], e[:, blk]
+        pd = np.all(np.linalg.eigvalsh(Sb) > 0, axis=1)
+        t = np.einsum("ki,ki->k", eb[pd], np.linalg.solve(Sb[pd], eb[pd][..., None])[..., 0])
+        out.append(float(np.mean(t)) / eb.shape[1] if pd.sum() >= 10 else float("nan"))
+    return out[0], out[1]
+
+
+def _readmissible(graph: PoseGraph, kept: NDArray[np.bool_], first: SolverResult, dropped: NDArray[np.int64],
+                  quantile: float, max_iterations: int, linear_solver: str) -> NDArray[np.bool_]:
+    """Stage 3's test of the left-out edges (mask (len(dropped),)): predicted chi2 <= READMIT Phi.
+
+    The test runs in units where translation and rotation have one noise level: every edge's
+    information is rescaled by the blocks' levels that the kept closures show (:func:`block_noise`), the
+    kept graph is solved again from ``first`` in those units, and ``Phi`` is the quantile times its
+    ``F*/dof``. Where the levels cannot be estimated the file's units are kept.
+    """
+    closure = loop_closure_mask(graph)
+    s_t, s_r = block_noise(first, np.flatnonzero(closure[kept]))
+    test, res = graph, first
+    if np.isfinite(s_t) and np.isfinite(s_r) and s_t > 0 and s_r > 0:
+        d = 1.0 / np.sqrt([s_t, s_t, s_r])
+        test = graph.copy()
+        test.info = graph.info * d[:, None] * d[None, :]
+        kept_graph = test.without_edges(np.flatnonzero(~kept))
+        res = levenberg_marquardt(kept_graph, poses=first.poses, max_iterations=max_iterations,
+                                  linear_solver=linear_solver)
+    dof = degrees_of_freedom(res.problem.graph)
+    phi = quantile * (max(res.cost / dof, 1e-12) if dof > 0 else 1.0)
+    return predicted_chi2(res, test, dropped) <= READMIT * phi
 
 
 def _rejected(graph: PoseGraph, weights: NDArray[np.float64] | None) -> NDArray[np.bool_]:
