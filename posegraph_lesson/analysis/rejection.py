@@ -290,21 +290,26 @@ def block_noise(result: SolverResult, edges: NDArray[np.int64], samples: int = 6
                 seed: int = 0) -> tuple[float, float]:
     """Noise levels of the translation and the rotation parts of edges of a solved graph: ``(s_t, s_r)``.
 
-    Each is the mean, over the edges, of the leverage-corrected chi2 of that block alone per degree of
-    freedom (``e_t^T S_tt^-1 e_t / 2`` and ``e_r^2 / S_rr``, with ``S = Sigma_k - J_k H^-1 J_k^T`` estimated
-    by sampling as in :func:`sampled_corrected_chi2`), 1 for a block whose information is right. A file
-    can be conservative by different factors on the two: intel's translation information is about ten
-    times more conservative than its rotation information, so one level for both (``F*/dof``) judges a
-    wrong closure whose heading happens to be right ten times too leniently. ``nan`` where fewer than ten
-    edges give a positive block.
+    Variance component estimation: at the optimum a residual has covariance ``s S_k`` with
+    ``S_k = Sigma_k - J_k H^-1 J_k^T``, so for each block ``b`` of the residual
+    ``s_b = sum_k e_b^T W_b e_b / sum_k tr(W_b S_bb)`` with ``W_b`` the inverse of ``Sigma_k``'s block
+    (``S`` estimated by sampling as in :func:`sampled_corrected_chi2`; the ratio is linear in it, so the
+    sampling adds noise, not bias); 1 for a block whose information is right. A file can be
+    conservative by different factors on the two: on intel the translation information is about ten
+    times more conservative than the rotation information, so one level for both (``F*/dof``) judges
+    a wrong closure whose heading happens to be right ten times too leniently. ``nan`` for fewer than
+    ten edges.
     """
     e, S = _sampled_residual_covariance(result, edges, samples, seed)
+    if len(e) < 10:
+        return float("nan"), float("nan")
+    sigma = np.linalg.inv(result.problem.graph.info[np.asarray(edges, dtype=np.int64).reshape(-1)])
     out = []
     for blk in (slice(0, 2), slice(2, 3)):
-        Sb, eb = S[:, blk, blk], e[:, blk]
-        pd = np.all(np.linalg.eigvalsh(Sb) > 0, axis=1)
-        t = np.einsum("ki,ki->k", eb[pd], np.linalg.solve(Sb[pd], eb[pd][..., None])[..., 0])
-        out.append(float(np.mean(t)) / eb.shape[1] if pd.sum() >= 10 else float("nan"))
+        W = np.linalg.inv(sigma[:, blk, blk])
+        num = np.einsum("ki,kij,kj->", e[:, blk], W, e[:, blk])
+        den = np.einsum("kij,kji->", W, S[:, blk, blk])
+        out.append(float(num / den) if den > 0 else float("nan"))
     return out[0], out[1]
 
 
