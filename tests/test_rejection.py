@@ -20,7 +20,7 @@ import posegraph_lesson
 from posegraph_lesson import datasets, robust, se2, synthetic
 from posegraph_lesson.analysis.consistency import ClosureSet, evidence, heaviest_consistent_set, noise_scale
 from posegraph_lesson.analysis.diagnostics import standardized_chi2
-from posegraph_lesson.analysis.rejection import predicted_chi2, sampled_corrected_chi2
+from posegraph_lesson.analysis.rejection import block_noise, predicted_chi2, sampled_corrected_chi2
 from posegraph_lesson.optimize.solvers import levenberg_marquardt
 
 
@@ -174,6 +174,43 @@ def test_robust_solve_leaves_out_what_the_clean_estimate_contradicts():
     res = posegraph_lesson.robust_solve(bad)
     assert np.all(res.weights[out] == 0.0)
     assert _rms(res.poses, reference) < 1e-3
+
+
+@needs_data
+def test_robust_solve_tests_translation_and_rotation_on_one_noise_level():
+    """Seed 4 draws a closure 585 -> 581 whose heading agrees with the odometry to 0.04 rad and whose
+    translation is 1.8 m off. Intel's translation information is about ten times more conservative than
+    its rotation information, so on one noise level its innovation statistic (2 Phi) is within what
+    right closures reach (1.5 Phi); on each block's own level it is far above them."""
+    graph = datasets.load("intel")
+    reference = levenberg_marquardt(graph, init="odometry").poses
+    bad, out = synthetic.add_outliers(graph, 100, kind="random", seed=4)
+    wrong = np.flatnonzero(out & (bad.i == 585) & (bad.j == 581))
+    assert wrong.size == 1
+    res = posegraph_lesson.robust_solve(bad)
+    assert np.all(res.weights[out] == 0.0)
+    assert _rms(res.poses, reference) < 1e-3
+    first = res.details["initial"]
+    kept = res.details["consistency"]["kept_after_check"]
+    s_t, s_r = block_noise(first, np.flatnonzero(robust.loop_closure_mask(bad)[kept]))
+    assert s_r > 5 * s_t
+
+
+@pytest.mark.parametrize(("t", "r"), [(1.0, 1.0), (0.25, 0.25), (1.0, 0.1), (10.0, 1.0)])
+def test_block_noise_finds_the_scale_of_each_block(world, t, r):
+    """On a world whose information is the true noise the levels are 1; information multiplied by ``t``
+    on translation and ``r`` on rotation shows levels near ``t`` and ``r`` (exactly ``c`` times the
+    calibrated ones for one factor ``c``: the optimum does not move)."""
+    scaled = world.copy()
+    d = np.sqrt([t, t, r])
+    scaled.info = world.info * d[:, None] * d[None, :]
+    closures = np.flatnonzero(robust.loop_closure_mask(world))
+    base = block_noise(levenberg_marquardt(world, init="odometry"), closures)
+    levels = block_noise(levenberg_marquardt(scaled, init="odometry"), closures)
+    assert base == pytest.approx((1.0, 1.0), abs=0.2)
+    if t == r:
+        assert levels == pytest.approx((t * base[0], r * base[1]), rel=1e-6)
+    assert levels[0] / levels[1] == pytest.approx(t / r, rel=0.5)
 
 
 @needs_data

@@ -14,7 +14,8 @@ Three stages, each with a reason:
    solve repeated. From there every right closure has a small error and every wrong one a large one.
 3. **Final solve**: every closure left out is tested against that estimate (the innovation test,
    :func:`predicted_chi2`: its residual under its own covariance plus that of the estimate of its two
-   poses); those DCS would give at least half their weight there (``chi2 <= 3 Phi``) come back, and LM
+   poses, in units where translation and rotation show one noise level, :func:`block_noise`); those DCS
+   would give at least half their weight there (``chi2 <= 3 Phi``) come back, and LM
    with DCS runs on the odometry, the kept and the returned closures, started from that estimate, with
    ``Phi`` the chi-square quantile times ``F*/dof`` of stage 2 (the noise level of the kept graph). A
    right closure that the vote dropped comes back; a wrong one stays out (weight 0), or near 0. Testing
