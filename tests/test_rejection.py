@@ -17,10 +17,10 @@ import pytest
 from conftest import needs_data
 
 import posegraph_lesson
-from posegraph_lesson import datasets, robust, se2, synthetic
+from posegraph_lesson import datasets, se2, synthetic
 from posegraph_lesson.analysis.consistency import ClosureSet, evidence, heaviest_consistent_set, noise_scale
 from posegraph_lesson.analysis.diagnostics import standardized_chi2
-from posegraph_lesson.analysis.rejection import predicted_chi2, sampled_corrected_chi2
+from posegraph_lesson.analysis.rejection import block_noise, predicted_chi2, sampled_corrected_chi2
 from posegraph_lesson.optimize.solvers import levenberg_marquardt
 
 
@@ -63,12 +63,13 @@ def _oracle_pair_covariance(graph, p, q, h=1e-6):
     return J @ S @ J.T
 
 
+@pytest.mark.slow
 def test_pair_covariance_matches_the_linearized_cycle():
     """Noise-free measurements (every cycle the identity), information of varied size per edge."""
     graph, truth = synthetic.manhattan_world(40, seed=5, loop_probability=0.8, noise_xy=0.0, noise_theta=0.0)
     rng = np.random.default_rng(0)
     graph.info = synthetic.random_information(rng, graph.n_edges)
-    lc = np.flatnonzero(robust.loop_closure_mask(graph))
+    lc = np.flatnonzero(graph.is_loop_closure)
     cs = ClosureSet.from_graph(graph, lc)
     for a, b in rng.choice(len(lc), size=(4, 2), replace=False):
         ours = cs.pair_covariance(np.array([a]), np.array([b]))[0]
@@ -79,7 +80,7 @@ def test_pair_covariance_matches_the_linearized_cycle():
 
 def test_right_pairs_follow_the_chi_square_law(world):
     """The world's information is the true noise: pair statistics of right closures are chi2 with 3 dof."""
-    lc = np.flatnonzero(robust.loop_closure_mask(world))
+    lc = np.flatnonzero(world.is_loop_closure)
     cs = ClosureSet.from_graph(world, lc)
     rng = np.random.default_rng(1)
     p, q = rng.integers(0, len(lc), (2, 4000))
@@ -92,7 +93,7 @@ def test_right_pairs_follow_the_chi_square_law(world):
 
 def test_a_wrong_closure_conflicts_with_the_right_ones(world):
     g, out = synthetic.add_outliers(world, 1, kind="random", seed=2)
-    lc = np.flatnonzero(robust.loop_closure_mask(g))
+    lc = np.flatnonzero(g.is_loop_closure)
     cs = ClosureSet.from_graph(g, lc)
     p, q, _ = cs.conflicts(16.27)
     bad = np.flatnonzero(out[lc])[0]
@@ -129,7 +130,7 @@ def _check_robust_solve(graph, reference, kind, count, group_size, seed):
     res = posegraph_lesson.robust_solve(bad)
     assert res.rejected.shape == out.shape and res.weights.shape == out.shape
     assert np.all(res.rejected[out]), f"wrong closures kept: {np.flatnonzero(out & ~res.rejected)}"
-    assert not np.any(res.rejected & ~robust.loop_closure_mask(bad))  # odometry is never rejected
+    assert not np.any(res.rejected & ~bad.is_loop_closure)  # odometry is never rejected
     assert _rms(res.poses, reference) < 0.05
 
 
@@ -177,6 +178,43 @@ def test_robust_solve_leaves_out_what_the_clean_estimate_contradicts():
 
 
 @needs_data
+def test_robust_solve_tests_translation_and_rotation_on_one_noise_level():
+    """Seed 4 draws a closure 585 -> 581 whose heading agrees with the odometry to 0.04 rad and whose
+    translation is 1.8 m off. Intel's translation information is about ten times more conservative than
+    its rotation information, so on one noise level its innovation statistic (2 Phi) is within what
+    right closures reach (1.5 Phi); on each block's own level it is far above them."""
+    graph = datasets.load("intel")
+    reference = levenberg_marquardt(graph, init="odometry").poses
+    bad, out = synthetic.add_outliers(graph, 100, kind="random", seed=4)
+    wrong = np.flatnonzero(out & (bad.i == 585) & (bad.j == 581))
+    assert wrong.size == 1
+    res = posegraph_lesson.robust_solve(bad)
+    assert np.all(res.weights[out] == 0.0)
+    assert _rms(res.poses, reference) < 1e-3
+    first = res.details["initial"]
+    kept = res.details["consistency"]["kept_after_check"]
+    s_t, s_r = block_noise(first, np.flatnonzero(bad.is_loop_closure[kept]))
+    assert s_r > 5 * s_t
+
+
+@pytest.mark.parametrize(("t", "r"), [(1.0, 1.0), (0.25, 0.25), (1.0, 0.1), (10.0, 1.0)])
+def test_block_noise_finds_the_scale_of_each_block(world, t, r):
+    """On a world whose information is the true noise the levels are 1; information multiplied by ``t``
+    on translation and ``r`` on rotation shows levels near ``t`` and ``r`` (exactly ``c`` times the
+    calibrated ones for one factor ``c``: the optimum does not move)."""
+    scaled = world.copy()
+    d = np.sqrt([t, t, r])
+    scaled.info = world.info * d[:, None] * d[None, :]
+    closures = np.flatnonzero(world.is_loop_closure)
+    base = block_noise(levenberg_marquardt(world, init="odometry"), closures)
+    levels = block_noise(levenberg_marquardt(scaled, init="odometry"), closures)
+    assert base == pytest.approx((1.0, 1.0), abs=0.2)
+    if t == r:
+        assert levels == pytest.approx((t * base[0], r * base[1]), rel=1e-6)
+    assert levels[0] / levels[1] == pytest.approx(t / r, rel=0.5)
+
+
+@needs_data
 @pytest.mark.slow
 @pytest.mark.parametrize(("kind", "count", "group_size"), [("random", 50, 10), ("consistent", 30, 30)])
 def test_robust_solve_on_m3500(kind, count, group_size):
@@ -198,16 +236,17 @@ def test_robust_solve_finds_a_wrong_closure_that_only_long_chains_contradict():
 def test_predicted_chi2_is_the_rise_of_the_optimal_cost(world):
     """Adding one measurement to a least-squares problem raises its optimum by the innovation statistic."""
     full = levenberg_marquardt(world, init="odometry", max_iterations=200)
-    closures = np.flatnonzero(robust.loop_closure_mask(world))
+    closures = np.flatnonzero(world.is_loop_closure)
     for k in np.random.default_rng(0).choice(closures, 4, replace=False):
         without = levenberg_marquardt(world.without_edges([k]), poses=full.poses, max_iterations=200)
         pred = predicted_chi2(without, world, np.array([k]))[0]
         assert pred == pytest.approx(full.cost - without.cost, rel=0.02, abs=1e-6)
 
 
+@pytest.mark.slow
 def test_sampled_corrected_chi2_converges_to_the_exact_one(world):
     res = levenberg_marquardt(world, init="odometry")
-    closures = np.flatnonzero(robust.loop_closure_mask(world))
+    closures = np.flatnonzero(world.is_loop_closure)
     exact = standardized_chi2(res, closures)
     errors = [np.abs(sampled_corrected_chi2(res, closures, samples=s, seed=1) / exact - 1) for s in (250, 4000)]
     assert np.median(errors[1]) < 0.05 and errors[1].max() < 0.3

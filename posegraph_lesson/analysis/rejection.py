@@ -14,7 +14,8 @@ Three stages, each with a reason:
    solve repeated. From there every right closure has a small error and every wrong one a large one.
 3. **Final solve**: every closure left out is tested against that estimate (the innovation test,
    :func:`predicted_chi2`: its residual under its own covariance plus that of the estimate of its two
-   poses); those DCS would give at least half their weight there (``chi2 <= 3 Phi``) come back, and LM
+   poses, in units where translation and rotation show one noise level, :func:`block_noise`); those whose
+   DCS scale there would be at least 1/2 (weight at least 1/4, ``chi2 <= 3 Phi``) come back, and LM
    with DCS runs on the odometry, the kept and the returned closures, started from that estimate, with
    ``Phi`` the chi-square quantile times ``F*/dof`` of stage 2 (the noise level of the kept graph). A
    right closure that the vote dropped comes back; a wrong one stays out (weight 0), or near 0. Testing
@@ -36,15 +37,14 @@ from numpy.typing import NDArray
 
 from ..core.graph import PoseGraph
 from ..optimize.linearize import edge_costs
-from ..optimize.robust import loop_closure_mask
 from ..optimize.solvers import SolverResult, levenberg_marquardt
 from .consistency import ClosureSet, evidence, heaviest_consistent_set, noise_scale
-from .diagnostics import chi2_threshold, degrees_of_freedom, standardized_chi2
+from .diagnostics import chi2_threshold, degrees_of_freedom, residual_chi2, standardized_chi2
 
 #: A closure whose final weight is below this counts as rejected.
 REJECTED_WEIGHT = 0.1
 #: A dropped closure comes back when its predicted chi2 at the stage-2 estimate is at most this times Phi,
-#: where DCS would give it at least half its weight (``2 Phi / (Phi + chi2) >= 1/2``).
+#: where DCS's scale is at least 1/2 (``2 Phi / (Phi + chi2) >= 1/2``, a weight of at least 1/4).
 READMIT = 3.0
 
 
@@ -66,7 +66,7 @@ def consistent_closures(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5) -> 
         scale), ``gate`` (the threshold), ``conflicts`` (the conflicting pairs, two arrays of indices
         into ``closures``).
     """
-    closures = np.flatnonzero(loop_closure_mask(graph))
+    closures = np.flatnonzero(graph.is_loop_closure)
     cs = ClosureSet.from_graph(graph, closures)
     unary = cs.unary_chi2()
     quantile = chi2_threshold(confidence)
@@ -83,7 +83,7 @@ def consistent_closures(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5) -> 
             if scale * quantile < low:  # a gate below what was kept: test the pairs again
                 low = 0.01 * scale * quantile
                 p, q, v = cs.conflicts(low)
-    kept = ~loop_closure_mask(graph)
+    kept = ~graph.is_loop_closure
     kept[closures[keep]] = True
     bad = v > gate
     return {"closures": closures, "kept": kept, "unary": unary, "scale": scale, "gate": gate,
@@ -141,7 +141,7 @@ def robust_solve(graph: PoseGraph, *, confidence: float = 1.0 - 1e-5,
     candidates = kept.copy()
     dropped = np.flatnonzero(~kept)
     if dropped.size:
-        candidates[dropped[predicted_chi2(first, graph, dropped) <= READMIT * phi]] = True
+        candidates[dropped[_readmissible(graph, kept, first, dropped, quantile, max_iterations, linear_solver)]] = True
     stage1["readmitted"] = candidates & ~kept
     final = levenberg_marquardt(graph.without_edges(np.flatnonzero(~candidates)), poses=first.poses, kernel="dcs",
                                 kernel_scale=phi, max_iterations=max_iterations, linear_solver=linear_solver)
@@ -172,32 +172,7 @@ def predicted_chi2(result: SolverResult, graph: PoseGraph, edges: NDArray[np.int
     chunk : int
         Edges per block of right-hand sides (memory: ``3 chunk`` vectors of the state's size).
     """
-    from ..core import se2
-    from ..optimize.linalg import make_solver
-    from ..optimize.linearize import residuals as edge_residuals
-    from .covariance import posterior_information
-
-    x = result.poses
-    k = np.asarray(edges, dtype=np.int64).reshape(-1)
-    H, var = posterior_information(result)
-    solver = make_solver("auto")
-    solver.factor(H)
-    e = edge_residuals(graph, x, error=result.problem.error)[k]
-    A, B = se2.between_jacobians(x[graph.i[k]], x[graph.j[k]], graph.z[k])
-    out = np.empty(len(k))
-    for c0 in range(0, len(k), chunk):
-        rows = np.arange(c0, min(c0 + chunk, len(k)))
-        J = np.zeros((3 * len(rows), H.shape[0]))
-        for blk, ends in ((A, graph.i[k]), (B, graph.j[k])):
-            for r, m in enumerate(rows):
-                if var[ends[m]] >= 0:
-                    J[3 * r:3 * r + 3, var[ends[m]]:var[ends[m]] + 3] = blk[m]
-        X = solver.solve(J.T)
-        for r, m in enumerate(rows):
-            JHJ = J[3 * r:3 * r + 3] @ X[:, 3 * r:3 * r + 3]
-            S = np.linalg.inv(graph.info[k[m]]) + 0.5 * (JHJ + JHJ.T)
-            out[m] = float(e[m] @ np.linalg.solve(S, e[m]))
-    return out
+    return residual_chi2(result, graph, edges, leverage=1.0, chunk=chunk)
 
 
 def _initial_estimate(graph: PoseGraph, kept: NDArray[np.bool_], confidence: float, max_iterations: int,
@@ -221,7 +196,7 @@ def _initial_estimate(graph: PoseGraph, kept: NDArray[np.bool_], confidence: flo
         ``F*/dof`` of the last kept graph.
     """
     kept = kept.copy()
-    closure = loop_closure_mask(graph)
+    closure = graph.is_loop_closure
     quantile = chi2_threshold(confidence)
     res = None
     for _ in range(rounds):
@@ -277,6 +252,16 @@ def sampled_corrected_chi2(result: SolverResult, edges: NDArray[np.int64], sampl
     ``Sigma_k - J_k H^-1 J_k^T`` is not positive definite (nearly all the information on its relative
     pose is its own) gets ``inf``. Relative error of the covariance estimate about ``sqrt(2 / samples)``.
     """
+    e, S = _sampled_residual_covariance(result, edges, samples, seed)
+    out = np.full(len(e), np.inf)
+    pd = np.all(np.linalg.eigvalsh(S) > 0, axis=1)
+    out[pd] = np.einsum("ki,ki->k", e[pd], np.linalg.solve(S[pd], e[pd][..., None])[..., 0])
+    return out
+
+
+def _sampled_residual_covariance(result: SolverResult, edges: NDArray[np.int64], samples: int,
+                                 seed: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Residuals (K, 3) and sampled ``Sigma_k - J_k H^-1 J_k^T`` (K, 3, 3) of edges of a solved graph."""
     from ..core import se2
     from ..optimize.linalg import make_solver
     from ..optimize.linearize import residuals as edge_residuals
@@ -298,13 +283,60 @@ def sampled_corrected_chi2(result: SolverResult, edges: NDArray[np.int64], sampl
     rows = np.where(var >= 0, var, H.shape[0])[:, None] + np.arange(3)  # (N, 3) rows of dx of each pose
     r = np.einsum("kij,kjs->kis", A[k], dx[rows[graph.i[k]]]) + np.einsum("kij,kjs->kis", B[k], dx[rows[graph.j[k]]])
     S = np.linalg.inv(graph.info[k]) - np.einsum("kis,kjs->kij", r, r) / samples
-    e = edge_residuals(graph, x, error=result.problem.error)[k]
-    out = np.full(len(k), np.inf)
-    pd = np.all(np.linalg.eigvalsh(S) > 0, axis=1)
-    out[pd] = np.einsum("ki,ki->k", e[pd], np.linalg.solve(S[pd], e[pd][..., None])[..., 0])
-    return out
+    return edge_residuals(graph, x, error=result.problem.error)[k], S
+
+
+def block_noise(result: SolverResult, edges: NDArray[np.int64], samples: int = 64,
+                seed: int = 0) -> tuple[float, float]:
+    """Noise levels of the translation and the rotation parts of edges of a solved graph: ``(s_t, s_r)``.
+
+    Variance component estimation: at the optimum a residual has covariance ``s S_k`` with
+    ``S_k = Sigma_k - J_k H^-1 J_k^T``, so for each block ``b`` of the residual
+    ``s_b = sum_k e_b^T W_b e_b / sum_k tr(W_b S_bb)`` with ``W_b`` the inverse of ``Sigma_k``'s block
+    (``S`` estimated by sampling as in :func:`sampled_corrected_chi2`; the ratio is linear in it, so the
+    sampling adds noise, not bias); 1 for a block whose information is right. A file can be
+    conservative by different factors on the two: on intel the translation information is about ten
+    times more conservative than the rotation information, so one level for both (``F*/dof``) judges
+    a wrong closure whose heading happens to be right ten times too leniently. ``nan`` for fewer than
+    ten edges.
+    """
+    e, S = _sampled_residual_covariance(result, edges, samples, seed)
+    if len(e) < 10:
+        return float("nan"), float("nan")
+    sigma = np.linalg.inv(result.problem.graph.info[np.asarray(edges, dtype=np.int64).reshape(-1)])
+    out = []
+    for blk in (slice(0, 2), slice(2, 3)):
+        W = np.linalg.inv(sigma[:, blk, blk])
+        num = np.einsum("ki,kij,kj->", e[:, blk], W, e[:, blk])
+        den = np.einsum("kij,kji->", W, S[:, blk, blk])
+        out.append(float(num / den) if den > 0 else float("nan"))
+    return out[0], out[1]
+
+
+def _readmissible(graph: PoseGraph, kept: NDArray[np.bool_], first: SolverResult, dropped: NDArray[np.int64],
+                  quantile: float, max_iterations: int, linear_solver: str) -> NDArray[np.bool_]:
+    """Stage 3's test of the left-out edges (mask (len(dropped),)): predicted chi2 <= READMIT Phi.
+
+    The test runs in units where translation and rotation have one noise level: every edge's
+    information is rescaled by the blocks' levels that the kept closures show (:func:`block_noise`), the
+    kept graph is solved again from ``first`` in those units, and ``Phi`` is the quantile times its
+    ``F*/dof``. Where the levels cannot be estimated the file's units are kept.
+    """
+    closure = graph.is_loop_closure
+    s_t, s_r = block_noise(first, np.flatnonzero(closure[kept]))
+    test, res = graph, first
+    if np.isfinite(s_t) and np.isfinite(s_r) and s_t > 0 and s_r > 0:
+        d = 1.0 / np.sqrt([s_t, s_t, s_r])
+        test = graph.copy()
+        test.info = graph.info * d[:, None] * d[None, :]
+        kept_graph = test.without_edges(np.flatnonzero(~kept))
+        res = levenberg_marquardt(kept_graph, poses=first.poses, max_iterations=max_iterations,
+                                  linear_solver=linear_solver)
+    dof = degrees_of_freedom(res.problem.graph)
+    phi = quantile * (max(res.cost / dof, 1e-12) if dof > 0 else 1.0)
+    return predicted_chi2(res, test, dropped) <= READMIT * phi
 
 
 def _rejected(graph: PoseGraph, weights: NDArray[np.float64] | None) -> NDArray[np.bool_]:
     w = np.ones(graph.n_edges) if weights is None else weights
-    return loop_closure_mask(graph) & (w < REJECTED_WEIGHT)
+    return graph.is_loop_closure & (w < REJECTED_WEIGHT)
