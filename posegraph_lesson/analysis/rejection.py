@@ -295,9 +295,9 @@ def block_noise(result: SolverResult, edges: NDArray[np.int64], samples: int = 6
     ``s_b = sum_k e_b^T W_b e_b / sum_k tr(W_b S_bb)`` with ``W_b`` the inverse of ``Sigma_k``'s block
     (``S`` estimated by sampling as in :func:`sampled_corrected_chi2`; the ratio is linear in it, so the
     sampling adds noise, not bias); 1 for a block whose information is right. A file can be
-    conservative by different factors on the two: on intel the translation information is about ten
-    times more conservative than the rotation information, so one level for both (``F*/dof``) judges
-    a wrong closure whose heading happens to be right ten times too leniently. ``nan`` for fewer than
+    conservative by different factors on the two (on intel the translation information is many times
+    more conservative than the rotation information), and one level for both (``F*/dof``) then judges a
+    wrong closure whose heading is nearly right that many times too leniently. ``nan`` for fewer than
     ten edges.
     """
     e, S = _sampled_residual_covariance(result, edges, samples, seed)
