@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -33,12 +34,24 @@ c.ExecutePreprocessor.timeout = 300
 '''
 
 
+# nbgrader's own error lines ("[AutogradeApp | ERROR] ..."). The kernels it starts share its stderr and log as
+# "[IPKernelApp] ..."; what they print there is not a verdict (the grades below are), so it is only reported.
+_APP_ERROR = re.compile(r"^\[\w+App \| (ERROR|CRITICAL)\]")
+
+
 def _nbgrader(course: Path, *args: str) -> None:
     env = dict(os.environ)
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"  # nbgrader calls `alembic`
     res = subprocess.run([sys.executable, "-m", "nbgrader", *args], cwd=course, env=env, capture_output=True,
                          text=True, timeout=900)
-    assert res.returncode == 0 and "ERROR" not in res.stderr, res.stderr[-3000:]
+    (course / f"nbgrader-{args[0]}.log").write_text(res.stderr, encoding="utf-8")
+    lines = res.stderr.splitlines()
+    flagged = [n for n, line in enumerate(lines) if "ERROR" in line or "CRITICAL" in line]
+    failed = res.returncode != 0 or any(_APP_ERROR.match(lines[n]) for n in flagged)
+    # the flagged lines with their context last, where a truncated CI log still shows them
+    context = ["\n".join(lines[max(0, n - 3) : n + 4]) for n in flagged[:8]]
+    report = f"nbgrader {args[0]}: exit {res.returncode}\n{res.stderr[-1500:]}\n--- ERROR lines:\n"
+    assert not failed, report + "\n...\n".join(context)
 
 
 def _cells(path: Path) -> list[tuple[str, str, str]]:
