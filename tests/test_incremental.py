@@ -44,15 +44,33 @@ def assert_exact_factor(s: inc.IncrementalSmoother, graph: PoseGraph) -> None:
     np.testing.assert_allclose(s.delta()[nodes].reshape(-1), step, atol=1e-8 * max(1.0, np.abs(step).max()))
 
 
+@pytest.mark.parametrize("dense_from", [2, 6, 10**9])  # every top dense, the default, every top row by row
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_partial_re_elimination_keeps_the_exact_factor(seed):
+def test_partial_re_elimination_keeps_the_exact_factor(seed, dense_from):
     graph = random_graph(seed)
-    s = inc.IncrementalSmoother(graph, relinearize_threshold=0.05, relinearize_skip=3)
+    s = inc.IncrementalSmoother(graph, relinearize_threshold=0.05, relinearize_skip=3, dense_from=dense_from)
     for _ in range(graph.n_poses):
         s.step()
         if s.next_pose in (10, 20, graph.n_poses):
             assert_exact_factor(s, graph)
     assert s.relinearizations > 0
+
+
+def test_a_dense_top_equals_the_per_row_path():
+    """The same stream row by row and by dense tops: the same R (up to the order within each top), c and delta."""
+    graph = random_graph(8, n=40, loops=14)
+    runs = [inc.IncrementalSmoother(graph, relinearize_threshold=0.05, relinearize_skip=2, dense_from=d,
+                                    rebuild_fraction=np.inf) for d in (2, 10**9)]
+    for _ in range(graph.n_poses):
+        for r in runs:
+            r.step()
+        np.testing.assert_allclose(runs[0].tree.delta, runs[1].tree.delta, atol=1e-9)
+    assert runs[0].tree.top_solved and not runs[1].tree.top_solved
+    H = []
+    for nodes, R in (r.tree.dense_R() for r in runs):
+        by_pose = (3 * np.argsort(nodes)[:, None] + np.arange(3)).reshape(-1)  # R^T R with the poses in id order
+        H.append((R.T @ R)[np.ix_(by_pose, by_pose)])
+    np.testing.assert_allclose(H[0], H[1], atol=1e-9 * np.abs(H[1]).max())
 
 
 @pytest.mark.parametrize("method", ["cholmod", "superlu"])
@@ -69,14 +87,21 @@ def test_a_rebuild_and_the_updates_after_it_keep_the_exact_factor(method, monkey
     assert_exact_factor(s, graph)
 
 
-def test_update_matrices_from_the_rebuild_equal_the_multifrontal_ones():
+@pytest.mark.parametrize("source", ["rebuild", "dense tops", "dense tops with priors and a kernel"])
+def test_update_matrices_from_a_block_equal_the_multifrontal_ones(source):
+    """Lazy U of the rows of a rebuild, or of the dense tops of a stream (orphans below them), against per-row."""
     graph = random_graph(7, n=40, loops=12)
-    s = inc.IncrementalSmoother(graph, relinearize_threshold=np.inf)
+    options = {"gauge": "prior", "kernel": "huber"} if "priors" in source else {}
+    s = inc.IncrementalSmoother(graph, relinearize_threshold=0.05, relinearize_skip=2, dense_from=3,
+                                rebuild_fraction=np.inf, **options)
     s.run()
     tree = s.tree
-    tree_rebuild.rebuild(tree, tree.nodes, np.array(s.edges), tree.nodes[-1:])
+    if source == "rebuild":
+        tree_rebuild.rebuild(tree, tree.nodes, np.array(s.edges), tree.nodes[-1:])
     nodes = tree.nodes
-    from_factor = {v: (tree.struct[v][1:].copy(), *tree.snapshot.update_matrix(tree, v)) for v in nodes.tolist()}
+    lazy = [v for v in nodes.tolist() if tree.block[v] is not None and len(tree.struct[v]) > 1]
+    assert len(lazy) > 10
+    from_factor = {v: (tree.struct[v][1:].copy(), *tree.block[v].update_matrix(tree, v)) for v in lazy}
     tree.reeliminate(nodes, [])  # the same order, every row by its frontal matrix
     for v, (sep, U, u) in from_factor.items():
         assert sorted(sep.tolist()) == sorted(tree.struct[v][1:].tolist())  # the same separator ...
@@ -134,8 +159,9 @@ def test_relinearization_thresholds_are_per_component():
     s.tree.delta[5] = [0.0, 0.0, -0.02]  # heading past 0.01 rad
     s.tree.delta[6] = [0.3, 0.0, 0.009]
     theta = s.theta.copy()
-    moved = s._relinearize()
+    moved, reached = s._relinearize()
     assert moved.tolist() == [4, 5]
+    assert reached == [3, 4, 5, 6]  # the free ends of the odometry edges relinearized: where they are assigned
     np.testing.assert_allclose(s.theta[4], theta[4] + [0.0, 0.6, 0.0])
     assert np.all(s.tree.delta[[4, 5]] == 0.0) and np.all(s.theta[[3, 6]] == theta[[3, 6]])
     assert np.array_equal(inc._thresholds(0.2), [0.2, 0.2, 0.2])

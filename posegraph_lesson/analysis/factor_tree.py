@@ -3,7 +3,7 @@ r"""The square-root factor kept along its elimination tree, re-eliminated only w
 The normal equations ``H delta = b`` (``b = -g``) of a pose graph are factored as ``H = R^T R`` in an
 elimination order. Row ``v`` of R (three scalar rows, one pose) has nonzero blocks in the columns of
 ``struct(v)``: pose v itself and some poses eliminated after it. Its **parent** in the elimination tree is
-the first of those to be eliminated; the poses whose structure holds pose a are its **users**.
+the first of those to be eliminated.
 
 Each block row is computed from a dense **frontal matrix** (multifrontal Cholesky): the measurements
 assigned to v (those whose other end is eliminated later) plus the **update matrices** of its children.
@@ -16,9 +16,10 @@ which is what iSAM2's Bayes tree caches in each clique (here one pose per clique
 measurement, a relinearized pose) alters the frontal matrices of its poses and of all their ancestors,
 and nothing below: :meth:`FactorTree.reeliminate` redoes exactly that top of the tree, in a new order,
 from the measurements assigned there and the cached update matrices of the subtrees hanging from it
-(the **orphans**), which are re-attached unchanged. :meth:`FactorTree.rebuild` refactors everything by one
-sparse Cholesky (:mod:`posegraph_lesson.tree_rebuild`); its rows' update matrices are then computed the
-first time an orphan needs one.
+(the **orphans**), which are re-attached unchanged: row by row for a small top, by one dense Cholesky of the
+whole top for a larger one (:mod:`posegraph_lesson.dense_top`). A rebuild refactors everything by one sparse
+Cholesky (:mod:`posegraph_lesson.tree_rebuild`). The rows of a dense top or a rebuild get their update matrices
+the first time an orphan needs one, from the block's factor (:attr:`FactorTree.block`).
 """
 
 from __future__ import annotations
@@ -80,6 +81,8 @@ class FactorTree:
         Elimination rank of each pose in the tree (larger: later), -1 outside.
     delta : ndarray, shape (N, 3)
         The current solution of ``R delta = c`` (kept by partial back-substitution).
+    struct, parent, children
+        Each row's block columns (the pose first), its parent in the elimination tree (-1: a root), its children.
     """
 
     def __init__(self, n_poses: int, n_edges: int) -> None:
@@ -90,18 +93,23 @@ class FactorTree:
         self.rank = np.full(N, -1, np.int64)
         self.next_rank = 0
         self.parent = np.full(N, -1, np.int64)
-        self.delta = np.zeros((N, 3))
         self.struct: list[IntArray | None] = [None] * N
         self.R: list[Array | None] = [None] * N
         self.c: list[Array | None] = [None] * N
         self.U: list[Array | None] = [None] * N
         self.u: list[Array | None] = [None] * N
-        self.K: list[Array | None] = [None] * N  # R_vv^-1 R_vA: back-substitution is one product per row
-        self.k: list[Array | None] = [None] * N  # R_vv^-1 c_v
+        # Back-substitution is one product per row: delta_v = Kk_v @ flat[at_v] with Kk_v = [-R_vv^-1 R_vA | k_v 0 0]
+        # and at_v the flat positions of the separator's deltas followed by a constant (1, 0, 0).
+        self.Kk: list[Array | None] = [None] * N
+        self.at: list[IntArray | None] = [None] * N
         self.children: list[set[int]] = [set() for _ in range(N)]
-        self.users: list[set[int]] = [set() for _ in range(N)]
         self.assigned: list[list[int]] = [[] for _ in range(N)]
-        self.snapshot = None  # the last rebuild's factor, for update matrices computed on demand
+        self.top_order, self.top_solved = np.zeros(0, np.int64), False
+        self.block: list = [None] * N  # the factored block (rebuild or dense top) a row's U can be computed from
+        self._flat = np.zeros(3 * N + 3)
+        self._flat[3 * N] = 1.0
+        self.delta = self._flat[: 3 * N].reshape(N, 3)  # a view: back-substitution works on the flat array
+        self._t3 = np.arange(3 * N + 3).reshape(N + 1, 3)  # flat positions of each pose's delta (row N: the constant)
         self._mark = np.zeros(N, bool)
         self._where = np.zeros(N, np.int64)
         self._slot = np.zeros(N + 1, np.int64)  # a front's block of each pose; slot[-1] (anchored end) is 0
@@ -154,11 +162,13 @@ class FactorTree:
         local = constrained_order(len(top_arr), np.concatenate(rows), np.concatenate(cols), where[last])
         return top_arr[local]
 
-    def reeliminate(self, order: IntArray, new_edges: IntArray) -> list[int]:
+    def reeliminate(self, order: IntArray, new_edges: IntArray, dense: bool = False) -> list[int]:
         """Re-eliminate the top ``order`` (pose ids, ancestor-closed, in the new order); returns the orphans.
 
         The top's measurements are those assigned to its poses and ``new_edges``; the subtrees hanging from
-        it keep their rows and pass up their cached update matrices.
+        it keep their rows and pass up their cached update matrices. ``dense``: factor the whole top at once by
+        one dense Cholesky (:mod:`posegraph_lesson.dense_top`, which also solves its ``delta`` and may permute
+        its order; then :attr:`top_order` is that order), else row by row from each row's frontal matrix.
         """
         order = np.asarray(order, np.int64)
         top = order.tolist()
@@ -172,16 +182,23 @@ class FactorTree:
             self.children[v] = set()
         self.rank[order] = self.next_rank + np.arange(len(order))
         self.next_rank += len(order)
-        self._assign(np.asarray(edges, np.int64))
+        edges_arr = np.asarray(edges, np.int64)
+        self._assign(edges_arr)
         for o in orphans:
             if self.U[o] is None:
-                self.U[o], self.u[o] = self.snapshot.update_matrix(self, o)
+                self.U[o], self.u[o] = self.block[o].update_matrix(self, o)
             sep = self.struct[o][1:]
             p = int(sep[np.argmin(self.rank[sep])])
             self.parent[o] = p
             self.children[p].add(o)
-        for v in top:
-            self._eliminate(v)
+        self.top_order, self.top_solved = order, dense
+        if dense:
+            from .dense_top import factor_top
+
+            self.top_order = factor_top(self, order, edges_arr, orphans)
+        else:
+            for v in top:
+                self._eliminate(v)
         return orphans
 
     def _assign(self, edges: IntArray) -> None:
@@ -195,12 +212,12 @@ class FactorTree:
             self.assigned[v].append(k)
 
     def _frontal(self, v: int) -> tuple[IntArray, list[int], Array]:
-        """The poses of v's front (v first), its separator and its frontal matrix with the vector, ``[F | f]``.
+        """The poses of v's front (v first, then a sentinel N), its separator and ``[F | f 0 0]``.
 
         All contributions (each assigned measurement's block, each child's update matrix) are scattered by one
-        ``np.bincount`` into a ``(3n + 4)``-square array: rows and columns ``0 .. 2`` take an anchored end's
+        ``np.bincount`` into a ``(3n + 6)``-square array: rows and columns ``0 .. 2`` take an anchored end's
         entries (then dropped), ``3 .. 3n+2`` are the front's and column ``3n + 3`` holds f. Returns the front's
-        poses (n,), the separator (the others, as a list) and ``[F | f]`` (3n, 3n + 1), a view.
+        poses followed by N (n + 1,), the separator (the others, as a list) and ``[F | f 0 0]`` (3n, 3n + 3).
         """
         ek, kids = self.assigned[v], self.children[v]
         ends = self.ends[ek] if ek else None
@@ -210,11 +227,11 @@ class FactorTree:
         members.discard(v)
         members.discard(-1)
         sep = sorted(members)
-        idx = np.array([v, *sep], np.int64)
-        n3 = 3 * len(idx)
-        W = n3 + 4
+        idx = np.array([v, *sep, len(self.rank)], np.int64)
+        n3 = 3 * len(sep) + 3
+        W = n3 + 6
         slot = self._slot
-        slot[idx] = np.arange(3, n3 + 3, 3)
+        slot[idx[:-1]] = np.arange(3, n3 + 3, 3)
         flat, values = [np.zeros(0, np.int64)], [np.zeros(0)]
         if ek:
             rows = (slot[ends][:, :, None] + _A3).reshape(-1, 6)
@@ -231,22 +248,18 @@ class FactorTree:
         """Eliminate pose v from its frontal matrix: its block row of R, ``c_v`` and its update matrix."""
         idx, sep, Ff = self._frontal(v)
         L, Linv = _cholesky3(Ff[:3, :3], v)
-        X = Linv @ Ff[:3, 3:]  # [R_vA | c_v]
-        Uu = Ff[3:, 3:] - X[:, :-1].T @ X  # [U_v | u_v]: the Schur complement passed up
-        self.U[v], self.u[v] = Uu[:, :-1], Uu[:, -1]
-        row = self.R[v] = np.empty((3, X.shape[1] + 2))
-        row[:, :3], row[:, 3:] = L.T, X[:, :-1]
-        self.c[v] = X[:, -1]
-        Kk = Linv.T @ X  # delta_v = k_v - K_v delta_A
-        self.K[v], self.k[v] = Kk[:, :-1], Kk[:, -1]
-        old = self.struct[v]
-        users = self.users
-        if old is not None:
-            for a in old[1:].tolist():
-                users[a].discard(v)
-        for a in sep:
-            users[a].add(v)
-        self.struct[v] = idx
+        X = Linv @ Ff[:3, 3:]  # [R_vA | c_v 0 0]
+        m3 = X.shape[1] - 3
+        Uu = Ff[3:, 3:] - X[:, :m3].T @ X  # [U_v | u_v 0 0]: the Schur complement passed up
+        self.U[v], self.u[v] = Uu[:, :m3], Uu[:, m3]
+        row = self.R[v] = np.empty((3, m3 + 3))
+        row[:, :3], row[:, 3:] = L.T, X[:, :m3]
+        self.c[v] = X[:, m3]
+        Kk = Linv.T @ X  # delta_v = k_v - K_v delta_A = [-K_v | k_v 0 0] @ [delta_A; 1 0 0]
+        Kk[:, :m3] *= -1.0
+        self.Kk[v], self.at[v] = Kk, self._t3[idx[1:]].reshape(-1)
+        self.block[v] = None
+        self.struct[v] = idx[:-1]
         rank = self.rank
         p = min(sep, key=rank.__getitem__) if sep else -1  # the first of the separator to be eliminated
         self.parent[v] = p
@@ -257,35 +270,33 @@ class FactorTree:
     # Back-substitution
     # ------------------------------------------------------------------------------------------
 
-    def _solve_row(self, v: int) -> Array:
-        struct = self.struct[v]
-        return self.k[v] - self.K[v] @ self.delta[struct[1:]].reshape(-1) if len(struct) > 1 else self.k[v]
-
     def back_substitute(self, order: IntArray, orphans: list[int], tol: float) -> int:
         """``delta`` of the re-eliminated rows (root first), then down the orphans' subtrees while it changes.
 
         Descends into a row's children only when its ``delta`` moved by more than ``tol`` (iSAM2's partial,
-        "wildfire" back-substitution). Returns the number of block rows solved.
+        "wildfire" back-substitution). After a dense top (:attr:`top_solved`) its rows are solved already.
+        Returns the number of block rows solved.
         """
-        delta, K, k, struct, children = self.delta, self.K, self.k, self.struct, self.children
-        for v in np.asarray(order)[::-1].tolist():
-            delta[v] = self._solve_row(v)
+        flat, Kk, at, children, delta = self._flat, self.Kk, self.at, self.children, self.delta
+        if not self.top_solved:
+            for v in np.asarray(order)[::-1].tolist():
+                flat[3 * v : 3 * v + 3] = Kk[v] @ flat[at[v]]
         stack, solved = list(orphans), len(order)
         while stack:
             o = stack.pop()
-            sep = struct[o][1:]
-            new = k[o] - K[o] @ delta[sep].reshape(-1) if len(sep) else k[o]
+            new = Kk[o] @ flat[at[o]]
             a, b, c = (new - delta[o]).tolist()
             delta[o] = new
             solved += 1
-            if max(abs(a), abs(b), abs(c)) > tol:
+            if a > tol or -a > tol or b > tol or -b > tol or c > tol or -c > tol:
                 stack.extend(children[o])
         return solved
 
     def solve_all(self) -> Array:
         """The exact ``delta`` (N, 3) of every row, root first; also stored in :attr:`delta`."""
+        flat, Kk, at = self._flat, self.Kk, self.at
         for v in self.nodes[::-1].tolist():
-            self.delta[v] = self._solve_row(v)
+            flat[3 * v : 3 * v + 3] = Kk[v] @ flat[at[v]]
         return self.delta
 
     def dense_R(self) -> tuple[IntArray, Array]:

@@ -94,16 +94,19 @@ class IncrementalSmoother:
         Arrivals between relinearization checks.
     wildfire : float
         Partial back-substitution stops below a row whose ``delta`` changed by at most this.
-    rebuild_fraction : float
+    rebuild_fraction, rebuild_min : float, int
         Refactor the whole tree by sparse Cholesky when the top to re-eliminate holds more than this
-        fraction of the poses (and at least 200); ``np.inf``: never.
+        fraction of the poses and at least ``rebuild_min`` of them; ``np.inf``: never.
+    dense_from : int
+        A top of at least this many poses is factored at once by one dense Cholesky; a smaller one row by row.
     error, gauge, anchor, prior_info, update, kernel, kernel_scale, robust_edges
         The problem's options, as the batch solvers take them (``gauge="none"`` leaves H singular: refused).
     """
 
     def __init__(self, graph: PoseGraph | None = None, *, problem: Problem | None = None,
                  relinearize_threshold: float | tuple[float, float] = (0.1, 0.1), relinearize_skip: int = 10,
-                 wildfire: float = 1e-3, rebuild_fraction: float = 0.1, error: str = "lesson",
+                 wildfire: float = 1e-3, rebuild_fraction: float = 0.1, rebuild_min: int = 200,
+                 dense_from: int = 6, error: str = "lesson",
                  gauge: str = "anchor", anchor: int | Sequence[int] | None = None, prior_info: ArrayLike | None = None,
                  update: str = "additive", kernel: object = None, kernel_scale: float | None = None,
                  robust_edges: str | ArrayLike = "loop_closures") -> None:
@@ -115,6 +118,7 @@ class IncrementalSmoother:
         self.graph = g = p.graph
         self.relinearize_threshold, self.relinearize_skip = relinearize_threshold, relinearize_skip
         self.wildfire, self.rebuild_fraction = wildfire, rebuild_fraction
+        self.rebuild_min, self.dense_from = rebuild_min, dense_from
         self._threshold = _thresholds(relinearize_threshold)
         fixed, self.priors = gauge_fix(p, require=False)
         self.anchor = fixed  # anchored pose rows (empty with priors)
@@ -132,6 +136,7 @@ class IncrementalSmoother:
         self.edges: list[int] = []  # factors in the problem, in arrival order (priors numbered after the edges)
         self._edges_of: list[list[int]] = [[] for _ in range(g.n_poses)]
         self.next_pose = 0
+        self._in_tree = 0  # free poses arrived (all of them are in the tree)
         self.rebuilds = 0
         self.relinearizations = 0  # poses relinearized, counted once per relinearization
         self.history: list[StepRecord] = []
@@ -176,17 +181,24 @@ class IncrementalSmoother:
             t.b[k, :3] = -Jp.T @ pr.info @ pr.residual(x)
             t.ends[k] = (pr.pose, -1)
 
-    def _relinearize(self) -> IntArray:
-        """Move theta to theta + delta for the poses past the threshold; relinearize their edges. Returns them."""
+    def _relinearize(self) -> tuple[IntArray, list[int]]:
+        """Move theta to theta + delta for the poses past the threshold; relinearize their factors.
+
+        Returns the poses moved and the free ends of the factors relinearized: the rows those factors are
+        assigned to are among them, so those and their ancestors are the rows to re-eliminate.
+        """
         nodes = np.flatnonzero(self.tree.rank >= 0)
         d = self.tree.delta[nodes]
         moved = nodes[np.any(np.abs(d) > self._threshold, axis=1)]
-        if len(moved):
-            self.theta[moved] = self._retract(self.theta[moved], self.tree.delta[moved])
-            self.tree.delta[moved] = 0.0
-            self._linearize(np.unique(np.concatenate([self._edges_of[v] for v in moved.tolist()])).astype(np.int64))
-            self.relinearizations += len(moved)
-        return moved
+        if not len(moved):
+            return moved, []
+        self.theta[moved] = self._retract(self.theta[moved], self.tree.delta[moved])
+        self.tree.delta[moved] = 0.0
+        factors = np.unique(np.concatenate([self._edges_of[v] for v in moved.tolist()])).astype(np.int64)
+        self._linearize(factors)
+        self.relinearizations += len(moved)
+        ends = np.unique(self.tree.ends[factors])
+        return moved, ends[ends >= 0].tolist()
 
     # ------------------------------------------------------------------------------------------
     # The stream
@@ -215,12 +227,11 @@ class IncrementalSmoother:
         ends = tree.ends[arriving].reshape(-1)
         new_vars = sorted(set(ends.tolist()) - {-1, t}) + ([t] if free else [])
         seeds = list(new_vars)
+        self._in_tree += free
         moved = np.zeros(0, np.int64)
         if (len(self.history) + 1) % self.relinearize_skip == 0:
-            moved = self._relinearize()
-            for v in moved.tolist():
-                seeds.extend(tree.users[v])
-                seeds.append(v)
+            moved, reached = self._relinearize()
+            seeds.extend(reached)
         touched, rebuilt = self._update(seeds, arriving, new_vars)
         rec = StepRecord(t, len(arriving), touched, len(moved), rebuilt, time.perf_counter() - t0)
         self.history.append(rec)
@@ -232,16 +243,15 @@ class IncrementalSmoother:
         if not seeds:
             return 0, ""
         top = tree.top(seeds)
-        in_tree = int((tree.rank >= 0).sum()) + sum(1 for v in top if tree.rank[v] < 0)
         recent = np.asarray(sorted(set(last), key=lambda v: (v == self.next_pose - 1, v)), np.int64)
-        if len(top) >= max(200, self.rebuild_fraction * in_tree):
+        if len(top) >= max(self.rebuild_min, self.rebuild_fraction * self._in_tree):
             nodes = np.union1d(np.flatnonzero(tree.rank >= 0), np.asarray(top, np.int64))
             path = rebuild(tree, nodes, np.asarray(self.edges, np.int64), recent)
             self.rebuilds += 1
             return len(nodes), path
         order = tree.order_top(top, arriving, recent)
-        orphans = tree.reeliminate(order, arriving)
-        tree.back_substitute(order, orphans, self.wildfire)
+        orphans = tree.reeliminate(order, arriving, dense=len(order) >= self.dense_from)
+        tree.back_substitute(tree.top_order, orphans, self.wildfire)
         return len(top), ""
 
     def run(self, steps: int | None = None) -> Array:

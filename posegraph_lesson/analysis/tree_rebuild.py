@@ -15,7 +15,7 @@ later from the rebuild's factor alone (:meth:`Snapshot.update_matrix`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from ..optimize.hessian_layout import edge_layout
 from .constrained_ordering import constrained_order
-from .factor_tree import FactorTree, _scalar
+from .factor_tree import _A3, FactorTree, _scalar
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -104,52 +104,86 @@ def _assemble(tree: FactorTree, edges: IntArray, pos: IntArray, n: int) -> tuple
 
 @dataclass
 class Snapshot:
-    """The rebuild's factor in its postorder, for update matrices computed when an orphan first needs one.
+    """A factored block (a rebuild, or a dense top) in its postorder, for update matrices computed on demand.
 
     Attributes
     ----------
     pos : ndarray of int, shape (N,)
-        Block position of each pose in the rebuild's order.
+        Block position of each pose in the block's order (meaningful for its rows only).
     first : ndarray of int, shape (n,)
         First position of each position's subtree (the subtree is ``first[p] .. p``).
-    R : csr_matrix, shape (3n, 3n)
+    R : csc_matrix or ndarray, shape (3n, 3n)
+        The block's rows of R in its order (sparse for a rebuild, dense for a top).
     c : ndarray, shape (3n,)
     edge_ids, lo, hi : ndarray of int, shape (M',)
-        The measurements with two free ends, their earlier and later end's positions, sorted by ``lo``.
+        The block's measurements with two free ends, their earlier and later end's positions, sorted by ``lo``.
     hi_end : ndarray of int, shape (M',)
         Which end (0 or 1) is the later one.
+    orphans, orphan_at : list of int, ndarray of int
+        The rows below the block that pass it their update matrices, and the position each hangs from (sorted).
     """
 
     pos: IntArray
     first: IntArray
-    R: sp.csr_matrix
+    R: sp.csc_matrix | Array
     c: Array
     edge_ids: IntArray
     lo: IntArray
     hi: IntArray
     hi_end: IntArray
+    orphans: list[int] = field(default_factory=list)
+    orphan_at: IntArray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    def _rows(self, lo: int, p: int, s: IntArray) -> tuple[Array, Array]:
+        """``R[T, s]`` and ``c[T]`` over the rows ``T`` of positions ``lo .. p`` (only rows with a nonzero in s)."""
+        if isinstance(self.R, np.ndarray):
+            return self.R[3 * lo : 3 * p + 3][:, s], self.c[3 * lo : 3 * p + 3]
+        ip, ind = self.R.indptr, self.R.indices
+        starts, lens = ip[s], ip[s + 1] - ip[s]
+        shift = np.repeat(starts - np.cumsum(lens) + lens, lens)
+        at = shift + np.arange(len(shift))  # every stored entry of the columns s
+        rows, col = ind[at], np.repeat(np.arange(len(s)), lens)
+        keep = (rows >= 3 * lo) & (rows < 3 * p + 3)
+        rows, col, vals = rows[keep], col[keep], self.R.data[at[keep]]
+        used, row = np.unique(rows, return_inverse=True)
+        X = np.zeros((len(used), len(s)))
+        X[row, col] = vals
+        return X, self.c[used]
 
     def update_matrix(self, tree: FactorTree, o: int) -> tuple[Array, Array]:
-        r"""``U_o, u_o`` of a row untouched since the rebuild: what its subtree T passes to its separator A.
+        r"""``U_o, u_o`` of a row untouched since the block was factored: what its subtree T passes to its separator A.
 
-        ``U_o = sum of the A-end blocks of the measurements from T to A  -  R_TA^T R_TA`` and
-        ``u_o = (their b at the A ends) - R_TA^T c_T``: the Schur complement of T's rows, from the factor.
+        ``U_o = F_AA(T) - R_TA^T R_TA`` and ``u_o = f_A(T) - R_TA^T c_T``, where ``F(T)`` sums what was assembled
+        into T's rows: the A-end blocks of the measurements from T to A and the A parts of the update matrices of
+        the orphans hanging below T (unchanged while o is).
         """
         p = int(self.pos[o])
         lo = int(self.first[p])
         sep = tree.struct[o][1:]
-        s = _scalar(self.pos[sep])
-        X = self.R[3 * lo : 3 * p + 3][:, s]
-        U = -(X.T @ X).toarray()
-        u = -(X.T @ self.c[3 * lo : 3 * p + 3])
-        a, b = np.searchsorted(self.lo, [lo, p + 1])  # the measurements whose earlier end is in the subtree ...
-        cross = a + np.flatnonzero(self.hi[a:b] > p)  # ... and whose later end is above it (in the separator)
+        X, cT = self._rows(lo, p, _scalar(self.pos[sep]))
+        U = -(X.T @ X)
+        u = -(X.T @ cT)
         where = tree._where
         where[sep] = np.arange(len(sep))
-        for k, j in zip(self.edge_ids[cross].tolist(), self.hi_end[cross].tolist(), strict=True):
-            at = 3 * where[tree.ends[k, j]] + np.arange(3)
-            U[np.ix_(at, at)] += tree.H[k, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3]
-            u[at] += tree.b[k, 3 * j : 3 * j + 3]
+        a, b = np.searchsorted(self.lo, [lo, p + 1])  # the measurements whose earlier end is in the subtree ...
+        cross = a + np.flatnonzero(self.hi[a:b] > p)  # ... and whose later end is above it (in the separator)
+        if len(cross):
+            k, j = self.edge_ids[cross], self.hi_end[cross]
+            blocks = tree.H[k].reshape(-1, 2, 3, 2, 3)[np.arange(len(k)), j, :, j, :]
+            s = 3 * where[tree.ends[k, j]][:, None] + _A3  # (m, 3) rows of U each block adds to
+            np.add.at(U, (s[:, :, None], s[:, None, :]), blocks)
+            np.add.at(u, s, tree.b[k].reshape(-1, 2, 3)[np.arange(len(k)), j])
+        a, b = np.searchsorted(self.orphan_at, [lo, p + 1])
+        if a < b:
+            mark = tree._mark
+            mark[sep] = True
+            for q in self.orphans[a:b]:
+                sq = tree.struct[q][1:]
+                inside = np.flatnonzero(mark[sq])
+                src, dst = _scalar(inside), _scalar(where[sq[inside]])
+                U[np.ix_(dst, dst)] += tree.U[q][np.ix_(src, src)]
+                u[dst] += tree.u[q][src]
+            mark[sep] = False
         return U, u
 
 
@@ -181,19 +215,20 @@ def rebuild(tree: FactorTree, nodes: IntArray, edges: IntArray, last: IntArray) 
         Rb.sort_indices()
     R = L.T.tocsr()
     c = spla.spsolve_triangular(L.tocsr(), b, lower=True)
-    _store(tree, order, Rb, c)
-    tree._assign(edges)
     lo_hi = np.sort(pos[e[both]], axis=1)
     hi_end = (pos[e[both, 1]] > pos[e[both, 0]]).astype(np.int64)
     by_lo = np.argsort(lo_hi[:, 0], kind="stable")
-    tree.snapshot = Snapshot(pos, _first_descendants(tree.parent, order, pos), R, c, edges[both][by_lo],
-                             lo_hi[by_lo, 0], lo_hi[by_lo, 1], hi_end[by_lo])
+    block = Snapshot(pos, np.zeros(0, np.int64), L.T.tocsc(), c, edges[both][by_lo], lo_hi[by_lo, 0],
+                     lo_hi[by_lo, 1], hi_end[by_lo])
+    _store(tree, order, Rb, c, block)
+    block.first = _first_descendants(tree.parent, order, pos)
+    tree._assign(edges)
     tree.delta[order] = spla.spsolve_triangular(R, c, lower=False).reshape(-1, 3)
     return cholesky_method()
 
 
-def _store(tree: FactorTree, order: IntArray, Rb: sp.bsr_matrix, c: Array) -> None:
-    """Copy R's block rows (postorder ``order``) into the tree: structure, values, parents, children, users."""
+def _store(tree: FactorTree, order: IntArray, Rb: sp.bsr_matrix, c: Array, block: Snapshot) -> None:
+    """Copy R's block rows (postorder ``order``) into the tree: structure, values, parents, children."""
     n = len(order)
     tree.rank[:] = -1
     tree.rank[order] = tree.next_rank + np.arange(n)
@@ -201,30 +236,26 @@ def _store(tree: FactorTree, order: IntArray, Rb: sp.bsr_matrix, c: Array) -> No
     tree.parent[:] = -1
     for v in order.tolist():
         tree.children[v] = set()
-        tree.users[v] = set()
         tree.assigned[v] = []
     ip, blocks, data = Rb.indptr, order[Rb.indices], Rb.data
     diag_inv = np.linalg.inv(data[ip[:-1]])  # R_vv^-1 of every row, (n, 3, 3)
     k_all = np.einsum("nij,nj->ni", diag_inv, c.reshape(-1, 3))
+    t3, sentinel = tree._t3, len(tree.rank)
     for k, v in enumerate(order.tolist()):
         lo, hi = ip[k], ip[k + 1]
-        tree.struct[v] = blocks[lo:hi]
+        tree.struct[v] = struct = blocks[lo:hi]
         tree.R[v] = row = data[lo:hi].transpose(1, 0, 2).reshape(3, -1)
         tree.c[v] = c[3 * k : 3 * k + 3]
-        tree.K[v], tree.k[v] = diag_inv[k] @ row[:, 3:], k_all[k]
+        Kk = np.zeros((3, row.shape[1]))
+        Kk[:, :-3] = -(diag_inv[k] @ row[:, 3:])
+        Kk[:, -3] = k_all[k]
+        tree.Kk[v], tree.at[v] = Kk, t3[np.append(struct[1:], sentinel)].reshape(-1)
         tree.U[v] = tree.u[v] = None
+        tree.block[v] = block
         if hi - lo > 1:
-            p = int(blocks[lo + 1])
+            p = int(struct[1])
             tree.parent[v] = p
             tree.children[p].add(v)
-    rows = np.repeat(order, np.diff(ip))
-    off = rows != blocks
-    by_col = np.argsort(blocks[off], kind="stable")
-    cols_sorted, rows_sorted = blocks[off][by_col], rows[off][by_col]
-    cut = np.flatnonzero(np.diff(cols_sorted)) + 1
-    for col, users in zip(cols_sorted[np.r_[0, cut]].tolist() if len(cols_sorted) else [],
-                          np.split(rows_sorted, cut), strict=True):
-        tree.users[col] = set(users.tolist())
 
 
 def _first_descendants(parent: IntArray, order: IntArray, pos: IntArray) -> IntArray:
