@@ -19,14 +19,29 @@ import numpy as np
 import scipy.linalg as sla
 from numpy.typing import NDArray
 
+from .factor_block import Orphans, postorder, store_block
 from .factor_tree import _A3, FactorTree
-from .tree_rebuild import Snapshot, _first_descendants, _postorder
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 
-def _assemble(tree: FactorTree, order: IntArray, edges: IntArray, orphans: list[int]) -> tuple[Array, Array]:
+def _orphan_entries(tree: FactorTree, pos: IntArray, orphans: list[int]) -> Orphans:
+    """The orphans' update matrices as scalar entries at the top's positions ``pos`` (owners unsorted)."""
+    if not orphans:
+        return Orphans.none()
+    seps = [tree.struct[q][1:] for q in orphans]
+    sizes = 3 * np.array([len(a) for a in seps])
+    sc = (3 * pos[np.concatenate(seps)][:, None] + _A3).reshape(-1)
+    pieces = np.split(sc, np.cumsum(sizes)[:-1])
+    r = np.concatenate([np.repeat(x, len(x)) for x in pieces])
+    col = np.concatenate([np.tile(x, len(x)) for x in pieces])
+    owner = pos[tree.parent[np.asarray(orphans)]]
+    return Orphans(np.repeat(owner, sizes * sizes), r, col, np.concatenate([tree.U[q].reshape(-1) for q in orphans]),
+                   np.repeat(owner, sizes), sc, np.concatenate([tree.u[q] for q in orphans]))
+
+
+def _assemble(tree: FactorTree, order: IntArray, edges: IntArray, orph: Orphans) -> tuple[Array, Array]:
     """``F`` (3n, 3n) and ``f`` (3n,) of the top, poses at their positions in ``order``, by one ``np.bincount``.
 
     Rows and columns ``0 .. 2`` of the scatter take an anchored end's entries (then dropped).
@@ -35,37 +50,25 @@ def _assemble(tree: FactorTree, order: IntArray, edges: IntArray, orphans: list[
     W = n3 + 4
     slot = tree._slot
     slot[order] = np.arange(3, n3 + 3, 3)
-    flat, values = [np.zeros(0, np.int64)], [np.zeros(0)]
-    if len(edges):
-        rows = (slot[tree.ends[edges]][:, :, None] + _A3).reshape(-1, 6)
-        flat += [(rows[:, :, None] * W + rows[:, None, :]).reshape(-1), (rows * W + (n3 + 3)).reshape(-1)]
-        values += [tree.H[edges].reshape(-1), tree.b[edges].reshape(-1)]
-    for q in orphans:
-        rows = (slot[tree.struct[q][1:]][:, None] + _A3).reshape(-1)
-        flat += [(rows[:, None] * W + rows).reshape(-1), rows * W + (n3 + 3)]
-        values += [tree.U[q].reshape(-1), tree.u[q]]
+    rows = (slot[tree.ends[edges]][:, :, None] + _A3).reshape(-1, 6)
+    flat = [(rows[:, :, None] * W + rows[:, None, :]).reshape(-1), (rows * W + (n3 + 3)).reshape(-1),
+            (orph.r + 3) * W + orph.col + 3, (orph.vr + 3) * W + (n3 + 3)]
+    values = [tree.H[edges].reshape(-1), tree.b[edges].reshape(-1), orph.val, orph.vval]
     Ff = np.bincount(np.concatenate(flat), np.concatenate(values), W * W).reshape(W, W)
     return Ff[3 : n3 + 3, 3 : n3 + 3], Ff[3 : n3 + 3, n3 + 3]
 
 
-def _postordered(R: Array, order: IntArray) -> tuple[Array, IntArray, Array, IntArray, IntArray]:
-    """The block pattern of R, parents, and the permutation to a postorder of the top's elimination tree.
-
-    Returns ``(nz, parent, post, R, order)`` after the permutation: ``nz`` (n, n) bool, ``parent`` (n,) positions
-    (-1: the root), ``post`` (n,) the permutation applied (old position at each new one).
-    """
-    n = len(order)
-    nz = np.any(R.reshape(n, 3, n, 3) != 0.0, axis=(1, 3))
-    off = np.triu(nz, 1)
-    parent = np.where(off.any(1), off.argmax(1), -1)
-    post = _postorder(parent)
-    if not np.array_equal(post, np.arange(n)):
-        new = np.empty(n, np.int64)
-        new[post] = np.arange(n)
-        sc = (3 * post[:, None] + _A3).reshape(-1)
-        R, nz, order = R[np.ix_(sc, sc)], nz[np.ix_(post, post)], order[post]
-        parent = np.where(parent[post] >= 0, new[np.maximum(parent[post], 0)], -1)
-    return nz, parent, post, R, order
+def _block_rows(R: Array) -> tuple[IntArray, IntArray, Array, IntArray]:
+    """R's nonzero 3x3 blocks by rows ``(ip, cols, data)`` and the parent position of each row (-1: a root)."""
+    n = R.shape[0] // 3
+    nz = R != 0.0
+    rows = nz[0::3] | nz[1::3] | nz[2::3]
+    pattern = rows[:, 0::3] | rows[:, 1::3] | rows[:, 2::3]  # (n, n): block (i, j) has a nonzero
+    ii, jj = np.nonzero(pattern)
+    ip = np.r_[0, np.cumsum(np.bincount(ii, minlength=n))]
+    has = np.diff(ip) > 1
+    parent = np.where(has, jj[np.minimum(ip[:-1] + 1, len(jj) - 1)], -1)
+    return ip, jj, R.reshape(n, 3, n, 3)[ii, :, jj, :], parent
 
 
 def factor_top(tree: FactorTree, order: IntArray, edges: IntArray, orphans: list[int]) -> IntArray:
@@ -74,7 +77,11 @@ def factor_top(tree: FactorTree, order: IntArray, edges: IntArray, orphans: list
     Stores every row (structure, parent, back-substitution product, the block for its update matrix) and returns
     the top's order after the postorder permutation (ranks renumbered to it).
     """
-    F, f = _assemble(tree, order, edges, orphans)
+    n, N = len(order), len(tree.rank)
+    pos = np.full(N, -1, np.int64)
+    pos[order] = np.arange(n)
+    orph = _orphan_entries(tree, pos, orphans)
+    F, f = _assemble(tree, order, edges, orph)
     try:
         R = sla.cholesky(F, lower=False, check_finite=False)
     except np.linalg.LinAlgError:  # the per-row path names the pose that is not determined, or succeeds
@@ -83,55 +90,25 @@ def factor_top(tree: FactorTree, order: IntArray, edges: IntArray, orphans: list
         for v in order[::-1].tolist():
             tree._flat[3 * v : 3 * v + 3] = tree.Kk[v] @ tree._flat[tree.at[v]]
         return order
-    n, N = len(order), len(tree.rank)
     c = sla.solve_triangular(R, f, trans="T", check_finite=False)
-    nz, parent, post, R, order = _postordered(R, order)
-    c = c[(3 * post[:, None] + _A3).reshape(-1)]
+    ip, cols, data, parent = _block_rows(R)
+    post = postorder(parent)
+    if not np.array_equal(post, np.arange(n)):  # the same factor with rows and columns permuted
+        sc = (3 * post[:, None] + _A3).reshape(-1)
+        R, c, order = R[np.ix_(sc, sc)], c[sc], order[post]
+        new3 = np.empty(3 * n, np.int64)
+        new3[sc] = np.arange(3 * n)
+        orph = Orphans(orph.owner, new3[orph.r], new3[orph.col], orph.val, orph.vowner, new3[orph.vr], orph.vval)
+        ip, cols, data, parent = _block_rows(R)
     tree.rank[order] = np.sort(tree.rank[order])
     tree.delta[order] = sla.solve_triangular(R, c, check_finite=False).reshape(n, 3)
-    _store_rows(tree, order, R, c, nz, parent)
-    pos = np.full(N, -1, np.int64)
     pos[order] = np.arange(n)
-    e = tree.ends[edges]
-    both = (e >= 0).all(1)
-    lo_hi = np.sort(pos[e[both]], axis=1)
-    by_lo = np.argsort(lo_hi[:, 0], kind="stable")
-    hi_end = (pos[e[both, 1]] > pos[e[both, 0]]).astype(np.int64)[by_lo]
-    at = np.array([pos[tree.parent[q]] for q in orphans], np.int64)
-    by_at = np.argsort(at, kind="stable")
-    block = Snapshot(pos, _first_descendants(tree.parent, order, pos), R, c, edges[both][by_lo], lo_hi[by_lo, 0],
-                     lo_hi[by_lo, 1], hi_end, [orphans[i] for i in by_at.tolist()], at[by_at])
-    for v in order.tolist():
-        tree.block[v] = block
+    if len(orphans):
+        owner = pos[tree.parent[np.asarray(orphans)]]
+        sizes = 3 * np.array([len(tree.struct[q]) - 1 for q in orphans])
+        by = np.argsort(np.repeat(owner, sizes * sizes), kind="stable")
+        vby = np.argsort(np.repeat(owner, sizes), kind="stable")
+        orph = Orphans(np.repeat(owner, sizes * sizes)[by], orph.r[by], orph.col[by], orph.val[by],
+                       np.repeat(owner, sizes)[vby], orph.vr[vby], orph.vval[vby])
+    store_block(tree, order, ip, cols, data, c, edges, orph)
     return order
-
-
-def _store_rows(tree: FactorTree, order: IntArray, R: Array, c: Array, nz: Array, parent: IntArray) -> None:
-    """Each row's structure, R and c, back-substitution product ``[-K | k 0 0]``, parent and children."""
-    n, N = len(order), len(tree.rank)
-    ar = np.arange(n)
-    rows = R.reshape(n, 3, 3 * n)
-    diag_inv = np.linalg.inv(rows.reshape(n, 3, n, 3)[ar, :, ar, :])  # R_vv^-1 of every row, (n, 3, 3)
-    Kk = np.zeros((n, 3, 3 * n + 3))
-    Kk[:, :, : 3 * n] = -(diag_inv @ rows)
-    Kk[:, :, 3 * n] = np.einsum("nij,nj->ni", diag_inv, c.reshape(n, 3))
-    pattern = np.c_[nz, np.ones(n, bool)]  # each row's blocks, then the constant's column
-    s3 = np.arange(3 * n + 3).reshape(n + 1, 3)
-    ext = np.r_[order, N]
-    t3, struct, R_of, c_of, Kk_of, at_of, U, u = (tree._t3, tree.struct, tree.R, tree.c, tree.Kk, tree.at, tree.U,
-                                                   tree.u)
-    for i, v in enumerate(order.tolist()):
-        blocks = np.flatnonzero(pattern[i])
-        cols = s3[blocks].reshape(-1)
-        struct[v] = ext[blocks[:-1]]
-        R_of[v] = rows[i][:, cols[:-3]]
-        c_of[v] = c[3 * i : 3 * i + 3]
-        Kk_of[v] = Kk[i][:, cols[3:]]
-        at_of[v] = t3[ext[blocks[1:]]].reshape(-1)
-        U[v] = u[v] = None
-    p_ids = np.where(parent >= 0, order[np.maximum(parent, 0)], -1)
-    tree.parent[order] = p_ids
-    children = tree.children
-    for v, p in zip(order.tolist(), p_ids.tolist(), strict=True):
-        if p >= 0:
-            children[p].add(v)

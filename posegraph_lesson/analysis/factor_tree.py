@@ -95,7 +95,6 @@ class FactorTree:
         self.parent = np.full(N, -1, np.int64)
         self.struct: list[IntArray | None] = [None] * N
         self.R: list[Array | None] = [None] * N
-        self.c: list[Array | None] = [None] * N
         self.U: list[Array | None] = [None] * N
         self.u: list[Array | None] = [None] * N
         # Back-substitution is one product per row: delta_v = Kk_v @ flat[at_v] with Kk_v = [-R_vv^-1 R_vA | k_v 0 0]
@@ -193,7 +192,7 @@ class FactorTree:
             self.children[p].add(o)
         self.top_order, self.top_solved = order, dense
         if dense:
-            from .dense_top import factor_top
+            from .dense_top import factor_top  # (it builds on this module)
 
             self.top_order = factor_top(self, order, edges_arr, orphans)
         else:
@@ -254,7 +253,6 @@ class FactorTree:
         self.U[v], self.u[v] = Uu[:, :m3], Uu[:, m3]
         row = self.R[v] = np.empty((3, m3 + 3))
         row[:, :3], row[:, 3:] = L.T, X[:, :m3]
-        self.c[v] = X[:, m3]
         Kk = Linv.T @ X  # delta_v = k_v - K_v delta_A = [-K_v | k_v 0 0] @ [delta_A; 1 0 0]
         Kk[:, :m3] *= -1.0
         self.Kk[v], self.at[v] = Kk, self._t3[idx[1:]].reshape(-1)
@@ -306,5 +304,6 @@ class FactorTree:
         pos[nodes] = np.arange(len(nodes))
         R = np.zeros((3 * len(nodes), 3 * len(nodes)))
         for k, v in enumerate(nodes.tolist()):
-            R[3 * k : 3 * k + 3, _scalar(pos[self.struct[v]])] = self.R[v]
+            row = self.R[v] if self.R[v] is not None else self.block[v].row(v)
+            R[3 * k : 3 * k + 3, _scalar(pos[self.struct[v]])] = row
         return nodes, R

@@ -1,0 +1,213 @@
+r"""A block of the factor tree factored at once (a rebuild, or a dense top): its rows, and their update matrices.
+
+When many rows are factored together (by one sparse Cholesky of the whole H, or one dense Cholesky of a top),
+their update matrices are not formed: most are never needed. A row's update matrix is needed when it becomes
+an orphan, hanging from a later top; it is then computed from the block's factor alone. In a postorder of the
+block's elimination tree the subtree ``T`` of a row o is the range of positions ``first[o] .. o``, and
+
+    U_o = F_AA(T) - R_TA^T R_TA,   u_o = f_A(T) - R_TA^T c_T   (A: o's separator),
+
+where ``F(T)`` sums what was assembled into T's rows and reaches A: the A-end blocks of the measurements from T
+to A, and the A parts of the update matrices of the orphans that hung below T when the block was factored
+(unchanged as long as o is: a change below o re-eliminates o).
+
+:func:`store_block` copies a block's rows into the tree from R's nonzero 3x3 blocks, row by row in the order
+(block-sparse rows, the diagonal block first), with the vectorized products back-substitution uses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .factor_tree import _A3, FactorTree
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+def postorder(parent: IntArray) -> IntArray:
+    """A postorder of the forest ``parent`` (-1: root), children in increasing index; shape (n,)."""
+    n = len(parent)
+    kids: list[list[int]] = [[] for _ in range(n)]
+    for v, p in enumerate(parent.tolist()):
+        if p >= 0:
+            kids[p].append(v)
+    out: list[int] = []
+    for root in np.flatnonzero(parent < 0).tolist():
+        stack = [(root, 0)]
+        while stack:
+            v, i = stack.pop()
+            if i < len(kids[v]):
+                stack.append((v, i + 1))
+                stack.append((kids[v][i], 0))
+            else:
+                out.append(v)
+    return np.asarray(out, np.int64)
+
+
+def first_descendants(parent: IntArray) -> IntArray:
+    """In a postorder with ``parent`` positions (-1: root), the first position of each position's subtree."""
+    n = len(parent)
+    size = np.ones(n, np.int64)
+    for k, p in enumerate(parent.tolist()):  # children come before their parent in a postorder
+        if p >= 0:
+            size[p] += size[k]
+    return np.arange(n) - size + 1
+
+
+@dataclass
+class Orphans:
+    """The update matrices a block's rows were assembled from, as scalar entries at block positions.
+
+    ``owner`` is the block position each orphan hangs from (sorted); ``r, col, val`` the entries of U and
+    ``vr, vval`` those of u, with ``owner``/``vowner`` per entry.
+    """
+
+    owner: IntArray
+    r: IntArray
+    col: IntArray
+    val: Array
+    vowner: IntArray
+    vr: IntArray
+    vval: Array
+
+    @classmethod
+    def none(cls) -> Orphans:
+        z = np.zeros(0, np.int64)
+        return cls(z, z, z, np.zeros(0), z, z, np.zeros(0))
+
+
+@dataclass
+class Block:
+    """A factored block in postorder: R's nonzero blocks by rows, c, and what its update matrices need.
+
+    Attributes
+    ----------
+    pos : ndarray of int, shape (N,)
+        Block position of each pose (meaningful for the block's rows only).
+    parent, first : ndarray of int, shape (n,)
+        Parent position of each position (-1: a root) and the first position of its subtree.
+    ip, cols, data : ndarray, shapes (n + 1,), (nb,), (nb, 3, 3)
+        R's nonzero blocks: row p's are ``data[ip[p]:ip[p+1]]`` at block columns ``cols[...]``, diagonal first.
+    c : ndarray, shape (3n,)
+    edge_ids, lo, hi, hi_end : ndarray of int, shape (M',)
+        The measurements with two free ends, their earlier and later end's positions (sorted by ``lo``), and
+        which end (0 or 1) is the later one.
+    orphans : Orphans
+    """
+
+    pos: IntArray
+    parent: IntArray
+    first: IntArray
+    ip: IntArray
+    cols: IntArray
+    data: Array
+    c: Array
+    edge_ids: IntArray
+    lo: IntArray
+    hi: IntArray
+    hi_end: IntArray
+    orphans: Orphans
+
+    def row(self, v: int) -> Array:
+        """Row v of R over its structure (3, 3 len(struct(v)))."""
+        p = int(self.pos[v])
+        return self.data[self.ip[p] : self.ip[p + 1]].transpose(1, 0, 2).reshape(3, -1)
+
+    def update_matrix(self, tree: FactorTree, o: int) -> tuple[Array, Array]:
+        """``U_o`` (3m, 3m) and ``u_o`` (3m,) on o's separator (m poses, in ``struct[o][1:]``'s order)."""
+        p = int(self.pos[o])
+        lo = int(self.first[p])
+        sep_pos = self.pos[tree.struct[o][1:]]
+        m3 = 3 * len(sep_pos)
+        w = np.full(len(self.parent) + 1, -1, np.int64)  # index in the separator of each block position
+        w[sep_pos] = np.arange(len(sep_pos))
+        a, b = self.ip[lo], self.ip[p + 1]
+        at_col = w[self.cols[a:b]]
+        sel = np.flatnonzero(at_col >= 0)
+        used, row = np.unique(np.searchsorted(self.ip, a + sel, side="right") - 1, return_inverse=True)
+        X = np.zeros((len(used), 3, len(sep_pos), 3))
+        X[row, :, at_col[sel], :] = self.data[a + sel]
+        X = X.reshape(3 * len(used), m3)
+        U = -(X.T @ X)
+        u = -(X.T @ self.c.reshape(-1, 3)[used].reshape(-1))
+        flat, values, vflat, vvalues = [], [], [], []
+        a, b = np.searchsorted(self.lo, [lo, p + 1])  # the measurements whose earlier end is in the subtree ...
+        cross = a + np.flatnonzero(self.hi[a:b] > p)  # ... and whose later end is above it (in the separator)
+        if len(cross):
+            k, j, ar = self.edge_ids[cross], self.hi_end[cross], np.arange(len(cross))
+            s = 3 * w[self.hi[cross]][:, None] + _A3
+            flat.append((s[:, :, None] * m3 + s[:, None, :]).reshape(-1))
+            values.append(tree.H[k].reshape(-1, 2, 3, 2, 3)[ar, j, :, j, :].reshape(-1))
+            vflat.append(s.reshape(-1))
+            vvalues.append(tree.b[k].reshape(-1, 2, 3)[ar, j].reshape(-1))
+        orph = self.orphans
+        a, b = np.searchsorted(orph.owner, [lo, p + 1])
+        if a < b:
+            r, col = 3 * w[orph.r[a:b] // 3] + orph.r[a:b] % 3, 3 * w[orph.col[a:b] // 3] + orph.col[a:b] % 3
+            keep = (r >= 0) & (col >= 0)
+            flat.append(r[keep] * m3 + col[keep])
+            values.append(orph.val[a:b][keep])
+            a, b = np.searchsorted(orph.vowner, [lo, p + 1])
+            vr = 3 * w[orph.vr[a:b] // 3] + orph.vr[a:b] % 3
+            vflat.append(vr[vr >= 0])
+            vvalues.append(orph.vval[a:b][vr >= 0])
+        if flat:
+            U += np.bincount(np.concatenate(flat), np.concatenate(values), m3 * m3).reshape(m3, m3)
+            u += np.bincount(np.concatenate(vflat), np.concatenate(vvalues), m3)
+        return U, u
+
+
+def edge_arrays(tree: FactorTree, edges: IntArray, pos: IntArray) -> tuple[IntArray, ...]:
+    """``(edge_ids, lo, hi, hi_end)`` of the measurements with two free ends, sorted by ``lo`` (see :class:`Block`)."""
+    e = tree.ends[edges]
+    both = (e >= 0).all(1)
+    at = pos[e[both]]
+    lo_hi = np.sort(at, axis=1)
+    by_lo = np.argsort(lo_hi[:, 0], kind="stable")
+    return edges[both][by_lo], lo_hi[by_lo, 0], lo_hi[by_lo, 1], (at[:, 1] > at[:, 0]).astype(np.int64)[by_lo]
+
+
+def store_block(tree: FactorTree, order: IntArray, ip: IntArray, cols: IntArray, data: Array, c: Array,
+                edges: IntArray, orphans: Orphans) -> Block:
+    """Copy the block's rows into the tree (ranks already set, ``order`` a postorder) and return the block.
+
+    ``ip, cols, data``: R's nonzero 3x3 blocks by rows (see :class:`Block`); ``c`` (3n,); ``edges`` the
+    measurements assembled into the block. Each row gets its structure, parent, children and the product
+    ``[-R_vv^-1 R_vA | k_v 0 0]`` of its back-substitution.
+    """
+    n, N, nb = len(order), len(tree.rank), len(cols)
+    starts = ip[:-1]
+    diag_inv = np.linalg.inv(data[starts])  # R_vv^-1 of every row, (n, 3, 3)
+    P = -(np.repeat(diag_inv, np.diff(ip), axis=0) @ data)
+    P[starts] = 0.0
+    P[starts, :, 0] = np.einsum("nij,nj->ni", diag_inv, c.reshape(n, 3))  # the constant's block: [k 0 0]
+    roll = np.arange(1, nb + 1)  # each row's blocks with the diagonal one moved last
+    roll[ip[1:] - 1] = starts
+    cut = ip[1:-1]
+    flat_K = P[roll].transpose(1, 0, 2).reshape(3, -1)
+    cols_rolled = cols[roll]
+    cols_rolled[ip[1:] - 1] = n
+    ext = np.r_[order, N]
+    flat_at = tree._t3[ext[cols_rolled]].reshape(-1)
+    parent = np.where(np.diff(ip) > 1, cols[np.minimum(starts + 1, nb - 1)], -1)
+    pos = np.full(N, -1, np.int64)
+    pos[order] = np.arange(n)
+    block = Block(pos, parent, first_descendants(parent), ip, cols, data, c, *edge_arrays(tree, edges, pos),
+                  orphans)
+    struct, Kk, at, R, U, u, owner = tree.struct, tree.Kk, tree.at, tree.R, tree.U, tree.u, tree.block
+    for v, st, kk, a in zip(order.tolist(), np.split(order[cols], cut), np.split(flat_K, 3 * cut, axis=1),
+                            np.split(flat_at, 3 * cut), strict=True):
+        struct[v], Kk[v], at[v] = st, kk, a
+        R[v] = U[v] = u[v] = None
+        owner[v] = block
+    p_ids = np.where(parent >= 0, order[np.maximum(parent, 0)], -1)
+    tree.parent[order] = p_ids
+    children = tree.children
+    for v, p in zip(order.tolist(), p_ids.tolist(), strict=True):
+        if p >= 0:
+            children[p].add(v)
+    return block
