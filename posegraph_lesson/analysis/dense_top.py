@@ -34,8 +34,8 @@ def _orphan_entries(tree: FactorTree, pos: IntArray, orphans: list[int]) -> Orph
     sizes = 3 * np.array([len(a) for a in seps])
     sc = (3 * pos[np.concatenate(seps)][:, None] + _A3).reshape(-1)
     pieces = np.split(sc, np.cumsum(sizes)[:-1])
-    r = np.concatenate([np.repeat(x, len(x)) for x in pieces])
-    col = np.concatenate([np.tile(x, len(x)) for x in pieces])
+    r = np.concatenate([np.broadcast_to(x[:, None], (len(x), len(x))).reshape(-1) for x in pieces])
+    col = np.concatenate([np.broadcast_to(x, (len(x), len(x))).reshape(-1) for x in pieces])
     owner = pos[tree.parent[np.asarray(orphans)]]
     return Orphans(np.repeat(owner, sizes * sizes), r, col, np.concatenate([tree.U[q].reshape(-1) for q in orphans]),
                    np.repeat(owner, sizes), sc, np.concatenate([tree.u[q] for q in orphans]))
@@ -110,5 +110,8 @@ def factor_top(tree: FactorTree, order: IntArray, edges: IntArray, orphans: list
         vby = np.argsort(np.repeat(owner, sizes), kind="stable")
         orph = Orphans(np.repeat(owner, sizes * sizes)[by], orph.r[by], orph.col[by], orph.val[by],
                        np.repeat(owner, sizes)[vby], orph.vr[vby], orph.vval[vby])
-    store_block(tree, order, ip, cols, data, c, edges, orph)
+    block = store_block(tree, order, ip, cols, data, c, edges, orph)
+    for o in tree.children[int(order[-1])]:  # the next arrival's orphans (its top: the root and the new pose)
+        if tree.block[o] is block:
+            tree.U[o], tree.u[o] = block.update_matrix(tree, o)
     return order

@@ -111,6 +111,16 @@ class Block:
     hi: IntArray
     hi_end: IntArray
     orphans: Orphans
+    _columns: tuple | None = None
+
+    def _by_column(self) -> tuple[IntArray, IntArray, IntArray]:
+        """The entries sorted by block column: (entry ids, column pointers, row of each entry), made once."""
+        if self._columns is None:
+            n = len(self.parent)
+            by = np.argsort(self.cols, kind="stable")
+            ptr = np.searchsorted(self.cols[by], np.arange(n + 1))
+            self._columns = by, ptr, np.repeat(np.arange(n), np.diff(self.ip))
+        return self._columns
 
     def row(self, v: int) -> Array:
         """Row v of R over its structure (3, 3 len(struct(v)))."""
@@ -125,12 +135,15 @@ class Block:
         m3 = 3 * len(sep_pos)
         w = np.full(len(self.parent) + 1, -1, np.int64)  # index in the separator of each block position
         w[sep_pos] = np.arange(len(sep_pos))
-        a, b = self.ip[lo], self.ip[p + 1]
-        at_col = w[self.cols[a:b]]
-        sel = np.flatnonzero(at_col >= 0)
-        used, row = np.unique(np.searchsorted(self.ip, a + sel, side="right") - 1, return_inverse=True)
+        by, ptr, row_of = self._by_column()
+        starts, lens = ptr[sep_pos], ptr[sep_pos + 1] - ptr[sep_pos]
+        entries = by[np.repeat(starts - np.cumsum(lens) + lens, lens) + np.arange(lens.sum())]  # in A's columns
+        rows = row_of[entries]
+        keep = (rows >= lo) & (rows <= p)  # ... and in the subtree's rows
+        entries, rows = entries[keep], rows[keep]
+        used, row = np.unique(rows, return_inverse=True)
         X = np.zeros((len(used), 3, len(sep_pos), 3))
-        X[row, :, at_col[sel], :] = self.data[a + sel]
+        X[row, :, w[self.cols[entries]], :] = self.data[entries]
         X = X.reshape(3 * len(used), m3)
         U = -(X.T @ X)
         u = -(X.T @ self.c.reshape(-1, 3)[used].reshape(-1))
@@ -187,7 +200,6 @@ def store_block(tree: FactorTree, order: IntArray, ip: IntArray, cols: IntArray,
     P[starts, :, 0] = np.einsum("nij,nj->ni", diag_inv, c.reshape(n, 3))  # the constant's block: [k 0 0]
     roll = np.arange(1, nb + 1)  # each row's blocks with the diagonal one moved last
     roll[ip[1:] - 1] = starts
-    cut = ip[1:-1]
     flat_K = P[roll].transpose(1, 0, 2).reshape(3, -1)
     cols_rolled = cols[roll]
     cols_rolled[ip[1:] - 1] = n
@@ -199,9 +211,9 @@ def store_block(tree: FactorTree, order: IntArray, ip: IntArray, cols: IntArray,
     block = Block(pos, parent, first_descendants(parent), ip, cols, data, c, *edge_arrays(tree, edges, pos),
                   orphans)
     struct, Kk, at, R, U, u, owner = tree.struct, tree.Kk, tree.at, tree.R, tree.U, tree.u, tree.block
-    for v, st, kk, a in zip(order.tolist(), np.split(order[cols], cut), np.split(flat_K, 3 * cut, axis=1),
-                            np.split(flat_at, 3 * cut), strict=True):
-        struct[v], Kk[v], at[v] = st, kk, a
+    blocks_of = order[cols]
+    for v, a, b in zip(order.tolist(), ip[:-1].tolist(), ip[1:].tolist(), strict=True):
+        struct[v], Kk[v], at[v] = blocks_of[a:b], flat_K[:, 3 * a : 3 * b], flat_at[3 * a : 3 * b]
         R[v] = U[v] = u[v] = None
         owner[v] = block
     p_ids = np.where(parent >= 0, order[np.maximum(parent, 0)], -1)
