@@ -346,6 +346,22 @@ def test_the_layout_scatters_blocks_at_any_positions(seed):
     assert U.has_sorted_indices
 
 
+def test_one_edge_blocks_equal_the_vectorized_ones():
+    rng = np.random.default_rng(9)
+    xi = np.c_[rng.normal(size=(50, 2)) * 4, rng.uniform(-np.pi, np.pi, 50)]
+    xj = np.c_[rng.normal(size=(50, 2)) * 4, rng.uniform(-np.pi, np.pi, 50)]
+    z = np.c_[rng.normal(size=(50, 2)), rng.uniform(-np.pi, np.pi, 50)]
+    z[:5, 2] = xj[:5, 2] - xi[:5, 2] + 2 * np.pi  # angle rows that need the wrap
+    L = rng.normal(size=(50, 3, 3))
+    info = L @ np.swapaxes(L, 1, 2) + np.eye(3)
+    fun, jac = linearize.error_model("lesson", "additive")
+    H, g = linearize.edge_blocks(fun(xi, xj, z), *jac(xi, xj, z), info)
+    for k in range(50):
+        Hk, gk = inc.lesson_edge_blocks(xi[k].tolist(), xj[k].tolist(), z[k].tolist(), info[k])
+        np.testing.assert_allclose(Hk, H[k], rtol=1e-12, atol=1e-10)
+        np.testing.assert_allclose(gk, g[k], rtol=1e-12, atol=1e-10)
+
+
 def test_edge_blocks_are_the_per_edge_normal_equations():
     graph = random_graph(4)
     x = graph.poses + np.random.default_rng(4).normal(scale=0.05, size=graph.poses.shape)

@@ -46,13 +46,13 @@ def chained_pose(previous: ArrayLike, guess: Array, t: int) -> Array:
     t : int
         The arriving pose, ``t >= 1``.
     """
-    x0, y0, h0 = (float(v) for v in guess[t - 1])
-    x1, y1, h1 = (float(v) for v in guess[t])
+    (x0, y0, h0), (x1, y1, h1) = guess[t - 1].tolist(), guess[t].tolist()
     c0, s0 = math.cos(h0), math.sin(h0)
     dx, dy = c0 * (x1 - x0) + s0 * (y1 - y0), -s0 * (x1 - x0) + c0 * (y1 - y0)  # in the frame of pose t - 1
     x, y, h = (float(v) for v in previous)
     c, s = math.cos(h), math.sin(h)
-    return np.array([x + c * dx - s * dy, y + s * dx + c * dy, float(se2.wrap(h + h1 - h0))])
+    h = h + h1 - h0
+    return np.array([x + c * dx - s * dy, y + s * dx + c * dy, h if -math.pi < h <= math.pi else float(se2.wrap(h))])
 
 
 def prefix_graph(graph: PoseGraph, n_poses: int, anchor: int | Sequence[int] | ArrayLike = 0) -> PoseGraph:

@@ -39,8 +39,11 @@ def _scalar(blocks: IntArray) -> IntArray:
     return (3 * np.asarray(blocks)[:, None] + _A3).reshape(-1)
 
 
-def _cholesky3(A: Array, v: int) -> tuple[Array, Array]:
-    """``L`` (lower) with ``L L^T = A`` and ``L^-1`` for a 3x3 block, in closed form (no LAPACK call per row)."""
+def _inverse3(A: Array, v: int) -> Array:
+    """``A^-1`` of a 3x3 symmetric positive definite block through its Cholesky factor, in closed form.
+
+    No LAPACK call per row; a pivot that is not positive means pose v is not determined (H singular).
+    """
     (a00, _, _), (a10, a11, _), (a20, a21, a22) = A.tolist()
     d1 = a11 - (a10 * a10 / a00 if a00 > 0 else 0.0)
     if a00 <= 0 or d1 <= 0:
@@ -52,13 +55,14 @@ def _cholesky3(A: Array, v: int) -> tuple[Array, Array]:
     d2 = a22 - l20 * l20 - l21 * l21
     if d2 <= 0:
         raise ValueError(f"pose {v} is not determined by the measurements so far (singular H)")
-    l22 = d2**0.5
-    i00, i11, i22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
+    i00, i11, i22 = 1.0 / l00, 1.0 / l11, 1.0 / d2**0.5  # L^-1, lower triangular
     i10 = -l10 * i00 * i11
     i21 = -l21 * i11 * i22
     i20 = -(l20 * i00 + l21 * i10) * i22
-    L = np.array([[l00, 0.0, 0.0], [l10, l11, 0.0], [l20, l21, l22]])
-    return L, np.array([[i00, 0.0, 0.0], [i10, i11, 0.0], [i20, i21, i22]])
+    b00 = i00 * i00 + i10 * i10 + i20 * i20  # A^-1 = L^-T L^-1
+    b10, b20 = i11 * i10 + i21 * i20, i22 * i20
+    b11, b21, b22 = i11 * i11 + i21 * i21, i22 * i21, i22 * i22
+    return np.array([[b00, b10, b20], [b10, b11, b21], [b20, b21, b22]])
 
 
 class FactorTree:
@@ -187,7 +191,7 @@ class FactorTree:
             if self.U[o] is None:
                 self.U[o], self.u[o] = self.block[o].update_matrix(self, o)
             sep = self.struct[o][1:]
-            p = int(sep[np.argmin(self.rank[sep])])
+            p = int(sep[0]) if len(sep) == 1 else int(sep[np.argmin(self.rank[sep])])
             self.parent[o] = p
             self.children[p].add(o)
         self.top_order, self.top_solved = order, dense
@@ -202,7 +206,10 @@ class FactorTree:
 
     def _assign(self, edges: IntArray) -> None:
         """Give each measurement to its free end eliminated first."""
-        if not len(edges):
+        if len(edges) <= 2:  # the common arrival: a few measurements, cheaper in Python
+            rank, assigned = self.rank, self.assigned
+            for k, (a, b) in zip(edges.tolist(), self.ends[edges].tolist(), strict=True):
+                assigned[a if b < 0 or (a >= 0 and rank[a] < rank[b]) else b].append(k)
             return
         e = self.ends[edges]
         r = np.where(e >= 0, self.rank[np.maximum(e, 0)], np.iinfo(np.int64).max)
@@ -246,15 +253,12 @@ class FactorTree:
     def _eliminate(self, v: int) -> None:
         """Eliminate pose v from its frontal matrix: its block row of R, ``c_v`` and its update matrix."""
         idx, sep, Ff = self._frontal(v)
-        L, Linv = _cholesky3(Ff[:3, :3], v)
-        X = Linv @ Ff[:3, 3:]  # [R_vA | c_v 0 0]
-        m3 = X.shape[1] - 3
-        Uu = Ff[3:, 3:] - X[:, :m3].T @ X  # [U_v | u_v 0 0]: the Schur complement passed up
+        m3 = Ff.shape[1] - 6
+        Kk = _inverse3(Ff[:3, :3], v) @ Ff[:3, 3:]  # F_vv^-1 [F_vA | f_v 0 0] = [R_vv^-1 R_vA | k_v 0 0]
+        Uu = Ff[3:, 3:] - Ff[:3, 3 : 3 + m3].T @ Kk  # [U_v | u_v 0 0]: the Schur complement passed up
         self.U[v], self.u[v] = Uu[:, :m3], Uu[:, m3]
-        row = self.R[v] = np.empty((3, m3 + 3))
-        row[:, :3], row[:, 3:] = L.T, X[:, :m3]
-        Kk = Linv.T @ X  # delta_v = k_v - K_v delta_A = [-K_v | k_v 0 0] @ [delta_A; 1 0 0]
-        Kk[:, :m3] *= -1.0
+        self.R[v] = Ff[:3, :3]  # F_vv = R_vv^T R_vv (R_vv itself only for dense_R)
+        Kk[:, :m3] *= -1.0  # delta_v = [-K_v | k_v 0 0] @ [delta_A; 1 0 0]
         self.Kk[v], self.at[v] = Kk, self._t3[idx[1:]].reshape(-1)
         self.block[v] = None
         self.struct[v] = idx[:-1]
@@ -304,6 +308,10 @@ class FactorTree:
         pos[nodes] = np.arange(len(nodes))
         R = np.zeros((3 * len(nodes), 3 * len(nodes)))
         for k, v in enumerate(nodes.tolist()):
-            row = self.R[v] if self.R[v] is not None else self.block[v].row(v)
+            if self.R[v] is None:
+                row = self.block[v].row(v)
+            else:  # a row eliminated by itself keeps F_vv and K_v: R_vv = chol(F_vv)^T, R_vA = R_vv K_v
+                Rvv = np.linalg.cholesky(self.R[v]).T
+                row = np.hstack([Rvv, -Rvv @ self.Kk[v][:, :-3]])
             R[3 * k : 3 * k + 3, _scalar(pos[self.struct[v]])] = row
         return nodes, R

@@ -26,6 +26,7 @@ clique of its Bayes tree and Cholesky (not QR) on each front.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -63,6 +64,28 @@ class StepRecord:
     relinearized: int
     rebuilt: str
     seconds: float
+
+
+def lesson_edge_blocks(xi: Sequence[float], xj: Sequence[float], z: Sequence[float],
+                       info: Array) -> tuple[Array, Array]:
+    """``J^T Omega J`` (6, 6) and ``J^T Omega e`` (6,) of one edge: the lesson's error, additive update.
+
+    :func:`~posegraph_lesson.se2.between_error` and :func:`~posegraph_lesson.se2.between_jacobians` written out
+    with ``math`` for a single edge, the common arrival (one odometry edge), where the vectorized functions'
+    per-call cost is most of the work.
+    """
+    (xi0, yi0, hi), (xj0, yj0, hj), (zx, zy, zh) = xi, xj, z
+    ci, si, cz, sz = math.cos(hi), math.sin(hi), math.cos(zh), math.sin(zh)
+    dx, dy = xj0 - xi0, yj0 - yi0
+    ux, uy = ci * dx + si * dy, -si * dx + ci * dy
+    ax, ay = ux - zx, uy - zy
+    a = hj - hi - zh
+    e = np.array([cz * ax + sz * ay, -sz * ax + cz * ay, a if -math.pi < a <= math.pi else float(se2.wrap(a))])
+    c, s = cz * ci - sz * si, sz * ci + cz * si
+    J = np.array([[-c, -s, cz * uy - sz * ux, c, s, 0.0], [s, -c, -sz * uy - cz * ux, -s, c, 0.0],
+                  [0.0, 0.0, -1.0, 0.0, 0.0, 1.0]])
+    JtO = J.T @ info
+    return JtO @ J, JtO @ e
 
 
 def _thresholds(value: float | tuple[float, float]) -> Array:
@@ -125,6 +148,7 @@ class IncrementalSmoother:
         self._fun, self._jac = error_model(p.error, p.update)
         self._kernel = None if p.kernel is None else robust.make_kernel(p.kernel, p.kernel_scale)
         self._robust_mask = None if p.kernel is None else robust.robust_edge_mask(g, p.robust_edges)
+        self._one_edge_path = p.error == "lesson" and p.update == "additive" and p.kernel is None
         n_factors = g.n_edges + len(self.priors)  # the measurements, then the priors (unary factors)
         self._arrival = np.r_[arrival_steps(g, fixed), [pr.pose for pr in self.priors]].astype(np.int64)
         self._by_step = np.argsort(self._arrival, kind="stable")
@@ -156,6 +180,13 @@ class IncrementalSmoother:
     def _linearize(self, factors: IntArray) -> None:
         """Cache each factor's ``J^T Omega J`` (6, 6) and ``-J^T Omega e`` (6,) at theta, and its free ends."""
         g, x, t = self.graph, self.theta, self.tree
+        if self._one_edge_path and len(factors) == 1 and factors[0] < g.n_edges:
+            k = int(factors[0])
+            i, j = int(g.i[k]), int(g.j[k])
+            t.H[k], JtOe = lesson_edge_blocks(x[i].tolist(), x[j].tolist(), g.z[k].tolist(), g.info[k])
+            t.b[k] = -JtOe
+            t.ends[k] = (-1 if self._fixed[i] else i, -1 if self._fixed[j] else j)
+            return
         edges, priors = factors[factors < g.n_edges], factors[factors >= g.n_edges]
         if len(edges):
             i, j = g.i[edges], g.j[edges]
@@ -215,17 +246,20 @@ class IncrementalSmoother:
         free = not self._fixed[t]
         if free and t >= 1:  # chained onto the current estimate theta ⊕ delta of the previous pose
             previous = self.theta[t - 1]
-            if tree.rank[t - 1] >= 0:
+            if tree.rank[t - 1] >= 0 and self.problem.update == "manifold":
                 previous = self._retract(previous[None], tree.delta[t - 1][None])[0]
+            elif tree.rank[t - 1] >= 0:  # x + dx, the angle wrapped (by chained_pose)
+                previous = (previous + tree.delta[t - 1]).tolist()
             self.theta[t] = chained_pose(previous, self.problem.initial_poses, t)
         self._linearize(arriving)
+        members = set()
         for k, ends_k in zip(arriving.tolist(), tree.ends[arriving].tolist(), strict=True):
             self.edges.append(k)
             for p in ends_k:
                 if p >= 0:
                     self._edges_of[p].append(k)
-        ends = tree.ends[arriving].reshape(-1)
-        new_vars = sorted(set(ends.tolist()) - {-1, t}) + ([t] if free else [])
+                    members.add(p)
+        new_vars = sorted(members - {t}) + ([t] if free else [])
         seeds = list(new_vars)
         self._in_tree += free
         moved = np.zeros(0, np.int64)
