@@ -33,11 +33,13 @@ def _orphan_entries(tree: FactorTree, pos: IntArray, orphans: list[int]) -> Orph
     seps = [tree.struct[q][1:] for q in orphans]
     sizes = 3 * np.array([len(a) for a in seps])
     sc = (3 * pos[np.concatenate(seps)][:, None] + _A3).reshape(-1)
-    pieces = np.split(sc, np.cumsum(sizes)[:-1])
-    r = np.concatenate([np.broadcast_to(x[:, None], (len(x), len(x))).reshape(-1) for x in pieces])
-    col = np.concatenate([np.broadcast_to(x, (len(x), len(x))).reshape(-1) for x in pieces])
+    square = sizes * sizes
+    seg = np.repeat(np.arange(len(orphans)), square)  # which orphan each entry of the U's belongs to
+    local = np.arange(len(seg)) - np.repeat(np.cumsum(square) - square, square)
+    base = np.repeat(np.cumsum(sizes) - sizes, square)
+    r, col = sc[base + local // sizes[seg]], sc[base + local % sizes[seg]]
     owner = pos[tree.parent[np.asarray(orphans)]]
-    return Orphans(np.repeat(owner, sizes * sizes), r, col, np.concatenate([tree.U[q].reshape(-1) for q in orphans]),
+    return Orphans(owner[seg], r, col, np.concatenate([tree.U[q].reshape(-1) for q in orphans]),
                    np.repeat(owner, sizes), sc, np.concatenate([tree.u[q] for q in orphans]))
 
 

@@ -160,12 +160,13 @@ class Block:
         orph = self.orphans
         a, b = np.searchsorted(orph.owner, [lo, p + 1])
         if a < b:
-            r, col = 3 * w[orph.r[a:b] // 3] + orph.r[a:b] % 3, 3 * w[orph.col[a:b] // 3] + orph.col[a:b] % 3
+            w3 = np.repeat(3 * w, 3) + np.tile(_A3, len(w))  # index in U of each scalar position (< 0: not in A)
+            r, col = w3[orph.r[a:b]], w3[orph.col[a:b]]
             keep = (r >= 0) & (col >= 0)
             flat.append(r[keep] * m3 + col[keep])
             values.append(orph.val[a:b][keep])
             a, b = np.searchsorted(orph.vowner, [lo, p + 1])
-            vr = 3 * w[orph.vr[a:b] // 3] + orph.vr[a:b] % 3
+            vr = w3[orph.vr[a:b]]
             vflat.append(vr[vr >= 0])
             vvalues.append(orph.vval[a:b][vr >= 0])
         if flat:

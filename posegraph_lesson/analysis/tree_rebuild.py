@@ -38,8 +38,11 @@ def cholesky_method() -> str:
     return "cholmod"
 
 
-def cholesky_lower(U: sp.csc_matrix) -> sp.csc_matrix:
-    """L with ``L L^T = H`` in the natural order, from H's upper triangle U (n, n, CSC, sorted)."""
+def cholesky_lower(U: sp.csc_matrix, b: Array) -> tuple[sp.csc_matrix, Array, Array]:
+    """L with ``L L^T = H`` in the natural order, from H's upper triangle U (n, n, CSC, sorted), and the solves.
+
+    Returns ``(L, c, x)`` with ``L c = b`` and ``L^T x = c`` (so ``H x = b``), b of shape (n,).
+    """
     n = U.shape[0]
     if cholesky_method() == "cholmod":
         import cvxopt
@@ -54,6 +57,11 @@ def cholesky_lower(U: sp.csc_matrix) -> sp.csc_matrix:
         try:
             F = cvxopt.cholmod.symbolic(A, p=cvxopt.matrix(np.arange(n, dtype=ints)), uplo="U")
             cvxopt.cholmod.numeric(A, F)
+            c = cvxopt.matrix(np.asarray(b, float).copy())
+            cvxopt.cholmod.solve(F, c, sys=4)  # L c = b
+            x = cvxopt.matrix(c)
+            cvxopt.cholmod.solve(F, x, sys=5)  # L^T x = c
+            c, x = np.asarray(c).reshape(-1), np.asarray(x).reshape(-1)
         except ArithmeticError as exc:
             raise ValueError(f"H is not positive definite (pivot {exc}): some pose is undetermined") from None
         finally:
@@ -69,8 +77,10 @@ def cholesky_lower(U: sp.csc_matrix) -> sp.csc_matrix:
         if np.any(d <= 0) or not np.all(np.isfinite(d)):
             raise ValueError("H is not positive definite: some pose is undetermined")
         L = sp.csc_matrix(lu.U.T @ sp.diags(1.0 / np.sqrt(d)))
+        c = spla.spsolve_triangular(L.tocsr(), b, lower=True)
+        x = spla.spsolve_triangular(L.T.tocsr(), c, lower=False)
     L.eliminate_zeros()  # CHOLMOD's supernodes store explicit zeros: keep the true structure
-    return L
+    return L, c, x
 
 
 def _assemble(tree: FactorTree, edges: IntArray, pos: IntArray, n: int) -> tuple[sp.csc_matrix, Array]:
@@ -93,7 +103,7 @@ def rebuild(tree: FactorTree, nodes: IntArray, edges: IntArray, last: IntArray) 
     pos = np.full(N, -1, np.int64)
     pos[order] = np.arange(n)
     U, b = _assemble(tree, edges, pos, n)
-    L = cholesky_lower(U)
+    L, c, x = cholesky_lower(U, b)
     Rb = sp.bsr_matrix(L.T.tocsr(), blocksize=(3, 3))
     Rb.sort_indices()
     has_parent = np.diff(Rb.indptr) > 1
@@ -101,12 +111,11 @@ def rebuild(tree: FactorTree, nodes: IntArray, edges: IntArray, last: IntArray) 
     post = postorder(parent.astype(np.int64))
     if not np.array_equal(post, np.arange(n)):
         sc = _scalar(post)
-        L = L[sc][:, sc].tocsc()
-        b = b[sc]
+        L = L[sc][:, sc].tocsc()  # the same factor, rows and columns permuted: so are c and x
+        c, x = c[sc], x[sc]
         order = order[post]
         Rb = sp.bsr_matrix(L.T.tocsr(), blocksize=(3, 3))
         Rb.sort_indices()
-    c = spla.spsolve_triangular(L.tocsr(), b, lower=True)
     tree.rank[:] = -1
     tree.rank[order] = tree.next_rank + np.arange(n)
     tree.next_rank += n
@@ -117,5 +126,5 @@ def rebuild(tree: FactorTree, nodes: IntArray, edges: IntArray, last: IntArray) 
     store_block(tree, order, Rb.indptr.astype(np.int64), Rb.indices.astype(np.int64), Rb.data, c, edges,
                 Orphans.none())
     tree._assign(edges)
-    tree.delta[order] = spla.spsolve_triangular(L.T.tocsr(), c, lower=False).reshape(-1, 3)
+    tree.delta[order] = x.reshape(-1, 3)
     return cholesky_method()
