@@ -20,7 +20,7 @@ import scipy.linalg as sla
 from numpy.typing import NDArray
 
 from .factor_block import Orphans, postorder, store_block
-from .factor_tree import _A3, FactorTree
+from .factor_tree import _A3, FactorTree, clique_entries
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -33,13 +33,9 @@ def _orphan_entries(tree: FactorTree, pos: IntArray, orphans: list[int]) -> Orph
     seps = [tree.struct[q][1:] for q in orphans]
     sizes = 3 * np.array([len(a) for a in seps])
     sc = (3 * pos[np.concatenate(seps)][:, None] + _A3).reshape(-1)
-    square = sizes * sizes
-    seg = np.repeat(np.arange(len(orphans)), square)  # which orphan each entry of the U's belongs to
-    local = np.arange(len(seg)) - np.repeat(np.cumsum(square) - square, square)
-    base = np.repeat(np.cumsum(sizes) - sizes, square)
-    r, col = sc[base + local // sizes[seg]], sc[base + local % sizes[seg]]
+    r, col = clique_entries(sc, sizes)  # each U's entries, row-major
     owner = pos[tree.parent[np.asarray(orphans)]]
-    return Orphans(owner[seg], r, col, np.concatenate([tree.U[q].reshape(-1) for q in orphans]),
+    return Orphans(np.repeat(owner, sizes * sizes), r, col, np.concatenate([tree.U[q].reshape(-1) for q in orphans]),
                    np.repeat(owner, sizes), sc, np.concatenate([tree.u[q] for q in orphans]))
 
 

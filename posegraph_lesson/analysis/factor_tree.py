@@ -39,6 +39,18 @@ def _scalar(blocks: IntArray) -> IntArray:
     return (3 * np.asarray(blocks)[:, None] + _A3).reshape(-1)
 
 
+def clique_entries(values: IntArray, sizes: IntArray) -> tuple[IntArray, IntArray]:
+    """Every ordered pair within each group: ``values`` concatenates groups of ``sizes``; returns (rows, cols).
+
+    Group g contributes ``sizes[g]**2`` pairs, row-major (the entries of a dense square block on the group).
+    """
+    square = sizes * sizes
+    seg = np.repeat(np.arange(len(sizes)), square)  # the group of each pair
+    local = np.arange(len(seg)) - np.repeat(np.cumsum(square) - square, square)
+    base = np.repeat(np.cumsum(sizes) - sizes, square)
+    return values[base + local // sizes[seg]], values[base + local % sizes[seg]]
+
+
 def _inverse3(A: Array, v: int) -> Array:
     """``A^-1`` of a 3x3 symmetric positive definite block through its Cholesky factor, in closed form.
 
@@ -155,13 +167,12 @@ class FactorTree:
         both = (e >= 0).all(1)
         rows, cols = [where[e[both, 0]]], [where[e[both, 1]]]
         self._mark[top_arr] = True
-        for v in top:
-            for o in self.children[v]:
-                if not self._mark[o]:
-                    sep = where[self.struct[o][1:]]
-                    rows.append(np.repeat(sep, len(sep)))
-                    cols.append(np.tile(sep, len(sep)))
+        seps = [self.struct[o][1:] for v in top for o in self.children[v] if not self._mark[o]]
         self._mark[top_arr] = False
+        if seps:  # a clique on each orphan's separator
+            r, c = clique_entries(where[np.concatenate(seps)], np.array([len(a) for a in seps]))
+            rows.append(r)
+            cols.append(c)
         local = constrained_order(len(top_arr), np.concatenate(rows), np.concatenate(cols), where[last])
         return top_arr[local]
 
@@ -282,11 +293,11 @@ class FactorTree:
         flat, Kk, at, children, delta = self._flat, self.Kk, self.at, self.children, self.delta
         if not self.top_solved:
             for v in np.asarray(order)[::-1].tolist():
-                flat[3 * v : 3 * v + 3] = Kk[v] @ flat[at[v]]
+                flat[3 * v : 3 * v + 3] = Kk[v].dot(flat.take(at[v]))
         stack, solved = list(orphans), len(order)
-        while stack:
+        while stack:  # (dot and take: fewer layers per call than @ and fancy indexing, on these small arrays)
             o = stack.pop()
-            new = Kk[o] @ flat[at[o]]
+            new = Kk[o].dot(flat.take(at[o]))
             a, b, c = (new - delta[o]).tolist()
             delta[o] = new
             solved += 1
@@ -298,7 +309,7 @@ class FactorTree:
         """The exact ``delta`` (N, 3) of every row, root first; also stored in :attr:`delta`."""
         flat, Kk, at = self._flat, self.Kk, self.at
         for v in self.nodes[::-1].tolist():
-            flat[3 * v : 3 * v + 3] = Kk[v] @ flat[at[v]]
+            flat[3 * v : 3 * v + 3] = Kk[v].dot(flat.take(at[v]))
         return self.delta
 
     def dense_R(self) -> tuple[IntArray, Array]:
