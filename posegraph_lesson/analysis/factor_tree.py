@@ -176,13 +176,14 @@ class FactorTree:
         local = constrained_order(len(top_arr), np.concatenate(rows), np.concatenate(cols), where[last])
         return top_arr[local]
 
-    def reeliminate(self, order: IntArray, new_edges: IntArray, dense: bool = False) -> list[int]:
+    def reeliminate(self, order: IntArray, new_edges: IntArray, factor=None) -> list[int]:
         """Re-eliminate the top ``order`` (pose ids, ancestor-closed, in the new order); returns the orphans.
 
         The top's measurements are those assigned to its poses and ``new_edges``; the subtrees hanging from
-        it keep their rows and pass up their cached update matrices. ``dense``: factor the whole top at once by
-        one dense Cholesky (:mod:`posegraph_lesson.dense_top`, which also solves its ``delta`` and may permute
-        its order; then :attr:`top_order` is that order), else row by row from each row's frontal matrix.
+        it keep their rows and pass up their cached update matrices. Row by row from each row's frontal matrix,
+        or by ``factor(tree, order, edges, orphans)``, which factors the whole top at once, solves its ``delta``
+        and returns its order (possibly permuted; :func:`posegraph_lesson.dense_top.factor_top`). The order
+        used is left in :attr:`top_order`, and :attr:`top_solved` says whether ``delta`` is solved on it.
         """
         order = np.asarray(order, np.int64)
         top = order.tolist()
@@ -205,11 +206,9 @@ class FactorTree:
             p = int(sep[0]) if len(sep) == 1 else int(sep[np.argmin(self.rank[sep])])
             self.parent[o] = p
             self.children[p].add(o)
-        self.top_order, self.top_solved = order, dense
-        if dense:
-            from .dense_top import factor_top  # (it builds on this module)
-
-            self.top_order = factor_top(self, order, edges_arr, orphans)
+        self.top_order, self.top_solved = order, factor is not None
+        if factor is not None:
+            self.top_order = factor(self, order, edges_arr, orphans)
         else:
             for v in top:
                 self._eliminate(v)

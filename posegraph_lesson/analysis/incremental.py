@@ -42,6 +42,7 @@ from ..optimize.linearize import NormalEquations, edge_blocks, error_model
 from ..optimize.objective import resolve_problem
 from ..optimize.problem import Problem
 from .arrivals import arrival_steps, chained_pose
+from .dense_top import factor_top
 from .factor_tree import FactorTree
 from .tree_rebuild import rebuild
 
@@ -284,7 +285,7 @@ class IncrementalSmoother:
             self.rebuilds += 1
             return len(nodes), path
         order = tree.order_top(top, arriving, recent)
-        orphans = tree.reeliminate(order, arriving, dense=len(order) >= self.dense_from)
+        orphans = tree.reeliminate(order, arriving, factor_top if len(order) >= self.dense_from else None)
         tree.back_substitute(tree.top_order, orphans, self.wildfire)
         return len(top), ""
 
