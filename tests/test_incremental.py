@@ -15,6 +15,7 @@ from posegraph_lesson import arrivals, datasets, hessian_layout, linearize, se2,
 from posegraph_lesson import constrained_ordering as co
 from posegraph_lesson import incremental as inc
 from posegraph_lesson import sqrt_information as sqi
+from posegraph_lesson.analysis import factor_tree as ft
 from posegraph_lesson.core.graph import PoseGraph
 
 
@@ -54,6 +55,25 @@ def test_partial_re_elimination_keeps_the_exact_factor(seed, dense_from):
         if s.next_pose in (10, 20, graph.n_poses):
             assert_exact_factor(s, graph)
     assert s.relinearizations > 0
+
+
+@pytest.mark.parametrize("level_batch", [1, 10**9])  # every level solved at once, every row by itself
+def test_partial_back_substitution_without_a_threshold_is_exact(level_batch, monkeypatch):
+    """With wildfire 0 the descent stops only where delta did not change at all: delta is the exact solution."""
+    monkeypatch.setattr(ft.FactorTree, "level_batch", level_batch)
+    graph = random_graph(12, n=60, loops=30)
+    s = inc.IncrementalSmoother(graph, relinearize_threshold=0.05, relinearize_skip=2, wildfire=0.0,
+                                rebuild_fraction=0.5)
+    for _ in range(graph.n_poses):
+        s.step()
+        kept = s.tree.delta.copy()
+        np.testing.assert_allclose(kept, s.tree.solve_all(), atol=1e-10)
+    coarse, stale = inc.IncrementalSmoother(graph, relinearize_threshold=np.inf, wildfire=0.05), 0.0
+    for _ in range(graph.n_poses):
+        coarse.step()
+        kept = coarse.tree.delta.copy()
+        stale = max(stale, np.abs(kept - coarse.delta()).max())  # delta() solves every row
+    assert 1e-8 < stale < 1.0  # the threshold leaves some rows behind, by little
 
 
 def test_a_dense_top_equals_the_per_row_path():

@@ -80,6 +80,8 @@ def _inverse3(A: Array, v: int) -> Array:
 class FactorTree:
     """R by block rows along the elimination tree, with each row's update matrix and ``delta``.
 
+    Back-substitution solves a level of at least :attr:`level_batch` rows with one product per level.
+
     Parameters
     ----------
     n_poses : int
@@ -100,6 +102,8 @@ class FactorTree:
     struct, parent, children
         Each row's block columns (the pose first), its parent in the elimination tree (-1: a root), its children.
     """
+
+    level_batch = 8
 
     def __init__(self, n_poses: int, n_edges: int) -> None:
         N = n_poses
@@ -293,16 +297,35 @@ class FactorTree:
         if not self.top_solved:
             for v in np.asarray(order)[::-1].tolist():
                 flat[3 * v : 3 * v + 3] = Kk[v].dot(flat.take(at[v]))
-        stack, solved = list(orphans), len(order)
-        while stack:  # (dot and take: fewer layers per call than @ and fancy indexing, on these small arrays)
-            o = stack.pop()
-            new = Kk[o].dot(flat.take(at[o]))
-            a, b, c = (new - delta[o]).tolist()
-            delta[o] = new
-            solved += 1
-            if a > tol or -a > tol or b > tol or -b > tol or c > tol or -c > tol:
-                stack.extend(children[o])
+        level, solved = list(orphans), len(order)
+        while level:  # rows of one level are not each other's ancestors: solved together
+            solved += len(level)
+            if len(level) >= self.level_batch:
+                level = self._solve_level(level, tol)
+                continue
+            below = []
+            for o in level:  # (dot and take: fewer layers per call than @ and fancy indexing on small arrays)
+                new = Kk[o].dot(flat.take(at[o]))
+                a, b, c = (new - delta[o]).tolist()
+                delta[o] = new
+                if a > tol or -a > tol or b > tol or -b > tol or c > tol or -c > tol:
+                    below.extend(children[o])
+            level = below
         return solved
+
+    def _solve_level(self, level: list[int], tol: float) -> list[int]:
+        """``delta`` of the rows ``level`` at once (one product per row, summed by segments); their children
+        whose parent's ``delta`` moved by more than ``tol``."""
+        flat, Kk, at = self._flat, self.Kk, self.at
+        where = [at[o] for o in level]
+        sizes = np.array([len(a) for a in where])
+        products = np.concatenate([Kk[o] for o in level], axis=1) * flat.take(np.concatenate(where))
+        new = np.add.reduceat(products, np.cumsum(sizes) - sizes, axis=1).T  # (len(level), 3)
+        rows = self._t3[level]
+        moved = np.abs(new - flat[rows]).max(axis=1) > tol
+        flat[rows] = new
+        children = self.children
+        return [c for o, m in zip(level, moved.tolist(), strict=True) if m for c in children[o]]
 
     def solve_all(self) -> Array:
         """The exact ``delta`` (N, 3) of every row, root first; also stored in :attr:`delta`."""
