@@ -43,9 +43,10 @@ def minimum_degree(n: int, rows: IntArray, cols: IntArray) -> IntArray:
         return np.arange(n, dtype=np.int64)
     cvxopt = _amd()
     if cvxopt is not None:
-        r = np.concatenate([rows, cols, np.arange(n)]).astype(int)
-        c = np.concatenate([cols, rows, np.arange(n)]).astype(int)
-        A = cvxopt.spmatrix(1.0, r.tolist(), c.tolist(), (n, n))
+        ints = np.asarray(cvxopt.matrix(0, (1, 1), "i")).dtype  # cvxopt's index type, to pass arrays as they are
+        r = np.concatenate([rows, cols, np.arange(n)]).astype(ints)
+        c = np.concatenate([cols, rows, np.arange(n)]).astype(ints)
+        A = cvxopt.spmatrix(1.0, cvxopt.matrix(r), cvxopt.matrix(c), (n, n))
         return np.asarray(cvxopt.amd.order(A), dtype=np.int64).reshape(-1)
     # SuperLU's multiple minimum degree on A + A^T: a diagonally dominant matrix with the graph's pattern, so
     # that the factorization that comes with the ordering runs without pivoting (its result is not used).

@@ -141,7 +141,10 @@ class Block:
         rows = row_of[entries]
         keep = (rows >= lo) & (rows <= p)  # ... and in the subtree's rows
         entries, rows = entries[keep], rows[keep]
-        used, row = np.unique(rows, return_inverse=True)
+        if p - lo + 1 <= 4 * len(rows):  # a short range: every row of it (most are used), no sort
+            used, row = np.arange(lo, p + 1), rows - lo
+        else:
+            used, row = np.unique(rows, return_inverse=True)
         X = np.zeros((len(used), 3, len(sep_pos), 3))
         X[row, :, w[self.cols[entries]], :] = self.data[entries]
         X = X.reshape(3 * len(used), m3)
@@ -160,7 +163,7 @@ class Block:
         orph = self.orphans
         a, b = np.searchsorted(orph.owner, [lo, p + 1])
         if a < b:
-            w3 = np.repeat(3 * w, 3) + np.tile(_A3, len(w))  # index in U of each scalar position (< 0: not in A)
+            w3 = (3 * w[:, None] + _A3).reshape(-1)  # index in U of each scalar position (< 0: not in A)
             r, col = w3[orph.r[a:b]], w3[orph.col[a:b]]
             keep = (r >= 0) & (col >= 0)
             flat.append(r[keep] * m3 + col[keep])
