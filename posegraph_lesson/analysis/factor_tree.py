@@ -250,6 +250,8 @@ class FactorTree:
         idx = np.array([v, *sep, len(self.rank)], np.int64)
         n3 = 3 * len(sep) + 3
         W = n3 + 6
+        if len(ek) + len(kids) <= 3 and all(len(self.struct[c]) == 2 for c in kids):
+            return idx, sep, self._small_front(v, idx, n3, ek, ends, kids)
         slot = self._slot
         slot[idx[:-1]] = np.arange(3, n3 + 3, 3)
         flat, values = [np.zeros(0, np.int64)], [np.zeros(0)]
@@ -263,6 +265,30 @@ class FactorTree:
             values += [self.U[c].reshape(-1), self.u[c]]
         Ff = np.bincount(np.concatenate(flat), np.concatenate(values), W * W).reshape(W, W)
         return idx, sep, Ff[3 : n3 + 3, 3:]
+
+    def _small_front(self, v: int, idx: IntArray, n3: int, ek: list[int], ends, kids) -> Array:
+        """``[F | f 0 0]`` of a front with few contributions, each children's separator one pose: block by block.
+
+        (The common odometry arrival; fewer NumPy calls than the scatter.) Row ``n3`` and column ``n3 + 3`` of the
+        work array take an anchored end's blocks, then dropped.
+        """
+        F = np.zeros((n3 + 3, n3 + 6))
+        at = {p: 3 * k for k, p in enumerate(idx[:-1].tolist())}
+        for k, (a, b) in zip(ek, ends.tolist() if ek else [], strict=True):
+            H, f = self.H[k], self.b[k]
+            ra, ca = (at[a], at[a]) if a >= 0 else (n3, n3 + 3)
+            rb, cb = (at[b], at[b]) if b >= 0 else (n3, n3 + 3)
+            F[ra : ra + 3, ca : ca + 3] += H[:3, :3]
+            F[ra : ra + 3, cb : cb + 3] += H[:3, 3:]
+            F[rb : rb + 3, ca : ca + 3] += H[3:, :3]
+            F[rb : rb + 3, cb : cb + 3] += H[3:, 3:]
+            F[ra : ra + 3, n3] += f[:3]
+            F[rb : rb + 3, n3] += f[3:]
+        for c in kids:
+            s = at[int(self.struct[c][1])]
+            F[s : s + 3, s : s + 3] += self.U[c]
+            F[s : s + 3, n3] += self.u[c]
+        return F[:n3, : n3 + 3]
 
     def _eliminate(self, v: int) -> None:
         """Eliminate pose v from its frontal matrix: its block row of R, ``c_v`` and its update matrix."""
