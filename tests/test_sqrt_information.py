@@ -15,7 +15,7 @@ from posegraph_lesson import synthetic
 from posegraph_lesson.optimize.gauge import gauge_fix
 from posegraph_lesson.optimize.linearize import normal_equations
 
-needs_spqr = pytest.mark.skipif(not S.sparse_qr_available(), reason="pyspqr (the fast extra) is not installed")
+needs_spqr = pytest.mark.skipif(not S.sparse_qr_available(), reason="pyspqr (the qr extra) is not installed")
 
 
 @pytest.mark.parametrize("options", [{}, {"gauge": "prior"}, {"update": "manifold"}, {"error": "logmap", "anchor": 3}])
