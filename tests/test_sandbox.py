@@ -559,3 +559,40 @@ def test_a_kernel_s_socket_files_are_gone_once_the_grader_is_connected():
     finally:
         kernel.kill()
         shutil.rmtree(work, ignore_errors=True)
+
+
+def _running(pid: int) -> bool:
+    """Whether ``pid`` is a live process (a zombie waiting for its reaper counts as gone)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
+@pytest.mark.parametrize("fork", [True, False], ids=["fork-server", "no-fork-server"])
+def test_a_kernel_does_not_outlive_a_grader_that_dies(fork):
+    import subprocess
+    import sys
+    import tempfile
+
+    work = Path(tempfile.mkdtemp(prefix="pgl-"))  # short: it holds the kernel's Unix sockets
+    script = f"""
+import os, time
+from pathlib import Path
+from posegraph_lesson.grading.kernel import Kernel, Zygote
+kernel = Kernel(Path({str(work)!r}), 2048, 60, zygote=Zygote() if {fork} else None)
+assert kernel.wait_ready(time.monotonic() + 60).status == "ok"
+print(kernel.pid, flush=True)
+os._exit(0)  # the way a killed worker goes: no clean-up of any kind
+"""
+    try:
+        out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr[-2000:]
+        pid = int(out.stdout.split()[-1])
+        end = time.monotonic() + 15
+        while _running(pid) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert not _running(pid), f"kernel {pid} is still running after its grader died"
+    finally:
+        shutil.rmtree(work, ignore_errors=True)

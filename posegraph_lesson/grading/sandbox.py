@@ -50,6 +50,7 @@ _CREATE_RULESET_VERSION = 1
 _RULE_PATH_BENEATH = 1
 _PR_SET_NO_NEW_PRIVS = 38
 _PR_SET_CHILD_SUBREAPER = 36
+_PR_SET_PDEATHSIG = 1
 
 _FS_EXECUTE, _FS_WRITE_FILE, _FS_READ_FILE, _FS_READ_DIR = 1 << 0, 1 << 1, 1 << 2, 1 << 3
 _FS_TRUNCATE, _FS_IOCTL_DEV = 1 << 14, 1 << 15
@@ -320,19 +321,43 @@ def start_guarded(run_kernel: Callable[[], None], report_pid: Callable[[int], No
     """Become the guard of one kernel: fork it, report its pid, wait, reap what it left; never returns.
 
     ``run_kernel`` runs in the child (it confines itself and becomes the kernel); ``report_pid`` runs
-    here with the kernel's pid.
+    here with the kernel's pid. If the guard's parent (the grader, or its fork server) dies first, say
+    with a Dask worker that is killed, the guard kills the kernel and everything below it and exits:
+    no kernel outlives the grading run that started it.
     """
     signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+    kernel = [0]  # the kernel's pid once forked
+
+    def orphaned(_signum: int, _frame: object) -> None:
+        if kernel[0] > 0:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(kernel[0], signal.SIGKILL)
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(kernel[0], signal.SIGKILL)  # before its setsid the kernel is not a group leader yet
+        _reap_all()
+        os._exit(0)
+
+    parent = os.getppid()
+    signal.signal(signal.SIGTERM, orphaned)
     try:
-        _libc().prctl(_PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
+        libc = _libc()
+        libc.prctl(_PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)  # the parent's death, as a SIGTERM here
     except (OSError, AttributeError):
-        pass  # not Linux: escapees are not reaped
+        pass  # not Linux: escapees are not reaped, and a dead grader's kernels are not killed
+    if os.getppid() != parent:  # the parent died before the death signal was armed
+        os._exit(0)
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # no death signal between fork and kernel[0]
     pid = os.fork()
     if pid == 0:
         try:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
             run_kernel()
         finally:
             os._exit(1)
+    kernel[0] = pid
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
     try:
         report_pid(pid)
         while True:
@@ -342,6 +367,7 @@ def start_guarded(run_kernel: Callable[[], None], report_pid: Callable[[int], No
                 break
             if done == pid:
                 break
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the kernel is gone: reap the rest undisturbed
         _reap_all()
     finally:
         os._exit(0)
