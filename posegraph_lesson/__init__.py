@@ -37,8 +37,9 @@ __version__ = "0.1.0"
 _MODULES = {
     **dict.fromkeys(("se2", "graph", "trees", "io", "file_records", "datasets", "synthetic", "outliers", "metrics"),
                     "core"),
-    **dict.fromkeys(("problem", "linearize", "hessian_layout", "linalg", "nested_dissection", "gauge", "objective",
-                     "stopping", "result", "engine", "solvers", "trust_region", "robust", "gnc", "initial", "auto"),
+    **dict.fromkeys(("problem", "linearize", "edge_terms", "hessian_layout", "linalg", "nested_dissection", "gauge",
+                     "objective", "stopping", "result", "engine", "solvers", "trust_region", "robust", "gnc", "initial",
+                     "auto"),
                     "optimize"),
     **dict.fromkeys(("covariance", "diagnostics", "consistency", "rejection", "sqrt_information",
                      "marginalization", "fixed_lag", "arrivals", "incremental", "factor_tree", "tree_rebuild",

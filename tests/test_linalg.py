@@ -97,7 +97,9 @@ def test_real_maps_agree_with_a_dense_solve(map_name):
             d = dx - ref
             assert d @ (H @ d) <= 1e-10 * (ref @ (H @ ref)), (name, upper)
             if map_name == "ring":
-                np.testing.assert_allclose(dx, ref, rtol=1e-7, atol=1e-9 * np.abs(ref).max(), err_msg=name)
+                # cond(H) ~ 3e10 here: a change of H in its last bit moves dx by up to ~1e-5 of its norm, and
+                # solvers with different orderings land within ~1e-8 of each other; entries to 1e-7 of the largest.
+                np.testing.assert_allclose(dx, ref, rtol=1e-7, atol=1e-7 * np.abs(ref).max(), err_msg=name)
 
 
 def test_upper_input_equals_full_input():

@@ -150,7 +150,7 @@ class _Run:
         self.stop = StoppingTest(tol.step_tol, tol.cost_tol, tol.rate_tol)
         self.x = problem.initial_poses.copy()
         self.H, self.g, self.F = self.obj.assemble(self.x)
-        self.F0 = self.obj.edge_cost(self.x)
+        self.F0 = self.obj.edge_cost(self.x, self.F)
         self.history: list[IterationRecord] = []
         self.solves = 0
         self.g_fresh = True  # g is the gradient at x

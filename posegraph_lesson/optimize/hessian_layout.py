@@ -2,9 +2,10 @@
 
 H of a pose graph is made of dense 3x3 blocks: one on the diagonal per free pose, and one above the diagonal per
 pair of free poses joined by at least one measurement. Only the values change between linearizations, so the
-layout of H's upper triangle and, for each of the 36 entries of every measurement's 6x6 block ``J^T Omega J``
-(``J = [A B]``), the slot of the data array it adds into, are computed once (:func:`edge_layout`); assembling H
-is then one ``np.bincount`` over those slots and no Python loop over measurements. The batch assembly
+layout of H's upper triangle and, for each of the 21 entries of every measurement's 6x6 block ``J^T Omega J``
+(``J = [A B]``) that the upper triangle receives (:data:`STORED`), the slot of the data array it adds into, are
+computed once (:func:`edge_layout`); assembling H is then one ``np.bincount`` over those slots and no Python loop
+over measurements. The batch assembly
 (:class:`~posegraph_lesson.optimize.linearize.NormalEquations`) lays poses out by their rank among the free
 ones; a whole-factor rebuild of the incremental smoother by their position in its elimination order.
 """
@@ -58,7 +59,20 @@ class UpperPattern(NamedTuple):
 
     def matrix(self, data: Array) -> sp.csc_matrix:
         """The upper triangle with these values (nnz,), CSC with sorted indices, shape (n, n)."""
-        return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+        U = sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+        U.has_sorted_indices = True  # by construction: no O(nnz) check for the solvers
+        return U
+
+
+#: The entries of a measurement's 6x6 block ``[[Hii, Hij], [Hji, Hjj]]`` that H's upper triangle can receive, as
+#: (row, column) of the block: the upper part of Hii (6), all of Hij (9, row-major), the upper part of Hjj (6). Hji
+#: is Hij^T and lands where Hij would, in the lower triangle, when pose j comes before pose i.
+_UPPER_3 = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+STORED = (*_UPPER_3, *((a, 3 + b) for a in range(3) for b in range(3)), *((3 + a, 3 + b) for a, b in _UPPER_3))
+_STORED_FLAT = np.array([6 * r + c for r, c in STORED])
+#: The same 21 entries taken from Hji instead of Hij (block rows 3-5): what a measurement whose pose j comes
+#: first in H stores above the diagonal.
+_STORED_FLAT_BACKWARD = np.array([6 * c + r if 6 <= k < 15 else 6 * r + c for k, (r, c) in enumerate(STORED)])
 
 
 class EdgeLayout(NamedTuple):
@@ -67,29 +81,45 @@ class EdgeLayout(NamedTuple):
     Attributes
     ----------
     pattern : UpperPattern
-    slots : ndarray of int64, shape (M * 36,)
-        Data slot of each entry of every measurement's ``J^T Omega J`` (row-major 6x6); ``nnz`` for the entries
-        the upper triangle does not store (lower triangle, anchored ends).
-    rows : ndarray of int64, shape (M * 6,)
+    slots : ndarray of int64, shape (21, M)
+        Data slot of each of the :data:`STORED` entries of every measurement's ``J^T Omega J``, entry index
+        first; ``nnz`` (a spare slot) for an anchored end. Entry ``(a, b)`` of Hij goes to the stored block's
+        ``(a, b)``, or to its ``(b, a)`` when pose j comes first (H is symmetric).
+    rows : ndarray of int64, shape (6, M)
         Row of H of each entry of every measurement's 6-vector (``J^T Omega e``); ``n`` for an anchored end.
+    forward : ndarray of bool, shape (M,)
+        Pose i comes before pose j in H (so Hij, not Hji, is the block above the diagonal).
     """
 
     pattern: UpperPattern
     slots: IntArray
     rows: IntArray
+    forward: NDArray[np.bool_]
 
-    def hessian(self, blocks: Array, extra_slots: IntArray | None = None, extra: Array | None = None) -> sp.csc_matrix:
-        """H's upper triangle from the blocks (M, 6, 6), plus ``extra`` values at ``extra_slots`` (e.g. priors)."""
-        slots, values = self.slots, np.asarray(blocks).reshape(-1)
-        if extra_slots is not None and len(extra_slots):
-            slots, values = np.concatenate([slots, extra_slots]), np.concatenate([values, extra])
-        nnz = self.pattern.nnz
-        return self.pattern.matrix(np.bincount(slots, weights=values, minlength=nnz + 1)[:nnz])
+    def stored(self, blocks: Array) -> Array:
+        """The :data:`STORED` entries (21, M) of blocks (M, 6, 6), read from Hji where pose j comes first."""
+        flat = np.asarray(blocks).reshape(len(self.forward), 36)
+        take = np.where(self.forward[:, None], _STORED_FLAT, _STORED_FLAT_BACKWARD)
+        return np.take_along_axis(flat, take, axis=1).T
+
+    def hessian(self, blocks: Array) -> sp.csc_matrix:
+        """H's upper triangle from the measurements' blocks (M, 6, 6)."""
+        return self.hessian_stored(self.stored(blocks))
+
+    def hessian_data(self, stored: Array) -> Array:
+        """H's upper data (nnz + 1,: the last slot is spare) from the :data:`STORED` entries (21, M)."""
+        values = np.ascontiguousarray(stored).reshape(-1)
+        return np.bincount(self.slots.reshape(-1), weights=values, minlength=self.pattern.nnz + 1)
+
+    def hessian_stored(self, stored: Array) -> sp.csc_matrix:
+        """H's upper triangle from the :data:`STORED` entries (21, M) of every measurement's block."""
+        return self.pattern.matrix(self.hessian_data(stored)[: self.pattern.nnz])
 
     def vector(self, values: Array) -> Array:
         """The sum of the measurements' 6-vectors (M, 6) into H's rows, shape (n,)."""
         n = self.pattern.n
-        return np.bincount(self.rows, weights=np.asarray(values).reshape(-1), minlength=n + 1)[:n]
+        flat = np.ascontiguousarray(np.asarray(values).T).reshape(-1)
+        return np.bincount(self.rows.reshape(-1), weights=flat, minlength=n + 1)[:n]
 
 
 def _off_diagonal_blocks(rank_i: IntArray, rank_j: IntArray, n_blocks: int) -> tuple[IntArray, IntArray, IntArray]:
@@ -134,20 +164,19 @@ def upper_pattern(block_row: IntArray, block_col: IntArray, n_blocks: int) -> Up
 def edge_layout(rank_i: ArrayLike, rank_j: ArrayLike, n_blocks: int) -> EdgeLayout:
     """The layout of H for measurements between block positions ``rank_i`` and ``rank_j`` (M,), -1 if anchored.
 
-    The measurement block ``[[Hii, Hij], [Hji, Hjj]]`` is taken row-major, ``(s_r, a, s_c, b)`` with
-    ``s in {i, j}``; the entries H's upper triangle does not store go to the spare slot ``nnz``.
+    The entries H's upper triangle does not receive (those of an anchored end) go to the spare slot ``nnz``.
     """
     rank_i, rank_j = np.asarray(rank_i, np.int64), np.asarray(rank_j, np.int64)
     block_row, block_col, edge_block = _off_diagonal_blocks(rank_i, rank_j, n_blocks)
     pattern = upper_pattern(block_row, block_col, n_blocks)
     nnz = pattern.nnz
-    spare = np.full((1, 3, 3), nnz, np.int64)
-    diagonal = np.concatenate([pattern.diagonal_block_slots, spare])  # position -1 -> spare
-    off = np.concatenate([pattern.block_slots, spare])[edge_block]  # edge_block -1 -> spare
-    ii, jj = diagonal[rank_i], diagonal[rank_j]
-    ij = np.where((rank_i < rank_j)[:, None, None], off, nnz)  # rows of pose i above columns of pose j
-    ji = np.where((rank_j < rank_i)[:, None, None], off, nnz)
-    blocks = np.stack([np.stack([ii, ij], 1), np.stack([ji, jj], 1)], 1)  # (M, s_r, s_c, a, b)
-    ends = np.stack([rank_i, rank_j], axis=1)[:, :, None]
-    rows = np.where(ends >= 0, 3 * ends + np.arange(3), 3 * n_blocks).reshape(-1)
-    return EdgeLayout(pattern, blocks.transpose(0, 1, 3, 2, 4).reshape(-1), rows)
+    upper = np.array(_UPPER_3).T
+    diagonal = np.concatenate([pattern.diagonal_block_slots[:, upper[0], upper[1]], np.full((1, 6), nnz)])  # -1: spare
+    off = np.concatenate([pattern.block_slots.reshape(-1, 9), np.full((1, 9), nnz)])[edge_block]  # -1: spare
+    forward = rank_i < rank_j
+    transposed = np.arange(9).reshape(3, 3).T.reshape(-1)  # entry (a, b) of Hij is (b, a) of a stored Hji
+    off = np.where(forward[:, None], off, off[:, transposed])
+    slots = np.concatenate([diagonal[rank_i].T, off.T, diagonal[rank_j].T])
+    ends = np.stack([rank_i, rank_j])[:, None, :]  # (2, 1, M)
+    rows = np.where(ends >= 0, 3 * ends + np.arange(3)[None, :, None], 3 * n_blocks).reshape(6, -1)
+    return EdgeLayout(pattern, np.ascontiguousarray(slots), rows, forward)

@@ -25,6 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..core import se2
 from ..core.graph import PoseGraph
+from .edge_terms import LessonTerms, edge_blocks, information_rows, weighted_residuals
 from .hessian_layout import edge_layout
 
 Array = NDArray[np.float64]
@@ -226,18 +227,6 @@ def normal_equations_loop(
     return H.tocsr(), g, F
 
 
-def edge_blocks(e: Array, A: Array, B: Array, info: Array) -> tuple[Array, Array]:
-    """Each measurement's ``J^T Omega J`` (M, 6, 6) and ``J^T Omega e`` (M, 6), with ``J = [A B]`` (M, 3, 6).
-
-    ``e`` (M, 3), ``A``, ``B`` (M, 3, 3), ``info`` (M, 3, 3): the residuals, Jacobians and (possibly weighted)
-    information matrices. Summed into H and g these are the normal equations; the batch assembly and the
-    incremental smoother both take their blocks from here.
-    """
-    J = np.concatenate([A, B], axis=2)
-    JtO = np.swapaxes(J, 1, 2) @ info
-    return JtO @ J, np.einsum("mij,mj->mi", JtO, e)
-
-
 class NormalEquations:
     """Vectorized assembly of H and g, with the sparsity pattern of H computed once per graph.
 
@@ -246,7 +235,9 @@ class NormalEquations:
     out H's upper triangle and the slot of its data array that each entry of every edge's 6x6 block
     ``J^T Omega J`` adds into (:func:`~posegraph_lesson.optimize.hessian_layout.edge_layout`).
     :meth:`assemble` then fills the upper triangle with one ``np.bincount`` and no Python loop over
-    edges; the full symmetric H is a gather from it.
+    edges; the full symmetric H is a gather from it. The per-edge terms are computed entry by entry
+    (:mod:`~posegraph_lesson.optimize.edge_terms`): for the lesson's error with the additive update
+    from the structure of its Jacobians, otherwise from the Jacobians and :func:`edge_blocks`.
 
     Parameters
     ----------
@@ -284,6 +275,8 @@ class NormalEquations:
         self.error = error
         self.update = update
         self._fun, self._jac = error_model(error, update)
+        self._lesson = LessonTerms(graph) if (error, update) == ("lesson", "additive") else None
+        self._omega = information_rows(graph.info)
         self.var = variable_index(graph.n_poses, self.fixed)
         self.n = n = 3 * int((self.var >= 0).sum())
         rank = np.where(self.var >= 0, self.var // 3, -1)  # rank of each pose among the free ones
@@ -292,9 +285,8 @@ class NormalEquations:
         self.upper_pattern = pattern.matrix(np.ones(pattern.nnz))
         self.upper_diagonal_slots = pattern.indptr[1:].astype(np.int64) - 1  # the last entry of each column
         self._prior_rows = [int(self.var[pr.pose]) for pr in self.priors]
-        self._prior_slots = np.concatenate(
-            [pattern.diagonal_block_slots[rank[pr.pose]].reshape(-1) for pr in self.priors if rank[pr.pose] >= 0]
-            or [np.zeros(0, np.int64)])
+        self._prior_slots = [pattern.diagonal_block_slots[v // 3].reshape(-1) if v >= 0 else None
+                             for v in self._prior_rows]
 
     @functools.cached_property
     def _full_layout(self) -> tuple[NDArray[np.int64], NDArray[np.int32], NDArray[np.int32]]:
@@ -314,6 +306,8 @@ class NormalEquations:
     def residuals(self, poses: ArrayLike) -> Array:
         """Edge residuals ``e_ij``, shape (M, 3), at ``poses`` (N, 3)."""
         x = np.asarray(poses, dtype=float)
+        if self._lesson is not None:
+            return self._lesson.residuals(x)
         return self._fun(x[self.graph.i], x[self.graph.j], self.graph.z)
 
     def _checked_residuals(self, poses: Array, residuals: ArrayLike | None) -> Array:
@@ -324,14 +318,13 @@ class NormalEquations:
             raise ValueError(f"residuals must have shape ({self.graph.n_edges}, 3), got {e.shape}")
         return e
 
-    def _information(self, weights: ArrayLike | None) -> Array:
-        """Each edge's Omega, scaled by its weight when weights (M,) are given (IRLS)."""
+    def _weights(self, weights: ArrayLike | None) -> Array | None:
         if weights is None:
-            return self.graph.info
+            return None
         w = np.asarray(weights, dtype=float)
         if w.shape != (self.graph.n_edges,) or not np.all(np.isfinite(w)) or np.any(w < 0):
             raise ValueError(f"weights must be {self.graph.n_edges} finite values >= 0, got shape {w.shape}")
-        return self.graph.info * w[:, None, None]
+        return w
 
     def linearize(self, poses: ArrayLike, residuals: ArrayLike | None = None) -> tuple[Array, Array, Array]:
         """Residuals e (M, 3) and Jacobian blocks A, B (M, 3, 3) at ``poses`` (N, 3).
@@ -344,13 +337,45 @@ class NormalEquations:
         A, B = self._jac(x[self.graph.i], x[self.graph.j], self.graph.z)
         return e, A, B
 
+    def edge_cost(self, poses: ArrayLike, residuals: ArrayLike | None = None, *,
+                  weights: ArrayLike | None = None) -> float:
+        """F of the edges alone at ``poses`` (``residuals``, ``weights``: see :meth:`assemble`)."""
+        x = np.asarray(poses, dtype=float)
+        e = self._checked_residuals(x, residuals)
+        w = self._weights(weights)
+        return weighted_residuals(self._omega if w is None else self._omega * w, e)[1]
+
     def cost(self, poses: ArrayLike, residuals: ArrayLike | None = None, *,
              weights: ArrayLike | None = None) -> float:
         """F at ``poses`` with the priors, without assembling H (``residuals``, ``weights``: see :meth:`assemble`)."""
-        x = np.asarray(poses, dtype=float)
-        e = self._checked_residuals(x, residuals)
-        Oe = np.einsum("mij,mj->mi", self._information(weights), e)
-        return float(np.einsum("mi,mi->", e, Oe)) + prior_cost(self.priors, x)
+        return self.edge_cost(poses, residuals, weights=weights) + prior_cost(self.priors, np.asarray(poses, float))
+
+    def _edge_terms(self, x: Array, e: Array, w: Array | None, hessian: bool) -> tuple[Array | None, Array, float]:
+        """The STORED entries of each ``J^T Omega J`` (21, M; None without ``hessian``), ``J^T Omega e`` (6, M), F."""
+        O = self._omega if w is None else self._omega * w
+        if self._lesson is not None:
+            if hessian:
+                return self._lesson.terms(x, e, O)
+            return None, *self._lesson.gradient(x, e, O)
+        _, A, B = self.linearize(x, e)
+        if hessian:
+            JtOJ, JtOe = edge_blocks(e, A, B, self.graph.info if w is None else self.graph.info * w[:, None, None])
+            return self._layout.stored(JtOJ), JtOe.T, weighted_residuals(O, e)[1]
+        Oe, F = weighted_residuals(O, e)
+        return None, np.concatenate([np.einsum("mki,km->im", A, Oe), np.einsum("mki,km->im", B, Oe)]), F
+
+    def _add_priors(self, x: Array, g: Array, data: Array | None) -> float:
+        """Add the priors' terms to g (n,) and, if given, to H's upper data (nnz + 1,); their cost."""
+        F = 0.0
+        for pr, v, slots in zip(self.priors, self._prior_rows, self._prior_slots, strict=True):
+            r = pr.residual(x)
+            F += float(r @ pr.info @ r)
+            if v >= 0:
+                Jp = pr.jacobian(x, self.update)
+                g[v : v + 3] += Jp.T @ pr.info @ r
+                if data is not None:
+                    np.add.at(data, slots, (Jp.T @ pr.info @ Jp).reshape(-1))  # a > b: the spare slot
+        return F
 
     def assemble(self, poses: ArrayLike, residuals: ArrayLike | None = None, *, weights: ArrayLike | None = None,
                  upper: bool = False) -> tuple[sp.csc_matrix, Array, float]:
@@ -377,36 +402,20 @@ class NormalEquations:
         F : float
         """
         x = np.asarray(poses, dtype=float)
-        e, A, B = self.linearize(x, residuals)
-        Om = self._information(weights)
-        JtOJ, JtOe = edge_blocks(e, A, B, Om)  # J^T Omega J = [[Hii, Hij], [Hji, Hjj]], one triangle is read
-        F = float(np.einsum("mi,mi->", e, np.einsum("mij,mj->mi", Om, e)))
-        g = self._layout.vector(JtOe)
-        prior_values = []
-        for pr, v in zip(self.priors, self._prior_rows, strict=True):
-            r = pr.residual(x)
-            F += float(r @ pr.info @ r)
-            if v >= 0:
-                Jp = pr.jacobian(x, self.update)
-                prior_values.append((Jp.T @ pr.info @ Jp).reshape(-1))
-                g[v : v + 3] += Jp.T @ pr.info @ r
-        U = self._layout.hessian(JtOJ, self._prior_slots, np.concatenate(prior_values) if prior_values else None)
-        return (U if upper else self._full(U.data)), g, F
+        stored, vec, F = self._edge_terms(x, self._checked_residuals(x, residuals), self._weights(weights), True)
+        g = self._layout.vector(vec.T)
+        data = self._layout.hessian_data(stored)
+        F += self._add_priors(x, g, data)
+        data = data[: self._layout.pattern.nnz]
+        return (self._layout.pattern.matrix(data) if upper else self._full(data)), g, F
 
     def gradient(self, poses: ArrayLike, residuals: ArrayLike | None = None, *,
                  weights: ArrayLike | None = None) -> tuple[Array, float]:
         """g (n,) and F (priors included) at ``poses``, without H: :meth:`assemble`'s g and F for less work."""
         x = np.asarray(poses, dtype=float)
-        e, A, B = self.linearize(x, residuals)
-        Oe = np.einsum("mij,mj->mi", self._information(weights), e)
-        F = float(np.einsum("mi,mi->", e, Oe))
-        g = self._layout.vector(np.concatenate([np.einsum("mki,mk->mi", A, Oe), np.einsum("mki,mk->mi", B, Oe)], 1))
-        for pr, v in zip(self.priors, self._prior_rows, strict=True):
-            r = pr.residual(x)
-            F += float(r @ pr.info @ r)
-            if v >= 0:
-                g[v : v + 3] += pr.jacobian(x, self.update).T @ pr.info @ r
-        return g, F
+        _, vec, F = self._edge_terms(x, self._checked_residuals(x, residuals), self._weights(weights), False)
+        g = self._layout.vector(vec.T)
+        return g, F + self._add_priors(x, g, None)
 
     def _full(self, upper_data: Array) -> sp.csc_matrix:
         """The full symmetric H from the data of its upper triangle (one gather; H == H^T bit for bit)."""

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from ..core.graph import PoseGraph
 from . import linalg, robust
 from .gauge import gauge_fix
-from .linearize import NormalEquations, apply_increment, cost
+from .linearize import NormalEquations, apply_increment
 from .problem import Problem
 
 Array = NDArray[np.float64]
@@ -105,11 +105,7 @@ class Objective:
 
     def edge_cost(self, x: Array, F: float | None = None) -> float:
         """F of the edges alone at x (what SolverResult reports); ``F`` (priors included) is it when there are none."""
-        if F is None or self.has_priors:
-            if isinstance(self.equations, robust.RobustNormalEquations):
-                return self.equations.edge_cost(x)
-            return cost(self.problem.graph, x, error=self.problem.error)
-        return F
+        return self.equations.edge_cost(x) if F is None or self.has_priors else F
 
     def edge_weights(self, x: Array) -> Array | None:
         """Each edge's IRLS weight at x (M,) with a robust kernel, else None."""
