@@ -149,7 +149,8 @@ class _Run:
         self.obj = Objective(problem, linear_solver, require_gauge=rule.needs_gauge(problem))
         self.stop = StoppingTest(tol.step_tol, tol.cost_tol, tol.rate_tol)
         self.x = problem.initial_poses.copy()
-        self.H, self.g, self.F = self.obj.assemble(self.x)
+        self.e = self.obj.residuals(self.x)  # residuals at x, kept with it
+        self.H, self.g, self.F = self.obj.assemble(self.x, self.e)
         self.F0 = self.obj.edge_cost(self.x, self.F)
         self.history: list[IterationRecord] = []
         self.solves = 0
@@ -192,7 +193,7 @@ class _Run:
     def keep(self, p: Proposal, x_new: Array, F_new: float, e_new: Array, step: float, rho: float,
              undamped: bool, by_lookahead: bool) -> str | None:
         """Move to the kept point; the stop test comes before the assembly there (a last H is not needed)."""
-        F, self.x, self.F = self.F, x_new, F_new
+        F, self.x, self.F, self.e = self.F, x_new, F_new, e_new
         if not np.isfinite(F_new):  # only Gauss-Newton keeps such a step
             self.g = np.full_like(self.g, np.nan)
             return "diverged"
@@ -270,7 +271,7 @@ def run(problem: Problem, rule: StepRule, tol: Tolerances, linear_solver: str = 
             reason = found
             break
     g = r.g if r.g_fresh else None
-    grad = float(np.max(np.abs(g), initial=0.0)) if g is not None else r.obj.gradient_norm(r.x)
+    grad = float(np.max(np.abs(g), initial=0.0)) if g is not None else r.obj.gradient_norm(r.x, r.e)
     return SolverResult(
         poses=r.x, cost=r.obj.edge_cost(r.x, r.F), initial_cost=r.F0, iterations=iterations, stop_reason=reason,
         history=r.history, method=rule.method, problem=problem, gradient_norm=grad, solves=r.solves,

@@ -20,8 +20,6 @@ from numpy.typing import ArrayLike, NDArray
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
-_A = np.arange(3)[:, None]  # row a of a 3x3 block
-_B = np.arange(3)[None, :]  # column b of a 3x3 block
 
 
 class UpperPattern(NamedTuple):
@@ -36,10 +34,11 @@ class UpperPattern(NamedTuple):
     indptr : ndarray of int32, shape (n + 1,)
     indices : ndarray of int32, shape (nnz,)
         Row of each stored entry.
-    block_slots : ndarray of int64, shape (K, 3, 3)
-        Data position of entry ``(a, b)`` of each of the K off-diagonal blocks.
-    diagonal_block_slots : ndarray of int64, shape (N_free, 3, 3)
-        Data position of entry ``(a, b)`` of each diagonal block; ``nnz`` (a spare slot) for ``a > b``.
+    block_slots : ndarray of int64, shape (3, 3, K)
+        Data position of entry ``(a, b)`` of each of the K off-diagonal blocks (``[a, b, k]``).
+    diagonal_block_slots : ndarray of int64, shape (3, 3, N_free)
+        Data position of entry ``(a, b)`` of each diagonal block (``[a, b, p]``); ``nnz`` (a spare slot) for
+        ``a > b``.
     """
 
     indptr: NDArray[np.int32]
@@ -142,23 +141,28 @@ def _off_diagonal_blocks(rank_i: IntArray, rank_j: IntArray, n_blocks: int) -> t
 
 
 def upper_pattern(block_row: IntArray, block_col: IntArray, n_blocks: int) -> UpperPattern:
-    """The CSC layout of H's upper triangle from its off-diagonal blocks (see :class:`UpperPattern`)."""
+    """The CSC layout of H's upper triangle from its off-diagonal blocks (see :class:`UpperPattern`).
+
+    Every array is laid out entry first (``[a, b, k]``): long inner loops, no broadcasting over 3x3 blocks.
+    """
     above = np.bincount(block_col, minlength=n_blocks)  # off-diagonal blocks per block column
-    column_nnz = 3 * above[:, None] + np.arange(1, 4)  # (N, 3): entries of scalar columns 3Q + b
-    indptr = np.concatenate([[0], np.cumsum(column_nnz.reshape(-1))]).astype(np.int32)
-    column_start = indptr[:-1].astype(np.int64).reshape(n_blocks, 3)  # (N, 3): start of column 3Q + b
-    first_of_column = np.concatenate([[0], np.cumsum(above)])[:-1]
-    rank_in_column = np.arange(len(block_col)) - first_of_column[block_col]
-    block_slots = column_start[block_col][:, None, :] + 3 * rank_in_column[:, None, None] + _A
+    column_nnz = (3 * above[:, None] + np.arange(1, 4)).reshape(-1)  # entries of scalar columns 3Q + b
+    indptr = np.zeros(3 * n_blocks + 1, np.int64)
+    np.cumsum(column_nnz, out=indptr[1:])
     nnz = int(indptr[-1])
-    diagonal = column_start[:, None, :] + 3 * above[:, None, None] + _A
-    diagonal_block_slots = np.where(_A <= _B, diagonal, nnz)
+    start = indptr[:-1].reshape(n_blocks, 3).T  # (3, N): start of scalar column 3Q + b
+    rank_in_column = np.arange(len(block_col)) - (np.cumsum(above) - above)[block_col]
+    off_base, diagonal_base = start[:, block_col] + 3 * rank_in_column, start + 3 * above  # (3, K), (3, N)
+    block_slots = np.empty((3, 3, len(block_col)), np.int64)
+    diagonal_block_slots = np.full((3, 3, n_blocks), nnz, np.int64)
     indices = np.empty(nnz, np.int32)
-    indices[block_slots.reshape(-1)] = np.broadcast_to(3 * block_row[:, None, None] + _A, block_slots.shape).reshape(-1)
-    upper = np.broadcast_to(_A <= _B, (3, 3))
-    rows_of_diagonal = np.broadcast_to(3 * np.arange(n_blocks)[:, None, None] + _A, diagonal.shape)
-    indices[diagonal[:, upper].reshape(-1)] = rows_of_diagonal[:, upper].reshape(-1)
-    return UpperPattern(indptr, indices, block_slots.astype(np.int64), diagonal_block_slots.astype(np.int64))
+    for a in range(3):
+        block_slots[a] = off_base + a
+        indices[block_slots[a].reshape(-1)] = np.tile(3 * block_row + a, 3)
+        for b in range(a, 3):
+            diagonal_block_slots[a, b] = diagonal_base[b] + a
+            indices[diagonal_block_slots[a, b]] = 3 * np.arange(n_blocks) + a
+    return UpperPattern(indptr.astype(np.int32), indices, block_slots, diagonal_block_slots)
 
 
 def edge_layout(rank_i: ArrayLike, rank_j: ArrayLike, n_blocks: int) -> EdgeLayout:
@@ -169,14 +173,19 @@ def edge_layout(rank_i: ArrayLike, rank_j: ArrayLike, n_blocks: int) -> EdgeLayo
     rank_i, rank_j = np.asarray(rank_i, np.int64), np.asarray(rank_j, np.int64)
     block_row, block_col, edge_block = _off_diagonal_blocks(rank_i, rank_j, n_blocks)
     pattern = upper_pattern(block_row, block_col, n_blocks)
-    nnz = pattern.nnz
-    upper = np.array(_UPPER_3).T
-    diagonal = np.concatenate([pattern.diagonal_block_slots[:, upper[0], upper[1]], np.full((1, 6), nnz)])  # -1: spare
-    off = np.concatenate([pattern.block_slots.reshape(-1, 9), np.full((1, 9), nnz)])[edge_block]  # -1: spare
+    spare = np.full((3, 3, 1), pattern.nnz, np.int64)
+    diagonal = np.concatenate([pattern.diagonal_block_slots, spare], axis=2)  # position -1: the spare slot
+    off = np.concatenate([pattern.block_slots, spare], axis=2)  # block -1: the spare slot
     forward = rank_i < rank_j
-    transposed = np.arange(9).reshape(3, 3).T.reshape(-1)  # entry (a, b) of Hij is (b, a) of a stored Hji
-    off = np.where(forward[:, None], off, off[:, transposed])
-    slots = np.concatenate([diagonal[rank_i].T, off.T, diagonal[rank_j].T])
+    slots = np.empty((21, len(rank_i)), np.int64)
+    for k, (r, c) in enumerate(STORED):
+        if k < 6:
+            slots[k] = diagonal[r, c][rank_i]
+        elif k < 15:  # entry (a, b) of Hij is entry (b, a) of the stored Hji when pose j comes first
+            a, b = r, c - 3
+            slots[k] = np.where(forward, off[a, b][edge_block], off[b, a][edge_block])
+        else:
+            slots[k] = diagonal[r - 3, c - 3][rank_j]
     ends = np.stack([rank_i, rank_j])[:, None, :]  # (2, 1, M)
     rows = np.where(ends >= 0, 3 * ends + np.arange(3)[None, :, None], 3 * n_blocks).reshape(6, -1)
-    return EdgeLayout(pattern, np.ascontiguousarray(slots), rows, forward)
+    return EdgeLayout(pattern, slots, rows, forward)

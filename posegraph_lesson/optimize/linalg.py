@@ -223,7 +223,6 @@ class _ReusedAnalysisSolver:
         _check_square(H)
         U = _upper_csc(H, upper)
         self._U = U
-        self._scale = float(np.abs(U.data).max()) if U.nnz else 0.0
         if self._same_pattern(U):
             self._refactor(U)
         else:
@@ -234,12 +233,17 @@ class _ReusedAnalysisSolver:
         self._indptr, self._indices = None, None
         self._analyse_and_factor(U)  # raises SingularSystemError on a zero pivot
         self._indptr, self._indices = U.indptr, U.indices
+        last = U.indptr[1:] - 1  # the diagonal is the last entry of a column of a sorted upper triangle
+        self._diagonal_at = last if np.array_equal(U.indices[np.maximum(last, 0)], np.arange(U.shape[0])) else None
         self.symbolic_analyses += 1
 
     def _residual_ok(self, x: Array, b: Array) -> bool:
+        """``||H x - b||_inf <= tol (max|H| ||x||_inf + ||b||_inf)``; ``max|H| = max H_kk`` once H is factored (SPD)."""
         U = self._U
-        Hx = U @ x + U.T @ x - (U.diagonal() * x.T).T  # x: (n,) or (n, k)
-        bound = self.residual_tol * (self._scale * np.abs(x).max(initial=0.0) + np.abs(b).max(initial=0.0))
+        d = U.data[self._diagonal_at] if self._diagonal_at is not None else U.diagonal()
+        Hx = U @ x + U.T @ x - (d * x.T).T  # x: (n,) or (n, k)
+        scale = float(np.abs(d).max(initial=0.0))
+        bound = self.residual_tol * (scale * np.abs(x).max(initial=0.0) + np.abs(b).max(initial=0.0))
         return bool(np.all(np.isfinite(x)) and np.abs(Hx - b).max(initial=0.0) <= bound)
 
     def solve(self, b: Array) -> Array:
@@ -319,6 +323,8 @@ class CholmodSolver(_ReusedAnalysisSolver):
         # later iterations can copy U.data straight in.
         if len(self._A) != U.nnz:
             raise RuntimeError(f"cvxopt stored {len(self._A)} of the {U.nnz} entries of H")
+        self._values = cvxopt.matrix(U.data)
+        self._values_view = np.asarray(self._values).reshape(-1)
         perm = self._metis_order(U)
         self.ordering = "amd" if perm is None else "metis"
         saved = dict(cvxopt.cholmod.options)
@@ -336,7 +342,8 @@ class CholmodSolver(_ReusedAnalysisSolver):
         self._numeric()
 
     def _refactor(self, U: sp.csc_matrix) -> None:
-        self._A.V = self._cvxopt.matrix(U.data)
+        np.copyto(self._values_view, U.data)  # into the cvxopt matrix that then becomes A's values
+        self._A.V = self._values
         self._numeric()
 
     def _solve(self, b: Array) -> Array:

@@ -285,7 +285,7 @@ class NormalEquations:
         self.upper_pattern = pattern.matrix(np.ones(pattern.nnz))
         self.upper_diagonal_slots = pattern.indptr[1:].astype(np.int64) - 1  # the last entry of each column
         self._prior_rows = [int(self.var[pr.pose]) for pr in self.priors]
-        self._prior_slots = [pattern.diagonal_block_slots[v // 3].reshape(-1) if v >= 0 else None
+        self._prior_slots = [pattern.diagonal_block_slots[:, :, v // 3].reshape(-1) if v >= 0 else None
                              for v in self._prior_rows]
 
     @functools.cached_property
