@@ -58,9 +58,12 @@ def profile(graph: PoseGraph, repeats: int = 3, linear_solver: str = "auto") -> 
     }
 
 
-#: What :func:`lm_split` times, as (label, class, method): the factorization and the triangular solves
-#: proper, the solve's residual check, and each evaluation the solver asks of its Objective.
+#: What :func:`lm_split` times, as (label, class, method): the one-time setup, the factorization and the triangular
+#: solves proper, the solve's residual check, and each evaluation the solver asks of its Objective. Each piece's time
+#: is its own (exclusive): the copy of H's pattern into CHOLMOD is not counted in the first factorization as well.
 _SPLIT = (
+    ("setup: gauge, layout of H, edge terms, solver (once)", "objective", "__init__"),
+    ("CHOLMOD's copy of H's pattern (once)", "solver", "_cholmod_matrix"),
     ("factorization (numeric; the first also orders and analyses)", "solver", "_new_factorization"),
     ("factorization (numeric)", "solver", "_refactor"),
     ("triangular solves", "solver", "_solve"),
@@ -71,24 +74,29 @@ _SPLIT = (
     ("final gradient norm", "objective", "gradient_norm"),
     ("step applied to the poses", "objective", "retract"),
 )
+#: The rows that are the factorization and the triangular solves (everything else is "outside"), and the one-time ones.
+INNER = ("factorization", "triangular")
+ONCE = ("setup", "CHOLMOD's copy")
 
 
 def lm_split(graph: PoseGraph, repeats: int = 3) -> tuple[dict[str, float], float, int]:
     """CPU seconds of each piece of one Levenberg-Marquardt run (median of ``repeats``), the run's total, its solves.
 
     CPU time (``time.process_time``), not wall time: on a shared machine it counts what this process computed, not
-    the time it waited for a core. The remainder (total minus the pieces) is the solver loop itself and its setup.
+    the time it waited for a core. The remainder (total minus the pieces) is the solver loop itself. A piece the
+    solver does not have (``"_cholmod_matrix"`` of another solver) is left out.
     """
     from posegraph_lesson import objective, solvers
 
     targets = {"solver": type(linalg.make_solver()), "objective": objective.Objective}
+    split = [(label, c, m) for label, c, m in _SPLIT if hasattr(targets[c], m)]
     runs: list[dict[str, float]] = []
-    saved = {(c, m): getattr(targets[c], m) for _, c, m in _SPLIT}
+    saved = {(c, m): getattr(targets[c], m) for _, c, m in split}
     try:
         for _ in range(repeats + 1):  # the first run warms up (imports, caches)
-            spent = {label: 0.0 for label, _, _ in _SPLIT}
-            for label, c, m in _SPLIT:
-                setattr(targets[c], m, _timed(saved[(c, m)], spent, label))
+            spent, nested = {label: 0.0 for label, _, _ in split}, []
+            for label, c, m in split:
+                setattr(targets[c], m, _timed(saved[(c, m)], spent, label, nested))
             t0 = time.process_time()
             res = solvers.levenberg_marquardt(graph)
             spent["total"] = time.process_time() - t0
@@ -100,13 +108,18 @@ def lm_split(graph: PoseGraph, repeats: int = 3) -> tuple[dict[str, float], floa
     return med, med.pop("total"), res.solves
 
 
-def _timed(f, spent: dict[str, float], label: str):
+def _timed(f, spent: dict[str, float], label: str, nested: list[float]):
+    """``f`` that adds its own CPU time to ``spent[label]``: the time of timed calls inside it is theirs."""
     def wrapper(*args, **kwargs):
         t0 = time.process_time()
+        nested.append(0.0)
         try:
             return f(*args, **kwargs)
         finally:
-            spent[label] += time.process_time() - t0
+            dt = time.process_time() - t0
+            spent[label] += dt - nested.pop()
+            if nested:
+                nested[-1] += dt
     return wrapper
 
 
@@ -121,13 +134,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"load average: {', '.join(f'{x:.2f}' for x in os.getloadavg())}; solver: {linalg.resolve_name()}\n")
     for name in names:
         spent, total, solves = lm_split(datasets.load(name))
-        inner = sum(v for k, v in spent.items() if k.startswith(("factorization", "triangular")))
+        inner = sum(v for k, v in spent.items() if k.startswith(INNER))
+        once = sum(v for k, v in spent.items() if k.startswith(ONCE))
         print(f"### {name}: LM, {solves} solves, {total:.3f} s CPU in all (median of 3 runs)\n")
         print("| piece | CPU [s] | per solve [ms] | share of the run |\n|---|---:|---:|---:|")
-        for label, v in [*spent.items(), ("the solver loop and its setup (the rest)", total - sum(spent.values()))]:
+        for label, v in [*spent.items(), ("the solver loop itself (the rest)", total - sum(spent.values()))]:
             print(f"| {label} | {v:.3f} | {1e3 * v / solves:.1f} | {v / total:.2f} |")
         print(f"\nOutside the factorization and the triangular solves: {total - inner:.3f} s, "
-              f"{(total - inner) / total:.2f} of the run (of an average iteration).\n")
+              f"{(total - inner) / total:.2f} of the run; without the one-time setup "
+              f"{(total - inner - once) / (total - once):.2f} of the iterations.\n")
     return 0
 
 

@@ -112,3 +112,19 @@ def test_every_error_model_assembles_the_loop(error, update):
     g3, F3 = ne.gradient(x)
     np.testing.assert_allclose(g3, g2, rtol=0, atol=1e-13 * np.abs(g1).max())
     assert F3 == pytest.approx(F2, rel=1e-14) and ne.cost(x) == pytest.approx(F2, rel=1e-14)
+
+
+def test_what_the_residuals_leave_behind_never_changes_a_result():
+    """The frame kept from the last residuals is used only at the very same poses (changed in place: not)."""
+    graph = random_graph(3)
+    x = scattered_poses(graph, 3)
+    ne = L.NormalEquations(graph, (0,))
+    e = ne.residuals(x)
+    x[5] += 0.3  # the same array, other poses
+    H, g, F = ne.assemble(x)
+    H_ref, g_ref, F_ref = L.NormalEquations(graph, (0,)).assemble(x.copy())
+    assert (H != H_ref).nnz == 0 and np.array_equal(g, g_ref) and F == F_ref
+    y = scattered_poses(graph, 4)
+    _, g_given, _ = ne.assemble(y, e)  # residuals of other poses are used as given, the rest is y's
+    _, g_y, _ = L.NormalEquations(graph, (0,)).assemble(y, e)
+    assert np.array_equal(g_given, g_y)

@@ -151,7 +151,7 @@ def test_bad_edge_weights_are_refused(weights):
 
 
 def test_residuals_are_passed_explicitly():
-    """Residuals computed once (e.g. for a trial step's cost) give the same assembly; nothing is cached."""
+    """Residuals computed once (e.g. for a trial step's cost) give the same assembly; no state changes a result."""
     graph = random_graph(12)
     ne = L.NormalEquations(graph, (0,), priors_for(graph))
     x = graph.poses + np.random.default_rng(1).normal(0, 0.2, graph.poses.shape)

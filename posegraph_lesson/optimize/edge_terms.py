@@ -84,6 +84,7 @@ class LessonTerms:
         self.i, self.j = graph.i.astype(np.intp), graph.j.astype(np.intp)
         self.zx, self.zy, self.zt = (np.ascontiguousarray(graph.z[:, k]) for k in range(3))
         self.cz, self.sz = np.cos(self.zt), np.sin(self.zt)
+        self._memo: tuple[Array, Array] | None = None  # poses and their frame, from the last evaluation
 
     def residuals(self, poses: Array) -> Array:
         """``se2.between_error`` of every edge at ``poses`` (N, 3): shape (M, 3), the same arithmetic."""
@@ -98,13 +99,20 @@ class LessonTerms:
         E[0] = self.cz * ax + self.sz * ay
         E[1] = -self.sz * ax + self.cz * ay
         E[2] = se2.wrap(T[self.j] - ti - self.zt)
+        # cos, sin of phi = theta_i + dtheta as se2.between_jacobians has them, and w' = (d_y, -d_x).
+        frame = np.array([self.cz * ci - self.sz * si, self.sz * ci + self.cz * si, dy, -dx])
+        self._memo = (x.copy(), frame)
         return E.T
 
-    def _frame(self, x: Array) -> tuple[Array, Array, Array, Array]:
-        """``cos phi``, ``sin phi`` and ``w' = (d_y, -d_x)`` at poses x (N, 3)."""
-        phi = x[:, 2][self.i] + self.zt
-        X, Y = x[:, 0], x[:, 1]
-        return np.cos(phi), np.sin(phi), Y[self.j] - Y[self.i], X[self.i] - X[self.j]
+    def _frame(self, x: Array) -> Array:
+        """``cos phi``, ``sin phi`` and ``w' = (d_y, -d_x)`` (4, M) at poses x (N, 3).
+
+        Taken from the last :meth:`residuals` when they were evaluated at the same poses (checked entry by entry:
+        the engine asks for the residuals, then the terms, at each point it keeps).
+        """
+        if self._memo is None or self._memo[0].shape != x.shape or not np.array_equal(self._memo[0], x):
+            self.residuals(x)  # evaluates the frame with them
+        return self._memo[1]
 
     @staticmethod
     def _gradient_rows(out: Array, c: Array, s: Array, w0: Array, w1: Array, Oe: Array) -> None:
@@ -117,8 +125,7 @@ class LessonTerms:
 
     def gradient(self, poses: Array, e: Array, O: Array) -> tuple[Array, float]:
         """Each edge's ``J^T Omega e`` (6, M: pose i's 3, then pose j's) and the cost, residuals e (M, 3) at poses."""
-        x = np.asarray(poses, dtype=float)
-        c, s, w0, w1 = self._frame(x)
+        c, s, w0, w1 = self._frame(np.asarray(poses, dtype=float))
         Oe, F = weighted_residuals(O, e)
         vec = np.empty((6, len(c)))
         self._gradient_rows(vec, c, s, w0, w1, Oe)
@@ -128,8 +135,7 @@ class LessonTerms:
         """The :data:`~posegraph_lesson.optimize.hessian_layout.STORED` entries (21, M) of each ``J^T Omega J``,
         each ``J^T Omega e`` (6, M) and the cost, for residuals e (M, 3) at poses (N, 3) and information rows O.
         """
-        x = np.asarray(poses, dtype=float)
-        c, s, w0, w1 = self._frame(x)
+        c, s, w0, w1 = self._frame(np.asarray(poses, dtype=float))
         o00, o01, o02, o11, o12, o22 = O
         cos2, sin2 = c * c - s * s, 2.0 * (c * s)
         out = np.empty((21, len(c)))

@@ -313,18 +313,23 @@ class CholmodSolver(_ReusedAnalysisSolver):
         dtype = np.asarray(cvxopt.matrix(0, (1, 1), "i")).dtype
         return cvxopt.matrix(np.ascontiguousarray(a, dtype=dtype))
 
-    def _analyse_and_factor(self, U: sp.csc_matrix) -> None:
+    def _cholmod_matrix(self, U: sp.csc_matrix) -> None:
+        """cvxopt's copy of U (its pattern, once per pattern), and the values matrix later iterations overwrite."""
         cvxopt = self._cvxopt
         n = U.shape[0]
         rows = self._ints(U.indices)
         cols = self._ints(np.repeat(np.arange(n), np.diff(U.indptr)))
-        self._A = cvxopt.spmatrix(cvxopt.matrix(U.data), rows, cols, (n, n))
+        self._values = cvxopt.matrix(U.data)
+        self._values_view = np.asarray(self._values).reshape(-1)
+        self._A = cvxopt.spmatrix(self._values, rows, cols, (n, n))
         # cvxopt keeps explicit zeros and sorts by (column, row): its storage is U's CSC order, so
         # later iterations can copy U.data straight in.
         if len(self._A) != U.nnz:
             raise RuntimeError(f"cvxopt stored {len(self._A)} of the {U.nnz} entries of H")
-        self._values = cvxopt.matrix(U.data)
-        self._values_view = np.asarray(self._values).reshape(-1)
+
+    def _analyse_and_factor(self, U: sp.csc_matrix) -> None:
+        cvxopt = self._cvxopt
+        self._cholmod_matrix(U)
         perm = self._metis_order(U)
         self.ordering = "amd" if perm is None else "metis"
         saved = dict(cvxopt.cholmod.options)
