@@ -111,13 +111,13 @@ def apply_increment(
     Returns a new (N, 3) array; anchored poses are unchanged.
     """
     x = np.array(poses, dtype=float)
-    idx = variable_index(len(x), fixed)
-    free = idx >= 0
     step = np.asarray(dx, dtype=float).reshape(-1, 3)
     if update == "manifold":
+        free = variable_index(len(x), fixed) >= 0
         x[free] = se2.boxplus(x[free], step)
     elif update == "additive":
-        x[free] += step
+        anchored = np.unique(np.asarray(fixed, dtype=np.int64))
+        x += np.insert(step, anchored - np.arange(len(anchored)), 0.0, axis=0)  # zero rows at the anchored poses
         x[:, 2] = se2.wrap(x[:, 2])
     else:
         raise ValueError(f"unknown update {update!r}; use 'additive' or 'manifold'")
