@@ -310,6 +310,19 @@ def test_variable_index_and_apply_increment():
     assert np.array_equal(x[:, 2], np.full(5, 3.0)), "apply_increment must not modify its input"
 
 
+@pytest.mark.parametrize("fixed", [(), (0,), (4, 5), (9, 0, 3), (2, 2, 7), (11,)])
+def test_apply_increment_moves_the_free_poses_in_order(fixed):
+    """Free pose k (in row order) moves by dx[3k:3k+3]; anchored rows (any order, repeated) stay bit for bit."""
+    rng = np.random.default_rng(len(fixed))
+    x = np.c_[rng.normal(size=(12, 2)), rng.uniform(-np.pi, np.pi, 12)]
+    free = np.setdiff1d(np.arange(12), fixed)
+    dx = rng.normal(size=3 * len(free))
+    y = L.apply_increment(x, dx, fixed)
+    np.testing.assert_array_equal(y[list(set(fixed))], x[list(set(fixed))])
+    np.testing.assert_array_equal(y[free, :2], x[free, :2] + dx.reshape(-1, 3)[:, :2])
+    np.testing.assert_array_equal(y[free, 2], se2.wrap(x[free, 2] + dx.reshape(-1, 3)[:, 2]))
+
+
 def test_unknown_error_model_raises():
     graph, _ = synthetic.lesson_arc(n=5)
     with pytest.raises(ValueError, match="unknown error definition"):

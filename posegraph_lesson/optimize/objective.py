@@ -123,7 +123,9 @@ class Objective:
         """``H + diag(d)`` with H's pattern (only the diagonal entries change, so the ordering is reused)."""
         data = H.data.copy()
         data[self._diagonal] += d
-        return type(H)((data, H.indices, H.indptr), shape=H.shape)
+        out = type(H)((data, H.indices, H.indptr), shape=H.shape)
+        out.has_sorted_indices = H.has_sorted_indices  # the same pattern: no O(nnz) check for the solver
+        return out
 
     def matvec(self, H: sp.csc_matrix, v: Array) -> Array:
         """``H v`` (n,) for :meth:`assemble`'s H (the upper triangle stands for the symmetric whole)."""
