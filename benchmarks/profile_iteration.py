@@ -79,8 +79,11 @@ INNER = ("factorization", "triangular")
 ONCE = ("setup", "CHOLMOD's copy")
 
 
-def lm_split(graph: PoseGraph, repeats: int = 3) -> tuple[dict[str, float], float, int]:
-    """CPU seconds of each piece of one Levenberg-Marquardt run (median of ``repeats``), the run's total, its solves.
+def lm_split(graph: PoseGraph, repeats: int = 5) -> tuple[dict[str, float], float, int]:
+    """CPU seconds of each piece of one Levenberg-Marquardt run, the run's total and its solves.
+
+    Of ``repeats`` runs after a warm-up, the one whose total is the median, with all its pieces (so that they add
+    up to its total).
 
     CPU time (``time.process_time``), not wall time: on a shared machine it counts what this process computed, not
     the time it waited for a core. The remainder (total minus the pieces) is the solver loop itself. A piece the
@@ -104,7 +107,8 @@ def lm_split(graph: PoseGraph, repeats: int = 3) -> tuple[dict[str, float], floa
     finally:
         for (c, m), f in saved.items():
             setattr(targets[c], m, f)
-    med = {k: float(np.median([r[k] for r in runs[1:]])) for k in runs[0]}
+    timed = sorted(runs[1:], key=lambda r: r["total"])
+    med = dict(timed[len(timed) // 2])  # the run of the median total, all its pieces: they add up
     return med, med.pop("total"), res.solves
 
 
@@ -136,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         spent, total, solves = lm_split(datasets.load(name))
         inner = sum(v for k, v in spent.items() if k.startswith(INNER))
         once = sum(v for k, v in spent.items() if k.startswith(ONCE))
-        print(f"### {name}: LM, {solves} solves, {total:.3f} s CPU in all (median of 3 runs)\n")
+        print(f"### {name}: LM, {solves} solves, {total:.3f} s CPU in all (the median of 5 runs)\n")
         print("| piece | CPU [s] | per solve [ms] | share of the run |\n|---|---:|---:|---:|")
         for label, v in [*spent.items(), ("the solver loop itself (the rest)", total - sum(spent.values()))]:
             print(f"| {label} | {v:.3f} | {1e3 * v / solves:.1f} | {v / total:.2f} |")

@@ -91,7 +91,7 @@ class LessonTerms:
         x = np.asarray(poses, dtype=float)
         X, Y, T = x[:, 0], x[:, 1], x[:, 2]
         ti = T[self.i]
-        ci, si = np.cos(ti), np.sin(ti)
+        ci, si = np.cos(T)[self.i], np.sin(T)[self.i]  # per pose, then per edge: fewer poses than edges
         dx, dy = X[self.j] - X[self.i], Y[self.j] - Y[self.i]
         ax = ci * dx + si * dy - self.zx  # u - [dx, dy], u = R(theta_i)^T (t_j - t_i)
         ay = -si * dx + ci * dy - self.zy
