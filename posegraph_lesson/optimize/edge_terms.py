@@ -1,9 +1,9 @@
 """Each measurement's cost and normal-equation terms, entry by entry with the edge index last.
 
-The batch assembly (:class:`~posegraph_lesson.optimize.linearize.NormalEquations`) spends its time on the
-per-edge algebra, not on the sparse factorization's neighbours, so that algebra is written here as a few
-element-wise passes over arrays of length M (one per entry: ``Omega[:, a, b]`` is row ``k`` of
-:func:`information_rows`), not as batches of tiny matrix products.
+Outside the sparse factorization, the batch assembly (:class:`~posegraph_lesson.optimize.linearize.NormalEquations`)
+spends its time on per-edge algebra, so that algebra is written here as a few element-wise passes over arrays of
+length M, one per entry (``Omega[:, a, b]`` is a row of :func:`information_rows`), not as batches of tiny matrix
+products.
 
 For the lesson's between-error with the additive update (:func:`~posegraph_lesson.core.se2.between_error`,
 :func:`~posegraph_lesson.core.se2.between_jacobians`) the Jacobians have a structure that leaves little to
@@ -17,8 +17,7 @@ so with ``P = B^T Omega B`` (Omega turned by phi: a double-angle rotation of its
     Hjj = P,   Hij = -P + e_3 u^T,   Hii = P - u e_3^T - e_3 u^T + s e_3 e_3^T,
     gj = q = B^T Omega e,            gi = -q + e_3 (w'_0 q_0 + w'_1 q_1).
 
-Every other error model and update goes through the general Jacobians and
-:func:`~posegraph_lesson.optimize.linearize.edge_blocks`.
+Every other error model and update goes through the general Jacobians and :func:`edge_blocks`.
 """
 
 from __future__ import annotations
@@ -61,8 +60,8 @@ def edge_blocks(e: Array, A: Array, B: Array, info: Array) -> tuple[Array, Array
     """Each measurement's ``J^T Omega J`` (M, 6, 6) and ``J^T Omega e`` (M, 6), with ``J = [A B]`` (M, 3, 6).
 
     ``e`` (M, 3), ``A``, ``B`` (M, 3, 3), ``info`` (M, 3, 3): the residuals, Jacobians and (possibly weighted)
-    information matrices. Summed into H and g these are the normal equations; the batch assembly and the
-    incremental smoother both take their blocks from here.
+    information matrices. Summed into H and g these are the normal equations; the incremental smoother, and the
+    batch assembly for every model but the lesson's error with the additive update, take their blocks from here.
     """
     J = np.concatenate([A, B], axis=2)
     JtO = np.swapaxes(J, 1, 2) @ info
