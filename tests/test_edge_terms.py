@@ -7,6 +7,8 @@ of each edge's residual.
 
 from __future__ import annotations
 
+from unittest import mock
+
 import numpy as np
 import pytest
 from test_linearize import priors_for, random_graph
@@ -128,3 +130,19 @@ def test_what_the_residuals_leave_behind_never_changes_a_result():
     _, g_given, _ = ne.assemble(y, e)  # residuals of other poses are used as given, the rest is y's
     _, g_y, _ = L.NormalEquations(graph, (0,)).assemble(y, e)
     assert np.array_equal(g_given, g_y)
+
+
+def test_a_stand_in_error_function_goes_the_general_way():
+    """The terms are written out for the package's own error and Jacobians only: a replaced one is used as given."""
+    graph = random_graph(2)
+    x = scattered_poses(graph, 2)
+    with mock.patch.object(se2, "between_error", se2.unwrapped_between_error):
+        ne = L.NormalEquations(graph, (0,))
+        assert ne._lesson is None
+        e = ne.residuals(x)
+        _, g, F = ne.assemble(x)
+        _, g_loop, F_loop = L.normal_equations_loop(graph, x)
+    np.testing.assert_array_equal(e, se2.unwrapped_between_error(x[graph.i], x[graph.j], graph.z))
+    np.testing.assert_allclose(g, g_loop, rtol=1e-11, atol=1e-12 * np.abs(g_loop).max())
+    assert F == pytest.approx(F_loop, rel=1e-12)
+    assert L.NormalEquations(graph, (0,))._lesson is not None

@@ -72,12 +72,22 @@ class LessonTerms:
     """The lesson's between-error, its cost and its normal-equation terms, per edge with the edge index last.
 
     Built once per graph: the ends ``i``, ``j`` and the measurement's entries (with ``cos`` and ``sin`` of its
-    angle) as contiguous arrays of length M. Formulas in the module docstring.
+    angle) as contiguous arrays of length M. Formulas in the module docstring. It stands for exactly the functions
+    :attr:`MODEL` (as the package defines them); any other error function, a student's or a stand-in, goes the
+    general way (:meth:`applies`).
 
     Parameters
     ----------
     graph : PoseGraph
     """
+
+    #: The error and Jacobian functions these terms are written out for (the package's own, taken at import).
+    MODEL = (se2.between_error, se2.between_jacobians)
+
+    @classmethod
+    def applies(cls, fun, jac) -> bool:
+        """Whether ``fun``, ``jac`` (:func:`~posegraph_lesson.optimize.linearize.error_model`'s) are :attr:`MODEL`."""
+        return fun is cls.MODEL[0] and jac is cls.MODEL[1]
 
     def __init__(self, graph: PoseGraph) -> None:
         self.i, self.j = graph.i.astype(np.intp), graph.j.astype(np.intp)

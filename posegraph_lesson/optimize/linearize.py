@@ -275,7 +275,7 @@ class NormalEquations:
         self.error = error
         self.update = update
         self._fun, self._jac = error_model(error, update)
-        self._lesson = LessonTerms(graph) if (error, update) == ("lesson", "additive") else None
+        self._lesson = LessonTerms(graph) if LessonTerms.applies(self._fun, self._jac) else None
         self._omega = information_rows(graph.info)
         self.var = variable_index(graph.n_poses, self.fixed)
         self.n = n = 3 * int((self.var >= 0).sum())
