@@ -151,7 +151,7 @@ def test_bad_edge_weights_are_refused(weights):
 
 
 def test_residuals_are_passed_explicitly():
-    """Residuals computed once (e.g. for a trial step's cost) give the same assembly; nothing is cached."""
+    """Residuals computed once (e.g. for a trial step's cost) give the same assembly; no state changes a result."""
     graph = random_graph(12)
     ne = L.NormalEquations(graph, (0,), priors_for(graph))
     x = graph.poses + np.random.default_rng(1).normal(0, 0.2, graph.poses.shape)
@@ -308,6 +308,19 @@ def test_variable_index_and_apply_increment():
     assert np.all((y[:, 2] > -np.pi) & (y[:, 2] <= np.pi))  # headings wrapped
     np.testing.assert_allclose(y[2, 2], se2.wrap(3.0 + 5.0))
     assert np.array_equal(x[:, 2], np.full(5, 3.0)), "apply_increment must not modify its input"
+
+
+@pytest.mark.parametrize("fixed", [(), (0,), (4, 5), (9, 0, 3), (2, 2, 7), (11,)])
+def test_apply_increment_moves_the_free_poses_in_order(fixed):
+    """Free pose k (in row order) moves by dx[3k:3k+3]; anchored rows (any order, repeated) stay bit for bit."""
+    rng = np.random.default_rng(len(fixed))
+    x = np.c_[rng.normal(size=(12, 2)), rng.uniform(-np.pi, np.pi, 12)]
+    free = np.setdiff1d(np.arange(12), fixed)
+    dx = rng.normal(size=3 * len(free))
+    y = L.apply_increment(x, dx, fixed)
+    np.testing.assert_array_equal(y[list(set(fixed))], x[list(set(fixed))])
+    np.testing.assert_array_equal(y[free, :2], x[free, :2] + dx.reshape(-1, 3)[:, :2])
+    np.testing.assert_array_equal(y[free, 2], se2.wrap(x[free, 2] + dx.reshape(-1, 3)[:, 2]))
 
 
 def test_unknown_error_model_raises():

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from ..core.graph import PoseGraph
 from . import linalg, robust
 from .gauge import gauge_fix
-from .linearize import NormalEquations, apply_increment, cost
+from .linearize import NormalEquations, apply_increment
 from .problem import Problem
 
 Array = NDArray[np.float64]
@@ -105,11 +105,7 @@ class Objective:
 
     def edge_cost(self, x: Array, F: float | None = None) -> float:
         """F of the edges alone at x (what SolverResult reports); ``F`` (priors included) is it when there are none."""
-        if F is None or self.has_priors:
-            if isinstance(self.equations, robust.RobustNormalEquations):
-                return self.equations.edge_cost(x)
-            return cost(self.problem.graph, x, error=self.problem.error)
-        return F
+        return self.equations.edge_cost(x) if F is None or self.has_priors else F
 
     def edge_weights(self, x: Array) -> Array | None:
         """Each edge's IRLS weight at x (M,) with a robust kernel, else None."""
@@ -127,7 +123,9 @@ class Objective:
         """``H + diag(d)`` with H's pattern (only the diagonal entries change, so the ordering is reused)."""
         data = H.data.copy()
         data[self._diagonal] += d
-        return type(H)((data, H.indices, H.indptr), shape=H.shape)
+        out = type(H)((data, H.indices, H.indptr), shape=H.shape)
+        out.has_sorted_indices = H.has_sorted_indices  # the same pattern: no O(nnz) check for the solver
+        return out
 
     def matvec(self, H: sp.csc_matrix, v: Array) -> Array:
         """``H v`` (n,) for :meth:`assemble`'s H (the upper triangle stands for the symmetric whole)."""
