@@ -76,6 +76,30 @@ def test_partial_back_substitution_without_a_threshold_is_exact(level_batch, mon
     assert 1e-8 < stale < 1.0  # the threshold leaves some rows behind, by little
 
 
+def test_looking_at_the_estimate_mid_stream_changes_nothing():
+    """estimate() and delta() solve every row in a copy: the partial delta, read by the relinearization check
+    and by the next back-substitution, stays as it was, and every later step gives the same result, bit for bit."""
+    graph = random_graph(7, n=80, loops=40)
+    options = dict(relinearize_threshold=0.02, relinearize_skip=2, wildfire=0.05, rebuild_fraction=0.5)
+    plain, watched = inc.IncrementalSmoother(graph, **options), inc.IncrementalSmoother(graph, **options)
+    differed = 0.0
+    for t in range(graph.n_poses):
+        plain.step()
+        watched.step()
+        if t % 3 == 0:
+            kept = watched.tree.delta.copy()
+            exact = watched.delta()
+            watched.estimate()
+            assert np.array_equal(watched.tree.delta, kept)
+            differed = max(differed, np.abs(exact - kept).max())
+        assert np.array_equal(watched.theta, plain.theta) and np.array_equal(watched.tree.delta, plain.tree.delta)
+        assert (watched.history[-1].touched, watched.history[-1].relinearized) == (
+            plain.history[-1].touched, plain.history[-1].relinearized)
+    assert differed > 1e-6  # the partial delta did lag the exact one: a stored full solve would have changed it
+    assert plain.relinearizations > 0
+    np.testing.assert_array_equal(watched.finish(), plain.finish())
+
+
 def test_a_dense_top_equals_the_per_row_path():
     """The same stream row by row and by dense tops: the same R (up to the order within each top), c and delta."""
     graph = random_graph(8, n=40, loops=14)

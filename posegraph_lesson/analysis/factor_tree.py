@@ -353,12 +353,17 @@ class FactorTree:
         children = self.children
         return [c for o, m in zip(level, moved.tolist(), strict=True) if m for c in children[o]]
 
-    def solve_all(self) -> Array:
-        """The exact ``delta`` (N, 3) of every row, root first; also stored in :attr:`delta`."""
-        flat, Kk, at = self._flat, self.Kk, self.at
+    def solve_all(self, store: bool = True) -> Array:
+        """The exact ``delta`` (N, 3) of every row, root first.
+
+        With ``store`` it replaces :attr:`delta` (the partial solution that relinearization and the next
+        partial back-substitution read) and is returned as that array; without, it is computed in a copy and
+        the tree is left as it was.
+        """
+        flat, Kk, at = (self._flat if store else self._flat.copy()), self.Kk, self.at
         for v in self.nodes[::-1].tolist():
             flat[3 * v : 3 * v + 3] = Kk[v].dot(flat.take(at[v]))
-        return self.delta
+        return self.delta if store else flat[: len(self.delta) * 3].reshape(-1, 3)
 
     def dense_R(self) -> tuple[IntArray, Array]:
         """(poses in elimination order, R as a dense (3n, 3n) array in that order): for checks on small graphs."""

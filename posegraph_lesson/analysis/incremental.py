@@ -13,8 +13,8 @@ its elimination tree (:class:`~posegraph_lesson.factor_tree.FactorTree`). At eac
 * the rows of R that those changes reach, their poses and all their ancestors in the elimination tree (the top
   of the tree, iSAM2's top of the Bayes tree), are **re-eliminated** in a new constrained order (minimum degree,
   the poses of the new measurements last, the newest pose at the root); the subtrees below keep their rows
-  and re-attach. With the newest poses at the root an odometry arrival re-eliminates two or three block rows,
-  and a loop closure the rows on the path from its old pose to the root;
+  and re-attach. With the newest poses at the root an odometry arrival re-eliminates two block rows (the
+  previous pose and the new one), and a loop closure the rows on the path from its old pose to the root;
 * ``delta`` is updated from the root down, stopping in a subtree where it no longer changes (partial
   back-substitution).
 
@@ -119,8 +119,8 @@ class IncrementalSmoother:
     wildfire : float
         Partial back-substitution stops below a row whose ``delta`` changed by at most this.
     rebuild_fraction, rebuild_min : float, int
-        Refactor the whole tree by sparse Cholesky when the top to re-eliminate holds more than this
-        fraction of the poses and at least ``rebuild_min`` of them; ``np.inf``: never.
+        Refactor the whole tree by sparse Cholesky when the top to re-eliminate holds at least this
+        fraction of the poses in the tree and at least ``rebuild_min`` of them; ``np.inf``: never.
     dense_from : int
         A top of at least this many poses is factored at once by one dense Cholesky; a smaller one row by row.
     error, gauge, anchor, prior_info, update, kernel, kernel_scale, robust_edges
@@ -297,8 +297,12 @@ class IncrementalSmoother:
         return self.estimate()
 
     def delta(self) -> Array:
-        """The exact ``delta`` (N, 3) of ``R delta = c`` by a full back-substitution (zero for poses not arrived)."""
-        return self.tree.solve_all().copy()
+        """The exact ``delta`` (N, 3) of ``R delta = c`` by a full back-substitution (zero for poses not arrived).
+
+        Computed in a new array: the smoother's own ``delta``, kept by partial back-substitution and read by
+        the relinearization check, is left as it is, so looking at the solution does not change the stream.
+        """
+        return self.tree.solve_all(store=False)
 
     def estimate(self) -> Array:
         """The current estimate ``theta ⊕ delta`` of every arrived pose (N, 3); later rows keep theta."""
@@ -318,7 +322,7 @@ class IncrementalSmoother:
         tree = self.tree
         for _ in range(max_rebuilds):
             nodes = tree.nodes
-            if not len(nodes) or np.abs(self.delta()[nodes]).max() < tol:
+            if not len(nodes) or np.abs(tree.solve_all()[nodes]).max() < tol:  # exact delta, kept for the step
                 break
             self.theta[nodes] = self._retract(self.theta[nodes], tree.delta[nodes])
             self._linearize(np.asarray(self.edges, np.int64))
