@@ -288,3 +288,18 @@ def test_cholmod_ordering_can_be_chosen():
         np.testing.assert_allclose(s.solve(g), ref, rtol=1e-8, atol=1e-10 * np.abs(ref).max())
     with pytest.raises(ValueError, match="unknown ordering"):
         linalg.CholmodSolver(ordering="colamd")
+
+
+@pytest.mark.skipif(not HAVE_QDLDL, reason="qdldl is not installed")
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_qdldl_factors_reproduce_the_permuted_matrix(seed):
+    H = random_spd(40, 0.1, seed)
+    s = linalg.make_solver("qdldl")
+    with pytest.raises(RuntimeError):
+        s.factors()
+    s.factor(sp.triu(H).tocsc(), upper=True)
+    L, d, p = s.factors()
+    assert sorted(p.tolist()) == list(range(40)) and not np.triu(L.toarray()).any()
+    unit = np.eye(40) + L.toarray()
+    assert np.abs(unit @ np.diag(d) @ unit.T - H.toarray()[np.ix_(p, p)]).max() < 1e-12 * abs(H).max()
+    assert s.factor_nnz() == L.nnz

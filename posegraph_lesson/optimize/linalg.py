@@ -396,10 +396,26 @@ class QDLDLSolver(_ReusedAnalysisSolver):
             return self._solver.solve(b)
         return np.column_stack([self._solver.solve(np.ascontiguousarray(c)) for c in b.T]).reshape(b.shape)
 
+    def factors(self) -> tuple[sp.csc_matrix, Array, NDArray[np.int64]]:
+        """The current factorization ``H[p][:, p] = (I + L) D (I + L)^T``.
+
+        Returns
+        -------
+        L : csc_matrix, shape (n, n)
+            Strictly lower triangular.
+        d : ndarray, shape (n,)
+            The diagonal of D.
+        p : ndarray of int, shape (n,)
+            The AMD order: row k of the factor is unknown ``p[k]`` of H.
+        """
+        if self._solver is None:
+            raise RuntimeError("nothing has been factored yet: call factor(H) first")
+        L, d, p = self._solver.factors()
+        return sp.csc_matrix(L), np.asarray(d, dtype=float).reshape(-1), np.asarray(p, dtype=np.int64)
+
     def factor_nnz(self) -> int:
         """Nonzeros of the strictly lower factor L (the fill; D is the diagonal)."""
-        L, _, _ = self._solver.factors()
-        return int(L.nnz)
+        return int(self.factors()[0].nnz)
 
 
 SOLVERS: dict[str, type] = {
