@@ -417,3 +417,19 @@ def test_edge_blocks_are_the_per_edge_normal_equations():
         J = np.hstack([A[k], B[k]])
         np.testing.assert_allclose(JtOJ[k], J.T @ graph.info[k] @ J, rtol=1e-12, atol=1e-9)
         np.testing.assert_allclose(JtOe[k], J.T @ graph.info[k] @ e[k], rtol=1e-12, atol=1e-9)
+
+
+def test_a_stand_in_error_function_is_used_for_single_edges(monkeypatch):
+    """The closed form for one odometry edge stands for the package's own error only, as in the batch assembly."""
+    graph, _ = synthetic.lesson_arc()
+    calls = []
+    own = se2.between_error
+
+    def stand_in(xi, xj, z):
+        calls.append(len(np.atleast_2d(z)))
+        return own(xi, xj, z)
+
+    monkeypatch.setattr(se2, "between_error", stand_in)
+    s = inc.IncrementalSmoother(graph)
+    s.run(10)  # odometry only: every arrival brings one edge
+    assert len(calls) >= 9

@@ -7,7 +7,7 @@ constrained order, and factored ``F = R^T R`` by one LAPACK Cholesky; ``c`` and 
 triangular solves. Each row's structure is read from the block pattern of R (entries that are structurally zero
 stay exactly zero in a dense Cholesky), its parent is its first off-diagonal block. The order is replaced by a
 postorder of the top's elimination tree (the same factor, permuted), so that each subtree is a range of rows and
-an update matrix can later be computed from this factor (:class:`~posegraph_lesson.tree_rebuild.Snapshot`).
+an update matrix can later be computed from this factor (:class:`~posegraph_lesson.factor_block.Block`).
 
 For a few rows the per-row path of :class:`~posegraph_lesson.factor_tree.FactorTree` is cheaper (no LAPACK call
 overhead); for more than a few, one dense factorization costs far less than as many Python-level eliminations.

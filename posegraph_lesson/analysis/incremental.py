@@ -37,6 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..core import se2
 from ..core.graph import PoseGraph
 from ..optimize import robust
+from ..optimize.edge_terms import LessonTerms
 from ..optimize.gauge import gauge_fix
 from ..optimize.linearize import NormalEquations, edge_blocks, error_model
 from ..optimize.objective import resolve_problem
@@ -149,7 +150,8 @@ class IncrementalSmoother:
         self._fun, self._jac = error_model(p.error, p.update)
         self._kernel = None if p.kernel is None else robust.make_kernel(p.kernel, p.kernel_scale)
         self._robust_mask = None if p.kernel is None else robust.robust_edge_mask(g, p.robust_edges)
-        self._one_edge_path = p.error == "lesson" and p.update == "additive" and p.kernel is None
+        # the closed form stands for the package's own error and Jacobians only (a stand-in goes the general way)
+        self._one_edge_path = p.update == "additive" and p.kernel is None and LessonTerms.applies(self._fun, self._jac)
         n_factors = g.n_edges + len(self.priors)  # the measurements, then the priors (unary factors)
         self._arrival = np.r_[arrival_steps(g, fixed), [pr.pose for pr in self.priors]].astype(np.int64)
         self._by_step = np.argsort(self._arrival, kind="stable")
