@@ -14,6 +14,7 @@ dependencies:
   - jupyterlab>=4.0
   - ipykernel>=6.29
   - qdldl-python>=0.1.9
+  - numba>=0.59
   - cvxopt>=1.3.2
   - pymetis>=2023.1
   - pip
