@@ -15,7 +15,7 @@ from posegraph_lesson import arrivals, datasets, hessian_layout, linearize, se2,
 from posegraph_lesson import constrained_ordering as co
 from posegraph_lesson import incremental as inc
 from posegraph_lesson import sqrt_information as sqi
-from posegraph_lesson.analysis import factor_tree as ft
+from posegraph_lesson.analysis.back_substitution import BackRows
 from posegraph_lesson.core.graph import PoseGraph
 
 
@@ -57,10 +57,11 @@ def test_partial_re_elimination_keeps_the_exact_factor(seed, dense_from):
     assert s.relinearizations > 0
 
 
-@pytest.mark.parametrize("level_batch", [1, 10**9])  # every level solved at once, every row by itself
-def test_partial_back_substitution_without_a_threshold_is_exact(level_batch, monkeypatch):
+# a pool of 8 entries is compacted or grown at almost every arrival
+@pytest.mark.parametrize("capacity", [8, 256])
+def test_partial_back_substitution_without_a_threshold_is_exact(capacity, monkeypatch):
     """With wildfire 0 the descent stops only where delta did not change at all: delta is the exact solution."""
-    monkeypatch.setattr(ft.FactorTree, "level_batch", level_batch)
+    monkeypatch.setattr(BackRows, "initial_capacity", capacity)
     graph = random_graph(12, n=60, loops=30)
     s = inc.IncrementalSmoother(graph, relinearize_threshold=0.05, relinearize_skip=2, wildfire=0.0,
                                 rebuild_fraction=0.5)

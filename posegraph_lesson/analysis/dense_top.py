@@ -19,6 +19,7 @@ import numpy as np
 import scipy.linalg as sla
 from numpy.typing import NDArray
 
+from .back_substitution import solve_in_order
 from .factor_block import Orphans, postorder, store_block
 from .factor_tree import _A3, FactorTree, clique_entries
 
@@ -85,8 +86,8 @@ def factor_top(tree: FactorTree, order: IntArray, edges: IntArray, orphans: list
     except np.linalg.LinAlgError:  # the per-row path names the pose that is not determined, or succeeds
         for v in order.tolist():
             tree._eliminate(v)
-        for v in order[::-1].tolist():
-            tree._flat[3 * v : 3 * v + 3] = tree.Kk[v] @ tree._flat[tree.at[v]]
+        b = tree.back
+        solve_in_order(tree._flat, b.K, b.at, b.off, b.width, np.ascontiguousarray(order[::-1]))
         return order
     c = sla.solve_triangular(R, f, trans="T", check_finite=False)
     ip, cols, data, parent = _block_rows(R)

@@ -204,26 +204,24 @@ def store_block(tree: FactorTree, order: IntArray, ip: IntArray, cols: IntArray,
     P[starts, :, 0] = np.einsum("nij,nj->ni", diag_inv, c.reshape(n, 3))  # the constant's block: [k 0 0]
     roll = np.arange(1, nb + 1)  # each row's blocks with the diagonal one moved last
     roll[ip[1:] - 1] = starts
-    flat_K = P[roll].transpose(1, 0, 2).reshape(3, -1)
     cols_rolled = cols[roll]
     cols_rolled[ip[1:] - 1] = n
     ext = np.r_[order, N]
-    flat_at = tree._t3[ext[cols_rolled]].reshape(-1)
+    # column j of block b of a row is pool entry 3 b + j: (3 nb, 3), the rows' entries one after the other
+    tree.back.set_rows(order, P[roll].transpose(0, 2, 1).reshape(-1, 3), tree._t3[ext[cols_rolled]].reshape(-1), 3 * ip)
     parent = np.where(np.diff(ip) > 1, cols[np.minimum(starts + 1, nb - 1)], -1)
     pos = np.full(N, -1, np.int64)
     pos[order] = np.arange(n)
     block = Block(pos, parent, first_descendants(parent), ip, cols, data, c, *edge_arrays(tree, edges, pos),
                   orphans)
-    struct, Kk, at, R, U, u, owner = tree.struct, tree.Kk, tree.at, tree.R, tree.U, tree.u, tree.block
-    blocks_of = order[cols]
-    for v, a, b in zip(order.tolist(), ip[:-1].tolist(), ip[1:].tolist(), strict=True):
-        struct[v], Kk[v], at[v] = blocks_of[a:b], flat_K[:, 3 * a : 3 * b], flat_at[3 * a : 3 * b]
-        R[v] = U[v] = u[v] = None
-        owner[v] = block
     p_ids = np.where(parent >= 0, order[np.maximum(parent, 0)], -1)
     tree.parent[order] = p_ids
-    children = tree.children
-    for v, p in zip(order.tolist(), p_ids.tolist(), strict=True):
+    struct, R, U, u, owner, children = tree.struct, tree.R, tree.U, tree.u, tree.block, tree.children
+    blocks_of = order[cols]
+    for v, a, b, p in zip(order.tolist(), ip[:-1].tolist(), ip[1:].tolist(), p_ids.tolist(), strict=True):
+        struct[v] = blocks_of[a:b]
+        R[v] = U[v] = u[v] = None
+        owner[v] = block
         if p >= 0:
             children[p].add(v)
     return block

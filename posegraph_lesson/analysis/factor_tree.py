@@ -27,6 +27,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from .back_substitution import BackRows, solve_in_order, wildfire
 from .constrained_ordering import constrained_order
 
 Array = NDArray[np.float64]
@@ -80,7 +81,7 @@ def _inverse3(A: Array, v: int) -> Array:
 class FactorTree:
     """R by block rows along the elimination tree, with each row's update matrix and ``delta``.
 
-    Back-substitution solves a level of at least :attr:`level_batch` rows with one product per level.
+    Each row's back-substitution product lives in :attr:`back` (:class:`~posegraph_lesson.back_substitution.BackRows`).
 
     Parameters
     ----------
@@ -103,8 +104,6 @@ class FactorTree:
         Each row's block columns (the pose first), its parent in the elimination tree (-1: a root), its children.
     """
 
-    level_batch = 8
-
     def __init__(self, n_poses: int, n_edges: int) -> None:
         N = n_poses
         self.ends = np.full((n_edges, 2), -1, np.int64)
@@ -119,8 +118,7 @@ class FactorTree:
         self.u: list[Array | None] = [None] * N
         # Back-substitution is one product per row: delta_v = Kk_v @ flat[at_v] with Kk_v = [-R_vv^-1 R_vA | k_v 0 0]
         # and at_v the flat positions of the separator's deltas followed by a constant (1, 0, 0).
-        self.Kk: list[Array | None] = [None] * N
-        self.at: list[IntArray | None] = [None] * N
+        self.back = BackRows(self.rank)
         self.children: list[set[int]] = [set() for _ in range(N)]
         self.assigned: list[list[int]] = [[] for _ in range(N)]
         self.top_order, self.top_solved = np.zeros(0, np.int64), False
@@ -299,7 +297,7 @@ class FactorTree:
         self.U[v], self.u[v] = Uu[:, :m3], Uu[:, m3]
         self.R[v] = Ff[:3, :3]  # F_vv = R_vv^T R_vv (R_vv itself only for dense_R)
         Kk[:, :m3] *= -1.0  # delta_v = [-K_v | k_v 0 0] @ [delta_A; 1 0 0]
-        self.Kk[v], self.at[v] = Kk, self._t3[idx[1:]].reshape(-1)
+        self.back.set_row(v, Kk, self._t3[idx[1:]].reshape(-1))
         self.block[v] = None
         self.struct[v] = idx[:-1]
         rank = self.rank
@@ -319,39 +317,13 @@ class FactorTree:
         "wildfire" back-substitution). After a dense top (:attr:`top_solved`) its rows are solved already.
         Returns the number of block rows solved.
         """
-        flat, Kk, at, children, delta = self._flat, self.Kk, self.at, self.children, self.delta
+        b = self.back
         if not self.top_solved:
-            for v in np.asarray(order)[::-1].tolist():
-                flat[3 * v : 3 * v + 3] = Kk[v].dot(flat.take(at[v]))
-        level, solved = list(orphans), len(order)
-        while level:  # rows of one level are not each other's ancestors: solved together
-            solved += len(level)
-            if len(level) >= self.level_batch:
-                level = self._solve_level(level, tol)
-                continue
-            below = []
-            for o in level:  # (dot and take: fewer layers per call than @ and fancy indexing on small arrays)
-                new = Kk[o].dot(flat.take(at[o]))
-                a, b, c = (new - delta[o]).tolist()
-                delta[o] = new
-                if a > tol or -a > tol or b > tol or -b > tol or c > tol or -c > tol:
-                    below.extend(children[o])
-            level = below
-        return solved
-
-    def _solve_level(self, level: list[int], tol: float) -> list[int]:
-        """``delta`` of the rows ``level`` at once (one product per row, summed by segments); their children
-        whose parent's ``delta`` moved by more than ``tol``."""
-        flat, Kk, at = self._flat, self.Kk, self.at
-        where = [at[o] for o in level]
-        sizes = np.array([len(a) for a in where])
-        products = np.concatenate([Kk[o] for o in level], axis=1) * flat.take(np.concatenate(where))
-        new = np.add.reduceat(products, np.cumsum(sizes) - sizes, axis=1).T  # (len(level), 3)
-        rows = self._t3[level]
-        moved = np.abs(new - flat[rows]).max(axis=1) > tol
-        flat[rows] = new
-        children = self.children
-        return [c for o, m in zip(level, moved.tolist(), strict=True) if m for c in children[o]]
+            solve_in_order(self._flat, b.K, b.at, b.off, b.width, np.ascontiguousarray(np.asarray(order)[::-1]))
+        if not orphans:
+            return len(order)
+        starts = np.asarray(orphans, np.int64)
+        return len(order) + wildfire(self._flat, b.K, b.at, b.off, b.width, self.parent, starts, tol)
 
     def solve_all(self, store: bool = True) -> Array:
         """The exact ``delta`` (N, 3) of every row, root first.
@@ -360,9 +332,8 @@ class FactorTree:
         partial back-substitution read) and is returned as that array; without, it is computed in a copy and
         the tree is left as it was.
         """
-        flat, Kk, at = (self._flat if store else self._flat.copy()), self.Kk, self.at
-        for v in self.nodes[::-1].tolist():
-            flat[3 * v : 3 * v + 3] = Kk[v].dot(flat.take(at[v]))
+        flat, b = (self._flat if store else self._flat.copy()), self.back
+        solve_in_order(flat, b.K, b.at, b.off, b.width, np.ascontiguousarray(self.nodes[::-1]))
         return self.delta if store else flat[: len(self.delta) * 3].reshape(-1, 3)
 
     def dense_R(self) -> tuple[IntArray, Array]:
@@ -376,6 +347,6 @@ class FactorTree:
                 row = self.block[v].row(v)
             else:  # a row eliminated by itself keeps F_vv and K_v: R_vv = chol(F_vv)^T, R_vA = R_vv K_v
                 Rvv = np.linalg.cholesky(self.R[v]).T
-                row = np.hstack([Rvv, -Rvv @ self.Kk[v][:, :-3]])
+                row = np.hstack([Rvv, -Rvv @ self.back.row(v)[0][:, :-3]])
             R[3 * k : 3 * k + 3, _scalar(pos[self.struct[v]])] = row
         return nodes, R
