@@ -15,6 +15,7 @@ overhead); for more than a few, one dense factorization costs far less than as m
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import scipy.linalg as sla
 from numpy.typing import NDArray
@@ -40,34 +41,95 @@ def _orphan_entries(tree: FactorTree, pos: IntArray, orphans: list[int]) -> Orph
                    np.repeat(owner, sizes), sc, np.concatenate([tree.u[q] for q in orphans]))
 
 
+@numba.njit(cache=True)
+def _scatter(n3: int, slot: IntArray, ends: IntArray, H: Array, b: Array, edges: IntArray, r: IntArray,
+             col: IntArray, val: Array, vr: IntArray, vval: Array) -> tuple[Array, Array]:
+    """``F`` (n3, n3) and ``f`` (n3,): the measurements ``edges`` at ``slot`` - 3 of their ends (an anchored end,
+    slot 0, dropped), then the orphans' entries ``F[r, col] += val``, ``f[vr] += vval``."""
+    F, f = np.zeros((n3, n3)), np.zeros(n3)
+    for k in edges:
+        s0, s1 = slot[ends[k, 0]] - 3, slot[ends[k, 1]] - 3  # slot[-1] = 0: an anchored end
+        for a in range(6):
+            sa = s0 if a < 3 else s1
+            if sa < 0:
+                continue
+            ra = sa + a % 3
+            f[ra] += b[k, a]
+            for c in range(6):
+                sc = s0 if c < 3 else s1
+                if sc >= 0:
+                    F[ra, sc + c % 3] += H[k, a, c]
+    for t in range(len(r)):
+        F[r[t], col[t]] += val[t]
+    for t in range(len(vr)):
+        f[vr[t]] += vval[t]
+    return F, f
+
+
 def _assemble(tree: FactorTree, order: IntArray, edges: IntArray, orph: Orphans) -> tuple[Array, Array]:
-    """``F`` (3n, 3n) and ``f`` (3n,) of the top, poses at their positions in ``order``, by one ``np.bincount``.
-
-    Rows and columns ``0 .. 2`` of the scatter take an anchored end's entries (then dropped).
-    """
-    n3 = 3 * len(order)
-    W = n3 + 4
+    """``F`` (3n, 3n) and ``f`` (3n,) of the top, poses at their positions in ``order``."""
     slot = tree._slot
-    slot[order] = np.arange(3, n3 + 3, 3)
-    rows = (slot[tree.ends[edges]][:, :, None] + _A3).reshape(-1, 6)
-    flat = [(rows[:, :, None] * W + rows[:, None, :]).reshape(-1), (rows * W + (n3 + 3)).reshape(-1),
-            (orph.r + 3) * W + orph.col + 3, (orph.vr + 3) * W + (n3 + 3)]
-    values = [tree.H[edges].reshape(-1), tree.b[edges].reshape(-1), orph.val, orph.vval]
-    Ff = np.bincount(np.concatenate(flat), np.concatenate(values), W * W).reshape(W, W)
-    return Ff[3 : n3 + 3, 3 : n3 + 3], Ff[3 : n3 + 3, n3 + 3]
+    slot[order] = np.arange(3, 3 * len(order) + 3, 3)
+    return _scatter(3 * len(order), slot, tree.ends, tree.H, tree.b, edges, orph.r, orph.col, orph.val, orph.vr,
+                    orph.vval)
 
 
+@numba.njit(cache=True)
 def _block_rows(R: Array) -> tuple[IntArray, IntArray, Array, IntArray]:
-    """R's nonzero 3x3 blocks by rows ``(ip, cols, data)`` and the parent position of each row (-1: a root)."""
+    """R's nonzero 3x3 blocks by rows ``(ip, cols, data)`` and the parent position of each row (-1: a root).
+
+    R (3n, 3n) is upper triangular: the blocks at and right of the diagonal are scanned.
+    """
     n = R.shape[0] // 3
-    nz = R != 0.0
-    rows = nz[0::3] | nz[1::3] | nz[2::3]
-    pattern = rows[:, 0::3] | rows[:, 1::3] | rows[:, 2::3]  # (n, n): block (i, j) has a nonzero
-    ii, jj = np.nonzero(pattern)
-    ip = np.r_[0, np.cumsum(np.bincount(ii, minlength=n))]
-    has = np.diff(ip) > 1
-    parent = np.where(has, jj[np.minimum(ip[:-1] + 1, len(jj) - 1)], -1)
-    return ip, jj, R.reshape(n, 3, n, 3)[ii, :, jj, :], parent
+    nonzero = np.zeros((n, n), np.bool_)
+    ip = np.zeros(n + 1, np.int64)
+    for i in range(n):
+        for j in range(i, n):
+            for a in range(9):
+                if R[3 * i + a // 3, 3 * j + a % 3] != 0.0:
+                    nonzero[i, j] = True
+                    ip[i + 1] += 1
+                    break
+    for i in range(n):
+        ip[i + 1] += ip[i]
+    cols, data = np.empty(ip[n], np.int64), np.empty((ip[n], 3, 3))
+    parent = np.full(n, -1, np.int64)
+    k = 0
+    for i in range(n):
+        for j in range(i, n):
+            if nonzero[i, j]:
+                cols[k] = j
+                data[k] = R[3 * i : 3 * i + 3, 3 * j : 3 * j + 3]
+                if k == ip[i] + 1:
+                    parent[i] = j
+                k += 1
+    return ip, cols, data, parent
+
+
+@numba.njit(cache=True)
+def _permuted_blocks(ip: IntArray, cols: IntArray, data: Array,
+                     post: IntArray) -> tuple[IntArray, IntArray, Array, IntArray]:
+    """The block rows of ``P R P^T`` for the postorder ``post`` (n,) of R's elimination tree (still upper triangular:
+    a row's blocks are its ancestors), as :func:`_block_rows` returns them."""
+    n = len(post)
+    new = np.empty(n, np.int64)
+    for k in range(n):
+        new[post[k]] = k
+    ip2 = np.zeros(n + 1, np.int64)
+    for k in range(n):
+        ip2[k + 1] = ip2[k] + ip[post[k] + 1] - ip[post[k]]
+    cols2, data2 = np.empty(len(cols), np.int64), np.empty_like(data)
+    parent = np.full(n, -1, np.int64)
+    for k in range(n):
+        a, m = ip[post[k]], ip[post[k] + 1] - ip[post[k]]
+        keys = new[cols[a : a + m]]
+        by = np.argsort(keys)
+        for t in range(m):
+            cols2[ip2[k] + t] = keys[by[t]]
+            data2[ip2[k] + t] = data[a + by[t]]
+        if m > 1:
+            parent[k] = cols2[ip2[k] + 1]
+    return ip2, cols2, data2, parent
 
 
 def factor_top(tree: FactorTree, order: IntArray, edges: IntArray, orphans: list[int]) -> IntArray:
@@ -90,17 +152,18 @@ def factor_top(tree: FactorTree, order: IntArray, edges: IntArray, orphans: list
         solve_in_order(tree._flat, b.K, b.at, b.off, b.width, np.ascontiguousarray(order[::-1]))
         return order
     c = sla.solve_triangular(R, f, trans="T", check_finite=False)
+    x = sla.solve_triangular(R, c, check_finite=False)
     ip, cols, data, parent = _block_rows(R)
     post = postorder(parent)
     if not np.array_equal(post, np.arange(n)):  # the same factor with rows and columns permuted
         sc = (3 * post[:, None] + _A3).reshape(-1)
-        R, c, order = R[np.ix_(sc, sc)], c[sc], order[post]
+        c, x, order = c[sc], x[sc], order[post]
         new3 = np.empty(3 * n, np.int64)
         new3[sc] = np.arange(3 * n)
         orph = Orphans(orph.owner, new3[orph.r], new3[orph.col], orph.val, orph.vowner, new3[orph.vr], orph.vval)
-        ip, cols, data, parent = _block_rows(R)
+        ip, cols, data, parent = _permuted_blocks(ip, cols, data, post)
     tree.rank[order] = np.sort(tree.rank[order])
-    tree.delta[order] = sla.solve_triangular(R, c, check_finite=False).reshape(n, 3)
+    tree.delta[order] = x.reshape(n, 3)
     pos[order] = np.arange(n)
     if len(orphans):
         owner = pos[tree.parent[np.asarray(orphans)]]

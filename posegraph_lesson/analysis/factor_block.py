@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -188,6 +189,43 @@ def edge_arrays(tree: FactorTree, edges: IntArray, pos: IntArray) -> tuple[IntAr
     return edges[both][by_lo], lo_hi[by_lo, 0], lo_hi[by_lo, 1], (at[:, 1] > at[:, 0]).astype(np.int64)[by_lo]
 
 
+@numba.njit(cache=True)
+def _inverse_upper3(R: Array) -> Array:
+    """The inverse of an upper triangular 3x3 block (a diagonal block of R), in closed form."""
+    a, b, c, d, e, f = R[0, 0], R[0, 1], R[0, 2], R[1, 1], R[1, 2], R[2, 2]
+    out = np.zeros((3, 3))
+    out[0, 0], out[1, 1], out[2, 2] = 1.0 / a, 1.0 / d, 1.0 / f
+    out[0, 1] = -b / (a * d)
+    out[1, 2] = -e / (d * f)
+    out[0, 2] = (b * e - c * d) / (a * d * f)
+    return out
+
+
+@numba.njit(cache=True)
+def _back_products(ip: IntArray, cols: IntArray, data: Array, c: Array, order: IntArray,
+                   N: int) -> tuple[Array, IntArray]:
+    """Each row's ``[-R_vv^-1 R_vA | R_vv^-1 c_v 0 0]`` as pool entries (3 nb, 3), and their flat positions (3 nb,).
+
+    Row i's entries are ``3 ip[i] .. 3 ip[i+1]``: its off-diagonal blocks in order, then the constant's block.
+    """
+    n = len(ip) - 1
+    K, at = np.zeros((3 * ip[n], 3)), np.empty(3 * ip[n], np.int64)
+    for i in range(n):
+        D = _inverse_upper3(data[ip[i]])  # R_vv^-1
+        for k in range(ip[i] + 1, ip[i + 1]):
+            e = 3 * (k - 1)  # the diagonal block's slot moves last: block k sits one slot earlier
+            for j in range(3):  # column j of -R_vv^-1 R_vk
+                for r in range(3):
+                    K[e + j, r] = -(D[r, 0] * data[k, 0, j] + D[r, 1] * data[k, 1, j] + D[r, 2] * data[k, 2, j])
+                at[e + j] = 3 * order[cols[k]] + j
+        e = 3 * (ip[i + 1] - 1)
+        for r in range(3):
+            K[e, r] = D[r, 0] * c[3 * i] + D[r, 1] * c[3 * i + 1] + D[r, 2] * c[3 * i + 2]
+        for j in range(3):
+            at[e + j] = 3 * N + j
+    return K, at
+
+
 def store_block(tree: FactorTree, order: IntArray, ip: IntArray, cols: IntArray, data: Array, c: Array,
                 edges: IntArray, orphans: Orphans) -> Block:
     """Copy the block's rows into the tree (ranks already set, ``order`` a postorder) and return the block.
@@ -198,17 +236,7 @@ def store_block(tree: FactorTree, order: IntArray, ip: IntArray, cols: IntArray,
     """
     n, N, nb = len(order), len(tree.rank), len(cols)
     starts = ip[:-1]
-    diag_inv = np.linalg.inv(data[starts])  # R_vv^-1 of every row, (n, 3, 3)
-    P = -(np.repeat(diag_inv, np.diff(ip), axis=0) @ data)
-    P[starts] = 0.0
-    P[starts, :, 0] = np.einsum("nij,nj->ni", diag_inv, c.reshape(n, 3))  # the constant's block: [k 0 0]
-    roll = np.arange(1, nb + 1)  # each row's blocks with the diagonal one moved last
-    roll[ip[1:] - 1] = starts
-    cols_rolled = cols[roll]
-    cols_rolled[ip[1:] - 1] = n
-    ext = np.r_[order, N]
-    # column j of block b of a row is pool entry 3 b + j: (3 nb, 3), the rows' entries one after the other
-    tree.back.set_rows(order, P[roll].transpose(0, 2, 1).reshape(-1, 3), tree._t3[ext[cols_rolled]].reshape(-1), 3 * ip)
+    tree.back.set_rows(order, *_back_products(ip, cols, data, c, order, N), 3 * ip)
     parent = np.where(np.diff(ip) > 1, cols[np.minimum(starts + 1, nb - 1)], -1)
     pos = np.full(N, -1, np.int64)
     pos[order] = np.arange(n)

@@ -24,6 +24,7 @@ the first time an orphan needs one, from the block's factor (:attr:`FactorTree.b
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -40,16 +41,28 @@ def _scalar(blocks: IntArray) -> IntArray:
     return (3 * np.asarray(blocks)[:, None] + _A3).reshape(-1)
 
 
+@numba.njit(cache=True)
+def _clique_entries(values: IntArray, sizes: IntArray) -> tuple[IntArray, IntArray]:
+    total = 0
+    for m in sizes:
+        total += m * m
+    rows, cols = np.empty(total, np.int64), np.empty(total, np.int64)
+    k = base = 0
+    for m in sizes:
+        for a in range(m):
+            for b in range(m):
+                rows[k], cols[k] = values[base + a], values[base + b]
+                k += 1
+        base += m
+    return rows, cols
+
+
 def clique_entries(values: IntArray, sizes: IntArray) -> tuple[IntArray, IntArray]:
     """Every ordered pair within each group: ``values`` concatenates groups of ``sizes``; returns (rows, cols).
 
     Group g contributes ``sizes[g]**2`` pairs, row-major (the entries of a dense square block on the group).
     """
-    square = sizes * sizes
-    seg = np.repeat(np.arange(len(sizes)), square)  # the group of each pair
-    local = np.arange(len(seg)) - np.repeat(np.cumsum(square) - square, square)
-    base = np.repeat(np.cumsum(sizes) - sizes, square)
-    return values[base + local // sizes[seg]], values[base + local % sizes[seg]]
+    return _clique_entries(np.asarray(values, np.int64), np.asarray(sizes, np.int64))
 
 
 def _inverse3(A: Array, v: int) -> Array:
