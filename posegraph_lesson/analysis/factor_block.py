@@ -22,7 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .factor_tree import _A3, FactorTree
+from . import block_kernels
+from .factor_tree import FactorTree
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -30,32 +31,12 @@ IntArray = NDArray[np.int64]
 
 def postorder(parent: IntArray) -> IntArray:
     """A postorder of the forest ``parent`` (-1: root), children in increasing index; shape (n,)."""
-    n = len(parent)
-    kids: list[list[int]] = [[] for _ in range(n)]
-    for v, p in enumerate(parent.tolist()):
-        if p >= 0:
-            kids[p].append(v)
-    out: list[int] = []
-    for root in np.flatnonzero(parent < 0).tolist():
-        stack = [(root, 0)]
-        while stack:
-            v, i = stack.pop()
-            if i < len(kids[v]):
-                stack.append((v, i + 1))
-                stack.append((kids[v][i], 0))
-            else:
-                out.append(v)
-    return np.asarray(out, np.int64)
+    return block_kernels.postorder(np.ascontiguousarray(parent, np.int64))
 
 
 def first_descendants(parent: IntArray) -> IntArray:
     """In a postorder with ``parent`` positions (-1: root), the first position of each position's subtree."""
-    n = len(parent)
-    size = np.ones(n, np.int64)
-    for k, p in enumerate(parent.tolist()):  # children come before their parent in a postorder
-        if p >= 0:
-            size[p] += size[k]
-    return np.arange(n) - size + 1
+    return block_kernels.first_descendants(np.ascontiguousarray(parent, np.int64))
 
 
 @dataclass
@@ -111,16 +92,26 @@ class Block:
     hi: IntArray
     hi_end: IntArray
     orphans: Orphans
-    _columns: tuple | None = None
+    _packed: tuple | None = None
 
-    def _by_column(self) -> tuple[IntArray, IntArray, IntArray]:
-        """The entries sorted by block column: (entry ids, column pointers, row of each entry), made once."""
-        if self._columns is None:
-            n = len(self.parent)
-            by = np.argsort(self.cols, kind="stable")
-            ptr = np.searchsorted(self.cols[by], np.arange(n + 1))
-            self._columns = by, ptr, np.repeat(np.arange(n), np.diff(self.ip))
-        return self._columns
+    def _kernel_arrays(self) -> tuple:
+        """The block's arrays as the update-matrix kernel takes them (int64, contiguous), with the column index.
+
+        Made once, the first time an update matrix is asked for (most blocks never are).
+        """
+        if self._packed is None:
+            ints = [np.ascontiguousarray(a, np.int64) for a in (self.ip, self.cols, self.first, self.pos)]
+            ip, cols, first, pos = ints
+            by, ptr, row_of = block_kernels.column_index(ip, cols, len(ip) - 1)
+            edges = tuple(np.ascontiguousarray(a, np.int64) for a in (self.edge_ids, self.lo, self.hi, self.hi_end))
+            o = self.orphans
+            orphans = (*(np.ascontiguousarray(a, np.int64) for a in (o.owner, o.r, o.col)),
+                       np.ascontiguousarray(o.val, np.float64),
+                       *(np.ascontiguousarray(a, np.int64) for a in (o.vowner, o.vr)),
+                       np.ascontiguousarray(o.vval, np.float64))
+            self._packed = (first, pos, by, ptr, row_of, np.ascontiguousarray(self.data, np.float64),
+                            np.ascontiguousarray(self.c, np.float64), edges, orphans)
+        return self._packed
 
     def row(self, v: int) -> Array:
         """Row v of R over its structure (3, 3 len(struct(v)))."""
@@ -129,53 +120,11 @@ class Block:
 
     def update_matrix(self, tree: FactorTree, o: int) -> tuple[Array, Array]:
         """``U_o`` (3m, 3m) and ``u_o`` (3m,) on o's separator (m poses, in ``struct[o][1:]``'s order)."""
-        p = int(self.pos[o])
-        lo = int(self.first[p])
-        sep_pos = self.pos[tree.struct[o][1:]]
-        m3 = 3 * len(sep_pos)
-        w = np.full(len(self.parent) + 1, -1, np.int64)  # index in the separator of each block position
-        w[sep_pos] = np.arange(len(sep_pos))
-        by, ptr, row_of = self._by_column()
-        starts, lens = ptr[sep_pos], ptr[sep_pos + 1] - ptr[sep_pos]
-        entries = by[np.repeat(starts - np.cumsum(lens) + lens, lens) + np.arange(lens.sum())]  # in A's columns
-        rows = row_of[entries]
-        keep = (rows >= lo) & (rows <= p)  # ... and in the subtree's rows
-        entries, rows = entries[keep], rows[keep]
-        if p - lo + 1 <= 4 * len(rows):  # a short range: every row of it (most are used), no sort
-            used, row = np.arange(lo, p + 1), rows - lo
-        else:
-            used, row = np.unique(rows, return_inverse=True)
-        X = np.zeros((len(used), 3, len(sep_pos), 3))
-        X[row, :, w[self.cols[entries]], :] = self.data[entries]
-        X = X.reshape(3 * len(used), m3)
-        U = -(X.T @ X)
-        u = -(X.T @ self.c.reshape(-1, 3)[used].reshape(-1))
-        flat, values, vflat, vvalues = [], [], [], []
-        a, b = np.searchsorted(self.lo, [lo, p + 1])  # the measurements whose earlier end is in the subtree ...
-        cross = a + np.flatnonzero(self.hi[a:b] > p)  # ... and whose later end is above it (in the separator)
-        if len(cross):
-            k, j, ar = self.edge_ids[cross], self.hi_end[cross], np.arange(len(cross))
-            s = 3 * w[self.hi[cross]][:, None] + _A3
-            flat.append((s[:, :, None] * m3 + s[:, None, :]).reshape(-1))
-            values.append(tree.H[k].reshape(-1, 2, 3, 2, 3)[ar, j, :, j, :].reshape(-1))
-            vflat.append(s.reshape(-1))
-            vvalues.append(tree.b[k].reshape(-1, 2, 3)[ar, j].reshape(-1))
-        orph = self.orphans
-        a, b = np.searchsorted(orph.owner, [lo, p + 1])
-        if a < b:
-            w3 = (3 * w[:, None] + _A3).reshape(-1)  # index in U of each scalar position (< 0: not in A)
-            r, col = w3[orph.r[a:b]], w3[orph.col[a:b]]
-            keep = (r >= 0) & (col >= 0)
-            flat.append(r[keep] * m3 + col[keep])
-            values.append(orph.val[a:b][keep])
-            a, b = np.searchsorted(orph.vowner, [lo, p + 1])
-            vr = w3[orph.vr[a:b]]
-            vflat.append(vr[vr >= 0])
-            vvalues.append(orph.vval[a:b][vr >= 0])
-        if flat:
-            U += np.bincount(np.concatenate(flat), np.concatenate(values), m3 * m3).reshape(m3, m3)
-            u += np.bincount(np.concatenate(vflat), np.concatenate(vvalues), m3)
-        return U, u
+        first, pos, by, ptr, row_of, data, c, edges, orphans = self._kernel_arrays()
+        p = int(pos[o])
+        sep_pos = pos[tree.struct[o][1:]]
+        return block_kernels.update_matrix(p, int(first[p]), sep_pos, by, ptr, row_of, data, c, edges,
+                                           tree.H, tree.b, orphans)
 
 
 def edge_arrays(tree: FactorTree, edges: IntArray, pos: IntArray) -> tuple[IntArray, ...]:
