@@ -9,7 +9,8 @@ block's elimination tree the subtree ``T`` of a row o is the range of positions 
 
 where ``F(T)`` sums what was assembled into T's rows and reaches A: the A-end blocks of the measurements from T
 to A, and the A parts of the update matrices of the orphans that hung below T when the block was factored
-(unchanged as long as o is: a change below o re-eliminates o).
+(unchanged as long as o is: a change below o re-eliminates o). That sum, the postorder and the subtrees' first
+positions are loops over single poses and 3x3 blocks, compiled (:mod:`~posegraph_lesson.analysis.block_kernels`).
 
 :func:`store_block` copies a block's rows into the tree from R's nonzero 3x3 blocks, row by row in the order
 (block-sparse rows, the diagonal block first), with the vectorized products back-substitution uses.
