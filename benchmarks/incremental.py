@@ -55,6 +55,18 @@ def run_incremental(graph, **options) -> dict:
             "touched": np.array([h.touched for h in s.history])}
 
 
+def warm_up(graph) -> float:
+    """Seconds to run the smoother once over a prefix of ``graph``: loads its compiled loops (Numba) before timing.
+
+    Like importing GTSAM, this happens once per process; the totals below do not include it.
+    """
+    t0 = time.perf_counter()
+    s = IncrementalSmoother(prefix_graph(graph, min(300, graph.n_poses)), rebuild_min=50)
+    s.run()
+    s.finish()
+    return time.perf_counter() - t0
+
+
 def batch_samples(graph, every: int) -> tuple[np.ndarray, np.ndarray]:
     """Seconds of one warm-started Gauss-Newton re-solve after ``n`` arrivals, for n = every, 2 every, ..."""
     sizes = np.arange(every, graph.n_poses + 1, every)
@@ -196,6 +208,9 @@ def main(argv: list[str] | None = None) -> int:
         if n and n < graph.n_poses:
             graph = prefix_graph(graph, n)
         batch = solvers.gauss_newton(graph)
+        if not saved:
+            print(f"the smoother's compiled loops loaded in {warm_up(graph):.1f} s (once per process, not in the "
+                  "totals)\n", flush=True)
         for k, v in report(name + (f" (first {n} poses)" if n else ""), graph, batch.cost, args).items():
             saved[f"{name}: {k}"] = v
     print(f"load average at the end: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")

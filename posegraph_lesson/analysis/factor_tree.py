@@ -30,10 +30,12 @@ from numpy.typing import NDArray
 
 from .back_substitution import BackRows, solve_in_order, wildfire
 from .constrained_ordering import constrained_order
+from .frontal import eliminate_row
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 _A3 = np.arange(3)
+_NO_INTS, _NO_FLOATS = np.zeros(0, np.int64), np.zeros(0)
 
 
 def _scalar(blocks: IntArray) -> IntArray:
@@ -63,32 +65,6 @@ def clique_entries(values: IntArray, sizes: IntArray) -> tuple[IntArray, IntArra
     Group g contributes ``sizes[g]**2`` pairs, row-major (the entries of a dense square block on the group).
     """
     return _clique_entries(np.asarray(values, np.int64), np.asarray(sizes, np.int64))
-
-
-def _inverse3(A: Array, v: int) -> Array:
-    """``A^-1`` of a 3x3 symmetric positive definite block through its Cholesky factor, in closed form.
-
-    No LAPACK call per row; a pivot that is not positive means pose v is not determined (H singular).
-    """
-    (a00, _, _), (a10, a11, _), (a20, a21, a22) = A.tolist()
-    d1 = a11 - (a10 * a10 / a00 if a00 > 0 else 0.0)
-    if a00 <= 0 or d1 <= 0:
-        raise ValueError(f"pose {v} is not determined by the measurements so far (singular H)")
-    l00 = a00**0.5
-    l10, l20 = a10 / l00, a20 / l00
-    l11 = d1**0.5
-    l21 = (a21 - l20 * l10) / l11
-    d2 = a22 - l20 * l20 - l21 * l21
-    if d2 <= 0:
-        raise ValueError(f"pose {v} is not determined by the measurements so far (singular H)")
-    i00, i11, i22 = 1.0 / l00, 1.0 / l11, 1.0 / d2**0.5  # L^-1, lower triangular
-    i10 = -l10 * i00 * i11
-    i21 = -l21 * i11 * i22
-    i20 = -(l20 * i00 + l21 * i10) * i22
-    b00 = i00 * i00 + i10 * i10 + i20 * i20  # A^-1 = L^-T L^-1
-    b10, b20 = i11 * i10 + i21 * i20, i22 * i20
-    b11, b21, b22 = i11 * i11 + i21 * i21, i22 * i21, i22 * i22
-    return np.array([[b00, b10, b20], [b10, b11, b21], [b20, b21, b22]])
 
 
 class FactorTree:
@@ -242,77 +218,36 @@ class FactorTree:
         for k, v in zip(edges.tolist(), first.tolist(), strict=True):
             self.assigned[v].append(k)
 
-    def _frontal(self, v: int) -> tuple[IntArray, list[int], Array]:
-        """The poses of v's front (v first, then a sentinel N), its separator and ``[F | f 0 0]``.
+    def _eliminate(self, v: int) -> None:
+        """Eliminate pose v from its frontal matrix: its block row of R, ``c_v`` and its update matrix.
 
-        All contributions (each assigned measurement's block, each child's update matrix) are scattered by one
-        ``np.bincount`` into a ``(3n + 6)``-square array: rows and columns ``0 .. 2`` take an anchored end's
-        entries (then dropped), ``3 .. 3n+2`` are the front's and column ``3n + 3`` holds f. Returns the front's
-        poses followed by N (n + 1,), the separator (the others, as a list) and ``[F | f 0 0]`` (3n, 3n + 3).
+        The front: v, then its separator (the other ends of its measurements, the separators of its children).
         """
         ek, kids = self.assigned[v], self.children[v]
-        ends = self.ends[ek] if ek else None
-        members = set(ends.reshape(-1).tolist()) if ek else set()
+        members = set(self.ends[ek].reshape(-1).tolist()) if ek else set()
         for c in kids:
             members.update(self.struct[c][1:].tolist())
         members.discard(v)
         members.discard(-1)
         sep = sorted(members)
-        idx = np.array([v, *sep, len(self.rank)], np.int64)
-        n3 = 3 * len(sep) + 3
-        W = n3 + 6
-        if len(ek) + len(kids) <= 3 and all(len(self.struct[c]) == 2 for c in kids):
-            return idx, sep, self._small_front(v, idx, n3, ek, ends, kids)
-        slot = self._slot
-        slot[idx[:-1]] = np.arange(3, n3 + 3, 3)
-        flat, values = [np.zeros(0, np.int64)], [np.zeros(0)]
-        if ek:
-            rows = (slot[ends][:, :, None] + _A3).reshape(-1, 6)
-            flat += [(rows[:, :, None] * W + rows[:, None, :]).reshape(-1), (rows * W + (n3 + 3)).reshape(-1)]
-            values += [self.H[ek].reshape(-1), self.b[ek].reshape(-1)]
-        for c in kids:
-            rows = (slot[self.struct[c][1:]][:, None] + _A3).reshape(-1)
-            flat += [(rows[:, None] * W + rows).reshape(-1), rows * W + (n3 + 3)]
-            values += [self.U[c].reshape(-1), self.u[c]]
-        Ff = np.bincount(np.concatenate(flat), np.concatenate(values), W * W).reshape(W, W)
-        return idx, sep, Ff[3 : n3 + 3, 3:]
-
-    def _small_front(self, v: int, idx: IntArray, n3: int, ek: list[int], ends, kids) -> Array:
-        """``[F | f 0 0]`` of a front with few contributions, each children's separator one pose: block by block.
-
-        (The common odometry arrival; fewer NumPy calls than the scatter.) Row ``n3`` and column ``n3 + 3`` of the
-        work array take an anchored end's blocks, then dropped.
-        """
-        F = np.zeros((n3 + 3, n3 + 6))
-        at = {p: 3 * k for k, p in enumerate(idx[:-1].tolist())}
-        for k, (a, b) in zip(ek, ends.tolist() if ek else [], strict=True):
-            H, f = self.H[k], self.b[k]
-            ra, ca = (at[a], at[a]) if a >= 0 else (n3, n3 + 3)
-            rb, cb = (at[b], at[b]) if b >= 0 else (n3, n3 + 3)
-            F[ra : ra + 3, ca : ca + 3] += H[:3, :3]
-            F[ra : ra + 3, cb : cb + 3] += H[:3, 3:]
-            F[rb : rb + 3, ca : ca + 3] += H[3:, :3]
-            F[rb : rb + 3, cb : cb + 3] += H[3:, 3:]
-            F[ra : ra + 3, n3] += f[:3]
-            F[rb : rb + 3, n3] += f[3:]
-        for c in kids:
-            s = at[int(self.struct[c][1])]
-            F[s : s + 3, s : s + 3] += self.U[c]
-            F[s : s + 3, n3] += self.u[c]
-        return F[:n3, : n3 + 3]
-
-    def _eliminate(self, v: int) -> None:
-        """Eliminate pose v from its frontal matrix: its block row of R, ``c_v`` and its update matrix."""
-        idx, sep, Ff = self._frontal(v)
-        m3 = Ff.shape[1] - 6
-        Kk = _inverse3(Ff[:3, :3], v) @ Ff[:3, 3:]  # F_vv^-1 [F_vA | f_v 0 0] = [R_vv^-1 R_vA | k_v 0 0]
-        Uu = Ff[3:, 3:] - Ff[:3, 3 : 3 + m3].T @ Kk  # [U_v | u_v 0 0]: the Schur complement passed up
-        self.U[v], self.u[v] = Uu[:, :m3], Uu[:, m3]
-        self.R[v] = Ff[:3, :3]  # F_vv = R_vv^T R_vv (R_vv itself only for dense_R)
-        Kk[:, :m3] *= -1.0  # delta_v = [-K_v | k_v 0 0] @ [delta_A; 1 0 0]
+        idx = np.array([v, *sep, len(self.rank)], np.int64)  # the front, then the constant's flat position
+        front = idx[:-1]
+        if kids:
+            kid_sep = np.concatenate([self.struct[c][1:] for c in kids])
+            kid_size = np.array([len(self.struct[c]) - 1 for c in kids], np.int64)
+            kid_U = np.concatenate([self.U[c].reshape(-1) for c in kids])
+            kid_u = np.concatenate([self.u[c] for c in kids])
+        else:
+            kid_sep = kid_size = _NO_INTS
+            kid_U = kid_u = _NO_FLOATS
+        Fvv, Kk, self.U[v], self.u[v], ok = eliminate_row(front, self.ends, self.H, self.b, np.array(ek, np.int64),
+                                                          kid_sep, kid_size, kid_U, kid_u)
+        if not ok:
+            raise ValueError(f"pose {v} is not determined by the measurements so far (singular H)")
+        self.R[v] = Fvv  # F_vv = R_vv^T R_vv (R_vv itself only for dense_R)
         self.back.set_row(v, Kk, self._t3[idx[1:]].reshape(-1))
         self.block[v] = None
-        self.struct[v] = idx[:-1]
+        self.struct[v] = front
         rank = self.rank
         p = min(sep, key=rank.__getitem__) if sep else -1  # the first of the separator to be eliminated
         self.parent[v] = p
