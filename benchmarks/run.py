@@ -1,9 +1,10 @@
 """Benchmark: posegraph_lesson's solvers vs the lesson's loop and GTSAM, on real maps and a 100k-pose world.
 
 ``make bench`` runs this (never ``make test``). It prints Markdown tables and writes them, with the
-machine and the date, to ``benchmarks/RESULTS.md``. Every wall time is the median over ``--repeats``
-runs (``time.perf_counter``); ratios to GTSAM come from the same run of this script. Nothing here
-asserts on time.
+machine and the date, to ``benchmarks/latest_run.md`` (not tracked): ``benchmarks/RESULTS.md`` is the
+record of measured runs with what they show, edited by hand from such output, so a run never overwrites it.
+Every wall time is the median over ``--repeats`` runs (``time.perf_counter``); ratios to GTSAM come from
+the same run of this script. Nothing here asserts on time.
 
 What is timed
 -------------
@@ -293,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-matrix", action="store_true", help="skip the convergence matrix")
     ap.add_argument("--matrix-maps", default="", help="maps of the convergence matrix (default: all)")
     ap.add_argument("--no-candidates", action="store_true", help="skip the LM candidates table")
-    ap.add_argument("--out", default=str(HERE / "RESULTS.md"), help="Markdown file to write ('' for none)")
+    ap.add_argument("--out", default=str(HERE / "latest_run.md"), help="Markdown file to write ('' for none)")
     ap.add_argument("--world-poses", type=int, default=WORLD, help="size of the 'world100k' problem")
     ap.add_argument("--memory-child", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
