@@ -14,7 +14,9 @@ one after the other in one process so that their times share the machine's load:
 
 It prints Markdown tables (totals, median and 99th-percentile step, each as wall-clock and as the process's CPU
 time, which a loaded machine inflates less) and, with ``--out``, saves the per-step wall times (``.npz``).
-Nothing here asserts on time; the final costs are the lesson's F of each estimate.
+Nothing here asserts on time; the final costs are the lesson's F of each estimate: ours from ``estimate()`` (every
+row back-substituted) at the end of the stream and after ``finish()``, ISAM2's from ``calculateEstimate()`` (its
+partially back-substituted delta) and from ``calculateBestEstimate()`` (every clique back-substituted).
 """
 
 from __future__ import annotations
@@ -121,8 +123,11 @@ def run_isam2(graph, threshold: float = 0.1, skip: int = 10) -> dict | None:
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
     total, cpu_total = time.perf_counter() - t_all, time.process_time() - c_all
-    return {"x": peers.gtsam_poses(isam.calculateEstimate(), graph.n_poses), "steps": np.array(times), "total": total,
-            "cpu_steps": np.array(cpu), "cpu": cpu_total}
+    # calculateEstimate() adds ISAM2's kept delta (partial back-substitution, below its wildfire threshold stale);
+    # calculateBestEstimate() back-substitutes every clique, like our estimate(): both are reported (not timed).
+    return {"x": peers.gtsam_poses(isam.calculateEstimate(), graph.n_poses),
+            "x_best": peers.gtsam_poses(isam.calculateBestEstimate(), graph.n_poses), "steps": np.array(times),
+            "total": total, "cpu_steps": np.array(cpu), "cpu": cpu_total}
 
 
 def _ms(steps: np.ndarray, q: float) -> str:
@@ -168,7 +173,9 @@ def report(name: str, graph, batch_F: float, args) -> dict:
             break
         first.setdefault("isam2", g)
         saved[f"isam2 {label}"] = g["steps"]
-        rows.append(f"| GTSAM ISAM2 ({label}) | {_times(g)} | | {rel(cost(g['x']))} |")
+        rows.append(f"| GTSAM ISAM2 ({label}; calculateEstimate()) | {_times(g)} | | {rel(cost(g['x']))} |")
+        rows.append("| ... its calculateBestEstimate() (every clique back-substituted) | | | | | "
+                    f"{rel(cost(g['x_best']))} |")
     if args.batch_every:
         sizes, sec = batch_samples(graph, args.batch_every)
         grid = np.arange(1, graph.n_poses + 1)
