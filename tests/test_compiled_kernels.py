@@ -15,6 +15,9 @@ them) and on small fixed cases computed by hand:
   ``BackRows`` compaction and growth against a dict of the rows last stored.
 - factor_tree: ``clique_entries`` against the NumPy code it replaced; a FactorTree driven directly (row by row and
   by dense tops, then a partial re-elimination) against the dense solve of the assembled normal equations.
+- incremental: ``_past_threshold`` (the relinearization check) against the per-component NumPy test (the compiled
+  single-edge linearization, through ``lesson_edge_blocks``, is tested against the vectorized edge blocks in
+  ``test_incremental.py``).
 
 Tolerances: the random matrices are well conditioned (condition numbers below ~1e3), so the kernels and the
 oracles, which round differently, agree to a few hundred ulps of the largest entry: 1e-10 relative is loose
@@ -32,6 +35,7 @@ from posegraph_lesson.analysis import dense_top as dt
 from posegraph_lesson.analysis import factor_block as fb
 from posegraph_lesson.analysis import factor_tree as ft
 from posegraph_lesson.analysis import frontal
+from posegraph_lesson.analysis import incremental as inc
 
 _A3 = np.arange(3)
 RTOL = 1e-10
@@ -821,3 +825,21 @@ def test_a_factor_tree_solves_the_batch_system_before_and_after_a_partial_update
         close(tree.delta.reshape(-1), np.linalg.solve(H, b))
         close(tree.solve_all(store=False).reshape(-1), np.linalg.solve(H, b))
     assert n_orphans > 0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# incremental: the relinearization check
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_past_threshold_equals_the_numpy_test(seed):
+    """The poses in the tree with a delta component past its threshold, as the per-component NumPy test finds them."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(0, 60))
+    delta = rng.normal(scale=0.1, size=(n, 3))
+    rank = np.where(rng.random(n) < 0.7, rng.integers(0, 100, n), -1).astype(np.int64)
+    threshold = np.array([0.1, 0.1, 0.05])
+    delta[: n // 4] = threshold * np.sign(rng.normal(size=(n // 4, 3)))  # exactly at the threshold: not past it
+    expected = np.flatnonzero((rank >= 0) & (np.abs(delta) > threshold).any(axis=1))
+    np.testing.assert_array_equal(inc._past_threshold(delta, rank, threshold), expected)

@@ -10,7 +10,8 @@ postorder of the top's elimination tree (the same factor, permuted), so that eac
 an update matrix can later be computed from this factor (:class:`~posegraph_lesson.factor_block.Block`).
 
 For a few rows the per-row path of :class:`~posegraph_lesson.factor_tree.FactorTree` is cheaper (no LAPACK call
-overhead); for more than a few, one dense factorization costs far less than as many Python-level eliminations.
+overhead); for more than a few, one dense factorization costs less than as many per-row calls with their Python
+bookkeeping.
 """
 
 from __future__ import annotations

@@ -31,6 +31,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -68,26 +69,58 @@ class StepRecord:
     seconds: float
 
 
+@numba.njit(cache=True)
+def _lesson_edge_into(H: Array, b: Array, k: int, xi: Array, xj: Array, z: Array, info: Array) -> None:
+    """``H[k] = J^T Omega J`` and ``b[k] = -J^T Omega e`` of one edge (see :func:`lesson_edge_blocks`)."""
+    ci, si, cz, sz = math.cos(xi[2]), math.sin(xi[2]), math.cos(z[2]), math.sin(z[2])
+    dx, dy = xj[0] - xi[0], xj[1] - xi[1]
+    ux, uy = ci * dx + si * dy, -si * dx + ci * dy
+    ax, ay = ux - z[0], uy - z[1]
+    a = xj[2] - xi[2] - z[2]
+    if not (-math.pi < a <= math.pi):  # se2.wrap: into (-pi, pi], folding a rounded -pi back to pi
+        a = math.pi - (math.pi - a) % (2.0 * math.pi)
+        if a <= -math.pi:
+            a += 2.0 * math.pi
+    e = np.array([cz * ax + sz * ay, -sz * ax + cz * ay, a])
+    c, s = cz * ci - sz * si, sz * ci + cz * si
+    J = np.array([[-c, -s, cz * uy - sz * ux, c, s, 0.0], [s, -c, -sz * uy - cz * ux, -s, c, 0.0],
+                  [0.0, 0.0, -1.0, 0.0, 0.0, 1.0]])
+    JtO = np.zeros((6, 3))
+    for p in range(6):
+        for q in range(3):
+            JtO[p, q] = J[0, p] * info[0, q] + J[1, p] * info[1, q] + J[2, p] * info[2, q]
+    for p in range(6):
+        for q in range(6):
+            H[k, p, q] = JtO[p, 0] * J[0, q] + JtO[p, 1] * J[1, q] + JtO[p, 2] * J[2, q]
+        b[k, p] = -(JtO[p, 0] * e[0] + JtO[p, 1] * e[1] + JtO[p, 2] * e[2])
+
+
 def lesson_edge_blocks(xi: Sequence[float], xj: Sequence[float], z: Sequence[float],
                        info: Array) -> tuple[Array, Array]:
     """``J^T Omega J`` (6, 6) and ``J^T Omega e`` (6,) of one edge: the lesson's error, additive update.
 
     :func:`~posegraph_lesson.se2.between_error` and :func:`~posegraph_lesson.se2.between_jacobians` written out
-    with ``math`` for a single edge, the common arrival (one odometry edge), where the vectorized functions'
-    per-call cost is most of the work.
+    for a single edge and compiled (Numba): the common arrival is one odometry edge, where the vectorized
+    functions' per-call cost would be most of the work. The smoother calls the compiled function directly,
+    writing into its arrays of every measurement's blocks.
     """
-    (xi0, yi0, hi), (xj0, yj0, hj), (zx, zy, zh) = xi, xj, z
-    ci, si, cz, sz = math.cos(hi), math.sin(hi), math.cos(zh), math.sin(zh)
-    dx, dy = xj0 - xi0, yj0 - yi0
-    ux, uy = ci * dx + si * dy, -si * dx + ci * dy
-    ax, ay = ux - zx, uy - zy
-    a = hj - hi - zh
-    e = np.array([cz * ax + sz * ay, -sz * ax + cz * ay, a if -math.pi < a <= math.pi else float(se2.wrap(a))])
-    c, s = cz * ci - sz * si, sz * ci + cz * si
-    J = np.array([[-c, -s, cz * uy - sz * ux, c, s, 0.0], [s, -c, -sz * uy - cz * ux, -s, c, 0.0],
-                  [0.0, 0.0, -1.0, 0.0, 0.0, 1.0]])
-    JtO = J.T @ info
-    return JtO @ J, JtO @ e
+    H, b = np.zeros((1, 6, 6)), np.zeros((1, 6))
+    _lesson_edge_into(H, b, 0, np.asarray(xi, float), np.asarray(xj, float), np.asarray(z, float),
+                      np.ascontiguousarray(info, dtype=float))
+    return H[0], -b[0]
+
+
+@numba.njit(cache=True)
+def _past_threshold(delta: Array, rank: IntArray, threshold: Array) -> IntArray:
+    """The poses in the tree (``rank >= 0``) with some ``|delta[v, c]| > threshold[c]``, ascending."""
+    out = np.empty(len(rank), np.int64)
+    n = 0
+    for v in range(len(rank)):
+        if rank[v] >= 0 and (abs(delta[v, 0]) > threshold[0] or abs(delta[v, 1]) > threshold[1]
+                             or abs(delta[v, 2]) > threshold[2]):
+            out[n] = v
+            n += 1
+    return out[:n]
 
 
 def _thresholds(value: float | tuple[float, float]) -> Array:
@@ -186,8 +219,7 @@ class IncrementalSmoother:
         if self._one_edge_path and len(factors) == 1 and factors[0] < g.n_edges:
             k = int(factors[0])
             i, j = int(g.i[k]), int(g.j[k])
-            t.H[k], JtOe = lesson_edge_blocks(x[i].tolist(), x[j].tolist(), g.z[k].tolist(), g.info[k])
-            t.b[k] = -JtOe
+            _lesson_edge_into(t.H, t.b, k, x[i], x[j], g.z[k], g.info[k])
             t.ends[k] = (-1 if self._fixed[i] else i, -1 if self._fixed[j] else j)
             return
         edges, priors = factors[factors < g.n_edges], factors[factors >= g.n_edges]
@@ -221,9 +253,7 @@ class IncrementalSmoother:
         Returns the poses moved and the free ends of the factors relinearized: the rows those factors are
         assigned to are among them, so those and their ancestors are the rows to re-eliminate.
         """
-        nodes = np.flatnonzero(self.tree.rank >= 0)
-        d = self.tree.delta[nodes]
-        moved = nodes[np.any(np.abs(d) > self._threshold, axis=1)]
+        moved = _past_threshold(self.tree.delta, self.tree.rank, self._threshold)
         if not len(moved):
             return moved, []
         self.theta[moved] = self._retract(self.theta[moved], self.tree.delta[moved])
