@@ -57,6 +57,26 @@ def test_partial_re_elimination_keeps_the_exact_factor(seed, dense_from):
     assert s.relinearizations > 0
 
 
+@pytest.mark.parametrize("options", [{}, {"gauge": "prior"}, {"relinearize_skip": 3, "relinearize_threshold": 0.02}])
+def test_the_odometry_shortcut_gives_the_general_paths_rows(options, monkeypatch):
+    """FactorTree.extend_root (an edge from the root to the new pose) leaves the tree exactly as reeliminate does."""
+    taken = []
+    extend = inc.FactorTree.extend_root
+    monkeypatch.setattr(inc.FactorTree, "extend_root", lambda self, *a: taken.append(a) or extend(self, *a))
+    graph = random_graph(7, n=80, loops=20)
+    short, general = inc.IncrementalSmoother(graph, **options), inc.IncrementalSmoother(graph, **options)
+    general._pair_path = False
+    for _ in range(graph.n_poses):
+        a, b = short.step(), general.step()
+        assert (a.touched, a.relinearized, a.rebuilt) == (b.touched, b.relinearized, b.rebuilt)
+        assert np.array_equal(short.tree.delta, general.tree.delta)  # bit for bit: the same sums in the same order
+        assert np.array_equal(short.tree.parent, general.tree.parent)
+        assert np.array_equal(short.tree.rank, general.tree.rank)
+    assert short.tree.assigned == general.tree.assigned
+    assert len(taken) > graph.n_poses // 4  # the shortcut was the common case
+    np.testing.assert_array_equal(short.finish(), general.finish())
+
+
 # a pool of 8 entries is compacted or grown at almost every arrival
 @pytest.mark.parametrize("capacity", [8, 256])
 def test_partial_back_substitution_without_a_threshold_is_exact(capacity, monkeypatch):

@@ -205,6 +205,27 @@ class FactorTree:
                 self._eliminate(v)
         return orphans
 
+    def extend_root(self, root: int, new: int, edge: int) -> list[int]:
+        """Re-eliminate the top ``[root, new]``: ``edge`` joins a root of the tree to a pose not yet in it.
+
+        The rows :meth:`reeliminate` gives for that top (its order is forced, the new pose last), without the general
+        path's bookkeeping: the root keeps its measurements and gains ``edge``, its children (the orphans, whose
+        separator is the root alone) stay its children. The common arrival, one odometry edge. Returns the orphans.
+        """
+        orphans = list(self.children[root])  # the same order as reeliminate's, so the same sums
+        self.children[root], self.children[new] = set(), set()
+        self.rank[root], self.rank[new] = self.next_rank, self.next_rank + 1
+        self.next_rank += 2
+        self.assigned[root].append(edge)  # the root is eliminated first of the edge's two ends
+        for o in orphans:
+            if self.U[o] is None:
+                self.U[o], self.u[o] = self.block[o].update_matrix(self, o)
+            self.children[root].add(o)
+        self.top_order, self.top_solved = np.array([root, new], np.int64), False
+        self._eliminate(root)
+        self._eliminate(new)
+        return orphans
+
     def _assign(self, edges: IntArray) -> None:
         """Give each measurement to its free end eliminated first."""
         if len(edges) <= 2:  # the common arrival: a few measurements, cheaper in Python

@@ -200,6 +200,7 @@ class IncrementalSmoother:
         self.rebuilds = 0
         self.relinearizations = 0  # poses relinearized, counted once per relinearization
         self.history: list[StepRecord] = []
+        self._pair_path = True  # the common arrival's shortcut (FactorTree.extend_root); False: the general path
 
     # ------------------------------------------------------------------------------------------
     # Linearization
@@ -316,8 +317,12 @@ class IncrementalSmoother:
             path = rebuild(tree, nodes, np.asarray(self.edges, np.int64), recent)
             self.rebuilds += 1
             return len(nodes), path
-        order = tree.order_top(top, arriving, recent)
-        orphans = tree.reeliminate(order, arriving, factor_top if len(order) >= self.dense_from else None)
+        if (self._pair_path and len(top) == 2 and top == last and len(arriving) == 1 and self.dense_from > 2
+                and tree.rank[top[1]] < 0):  # an edge from a root to the new pose: the top is those two rows
+            orphans = tree.extend_root(top[0], top[1], int(arriving[0]))
+        else:
+            order = tree.order_top(top, arriving, recent)
+            orphans = tree.reeliminate(order, arriving, factor_top if len(order) >= self.dense_from else None)
         tree.back_substitute(tree.top_order, orphans, self.wildfire)
         return len(top), ""
 
