@@ -70,17 +70,15 @@ class StepRecord:
 
 
 @numba.njit(cache=True)
-def _lesson_edge_into(H: Array, b: Array, k: int, xi: Array, xj: Array, z: Array, info: Array) -> None:
-    """``H[k] = J^T Omega J`` and ``b[k] = -J^T Omega e`` of one edge (see :func:`lesson_edge_blocks`)."""
+def _lesson_edge_into(H: Array, b: Array, k: int, xi: Array, xj: Array, z: Array, info: Array, a: float) -> None:
+    """``H[k] = J^T Omega J`` and ``b[k] = -J^T Omega e`` of one edge whose heading error is ``a``, wrapped.
+
+    See :func:`lesson_edge_blocks`; ``a`` comes from :func:`_heading_error` (the one wrap, :func:`se2.wrap`).
+    """
     ci, si, cz, sz = math.cos(xi[2]), math.sin(xi[2]), math.cos(z[2]), math.sin(z[2])
     dx, dy = xj[0] - xi[0], xj[1] - xi[1]
     ux, uy = ci * dx + si * dy, -si * dx + ci * dy
     ax, ay = ux - z[0], uy - z[1]
-    a = xj[2] - xi[2] - z[2]
-    if not (-math.pi < a <= math.pi):  # se2.wrap: into (-pi, pi], folding a rounded -pi back to pi
-        a = math.pi - (math.pi - a) % (2.0 * math.pi)
-        if a <= -math.pi:
-            a += 2.0 * math.pi
     e = np.array([cz * ax + sz * ay, -sz * ax + cz * ay, a])
     c, s = cz * ci - sz * si, sz * ci + cz * si
     J = np.array([[-c, -s, cz * uy - sz * ux, c, s, 0.0], [s, -c, -sz * uy - cz * ux, -s, c, 0.0],
@@ -95,6 +93,12 @@ def _lesson_edge_into(H: Array, b: Array, k: int, xi: Array, xj: Array, z: Array
         b[k, p] = -(JtO[p, 0] * e[0] + JtO[p, 1] * e[1] + JtO[p, 2] * e[2])
 
 
+def _heading_error(hi: float, hj: float, hz: float) -> float:
+    """The lesson's heading error ``hj - hi - hz`` wrapped into ``(-pi, pi]``."""
+    a = hj - hi - hz
+    return a if -math.pi < a <= math.pi else float(se2.wrap(a))
+
+
 def lesson_edge_blocks(xi: Sequence[float], xj: Sequence[float], z: Sequence[float],
                        info: Array) -> tuple[Array, Array]:
     """``J^T Omega J`` (6, 6) and ``J^T Omega e`` (6,) of one edge: the lesson's error, additive update.
@@ -105,8 +109,9 @@ def lesson_edge_blocks(xi: Sequence[float], xj: Sequence[float], z: Sequence[flo
     writing into its arrays of every measurement's blocks.
     """
     H, b = np.zeros((1, 6, 6)), np.zeros((1, 6))
-    _lesson_edge_into(H, b, 0, np.asarray(xi, float), np.asarray(xj, float), np.asarray(z, float),
-                      np.ascontiguousarray(info, dtype=float))
+    xi, xj, z = np.asarray(xi, float), np.asarray(xj, float), np.asarray(z, float)
+    _lesson_edge_into(H, b, 0, xi, xj, z, np.ascontiguousarray(info, dtype=float),
+                      _heading_error(float(xi[2]), float(xj[2]), float(z[2])))
     return H[0], -b[0]
 
 
@@ -220,7 +225,8 @@ class IncrementalSmoother:
         if self._one_edge_path and len(factors) == 1 and factors[0] < g.n_edges:
             k = int(factors[0])
             i, j = int(g.i[k]), int(g.j[k])
-            _lesson_edge_into(t.H, t.b, k, x[i], x[j], g.z[k], g.info[k])
+            xi, xj, zk = x[i], x[j], g.z[k]
+            _lesson_edge_into(t.H, t.b, k, xi, xj, zk, g.info[k], _heading_error(xi[2], xj[2], zk[2]))
             t.ends[k] = (-1 if self._fixed[i] else i, -1 if self._fixed[j] else j)
             return
         edges, priors = factors[factors < g.n_edges], factors[factors >= g.n_edges]
